@@ -74,6 +74,9 @@ class FidelityConfig:
     n_modes: int = 1000           # controlled KL modes
     duration_s: float = 0.5       # default simulated time of a run
     pyramid_padding: int = 3      # focal-plane field of the pyramid = padding x pupil
+    # storage of the reconstructors in the frame loop's matvec: int16 (row-scaled fixed point,
+    # half the memory traffic, relative error ~1e-5; control/reconstructor.py) | float32
+    reconstructor_dtype: str = "int16"
 
 
 @dataclass
@@ -394,6 +397,7 @@ def validate(cfg: Any) -> None:
     check("fidelity.hodm_actuators", f["hodm_actuators"] >= 4, "at least 4 actuators across")
     check("fidelity.n_modes", f["n_modes"] >= 2, "at least 2 modes")
     check("fidelity.duration_s", f["duration_s"] > 0, "must be > 0 s")
+    check("fidelity.reconstructor_dtype", f["reconstructor_dtype"] in ("int16", "float32"), "one of int16, float32")
     x = c["xao"]
     check("xao.rate_hz", x["rate_hz"] > 0, "loop rate must be > 0 Hz")
     check("xao.delay_frames", x["delay_frames"] >= 1, "delay must be >= 1 frame")

@@ -162,6 +162,13 @@ class Instrument:
             self.R_boot = cal_0["R"]
             calib_s += float(cal_0["calibration_s"])
         self.calibration_s = calib_s
+        # the loop's copies of the reconstructors (int16 by default: control/reconstructor.py)
+        from .control.reconstructor import LoopMatrix
+
+        rdt = str(getattr(f, "reconstructor_dtype", "int16"))
+        self.L_r = LoopMatrix(self.R_r, rdt)
+        self.L_b = LoopMatrix(self.R_b, rdt) if self.bwfs is not None else None
+        self.L_boot = LoopMatrix(self.R_boot, rdt) if self.rwfs_boot is not None else None
 
         wl_sci = [float(v) for v in cfg.piaan.wavelengths_m]
         self.wavelengths_m = [self.rwfs_wavelength_m, self.bwfs_wavelength_m] + wl_sci
@@ -181,6 +188,18 @@ class Instrument:
         amp = np.asarray(pupil.transmission, dtype=np.complex128)
         self._psf_amp = amp
         self._psf_peak = float(np.max(np.abs(self._mft.forward(hcipy.Field(amp, pupil.grid))) ** 2))
+        # the loop's separable form of the same transform, complex64 (psf_730_fast)
+        n = pupil.n_px
+        xp = np.asarray(pupil.grid.x).reshape(n, n)[0]                 # pupil x [m] (= y)
+        th = np.asarray(fg.x).reshape(fg.shape)[0]                      # focal angle [rad]
+        ang = np.exp(-2j * np.pi * np.outer(th, xp) / lam)              # (n_focal, n)
+        self._psf_ax = np.ascontiguousarray(ang, dtype=np.complex64)
+        self._psf_ax_t = np.ascontiguousarray(ang.T, dtype=np.complex64)
+        self._psf_t32 = np.asarray(pupil.transmission, dtype=np.float32)
+        e0 = self._psf_ax @ self._psf_t32.reshape(n, n).astype(np.complex64) @ self._psf_ax_t
+        self._psf_peak_fast = float(np.max(np.abs(e0) ** 2))
+        # the loop's float32/int16 copy of the modal projection (project_modes_fast)
+        self._L_proj = LoopMatrix(self._modes_w, rdt)
         return self
 
     # ------------------------------------------------------------------ per-run helpers
@@ -190,6 +209,10 @@ class Instrument:
     def project_modes(self, opd_m: np.ndarray) -> np.ndarray:
         """KL coefficients [m OPD RMS] of an OPD map (projection with the pupil weights)."""
         return self._modes_w @ opd_m.astype(np.float32)
+
+    def project_modes_fast(self, opd_m: np.ndarray) -> np.ndarray:
+        """:meth:`project_modes` through the loop's matrix storage (``fidelity.reconstructor_dtype``)."""
+        return self._L_proj.matvec(opd_m)
 
     def low_order_rms_m(self, opd_m: np.ndarray) -> float:
         """RMS [m] of the part of ``opd_m`` within 3 cycles per pupil (piston removed)."""
@@ -202,3 +225,15 @@ class Instrument:
         e = hcipy.Field(self._psf_amp * np.exp(1j * phase_rad), self.pupil.grid)
         img = np.abs(np.asarray(self._mft.forward(e))) ** 2 / self._psf_peak
         return img.reshape(self._psf_shape)
+
+    def psf_730_fast(self, phase_rad: np.ndarray) -> np.ndarray:
+        """:meth:`psf_730` as two complex64 matrix products (the separable MFT; ~20x cheaper,
+        same image to float32 rounding - ``tests/test_loop.py``)."""
+        n = self.pupil.n_px
+        ph = np.asarray(phase_rad, dtype=np.float32)
+        e = np.empty((n * n, 2), dtype=np.float32)
+        np.cos(ph, out=e[:, 0])
+        np.sin(ph, out=e[:, 1])
+        e *= self._psf_t32[:, None]
+        f = self._psf_ax @ e.view(np.complex64).reshape(n, n) @ self._psf_ax_t
+        return (f.real ** 2 + f.imag ** 2) / np.float32(self._psf_peak_fast)

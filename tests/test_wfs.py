@@ -381,3 +381,44 @@ def test_factory_from_config(vlt32):
     assert np.allclose(band_wavelengths([1500e-9, 1700e-9], 3), [1533.33e-9, 1600e-9, 1666.67e-9], rtol=1e-5)
     with pytest.raises(ValueError):
         make_wfs({"type": "shack"}, vlt32, 16)
+
+
+@pytest.mark.parametrize("lam", [0.05, 1.0, 4.2, 12.0, 24.9, 40.0])
+def test_detector_poisson_sampler_has_poisson_moments(lam):
+    # inversion below a mean of 25, numpy's sampler above: mean and variance lam. With
+    # n = 2e5 draws the sample mean has sigma sqrt(lam / n) and the variance sigma
+    # lam sqrt((2 + 1/lam) / n); tolerances 5 sigma.
+    n = 200_000
+    det = Detector(1.0, 1e-3, duty_cycle=1.0, excess_noise_factor=1.0, read_noise_e=0.0,
+                   rng=np.random.default_rng(11))
+    k = det._poisson(np.full(n, lam))
+    assert np.all(k == np.round(k)) and k.min() >= 0
+    assert abs(k.mean() - lam) < 5 * math.sqrt(lam / n)
+    assert abs(k.var() - lam) < 5 * lam * math.sqrt((2 + 1 / lam) / n)
+
+
+def test_detector_poisson_sampler_matches_the_pmf():
+    # chi-square of the histogram of 1e5 draws at lam = 4 against the Poisson pmf
+    # (bins k = 0..11 and the tail >= 12): 12 degrees of freedom, P(chi2 > 40) ~ 7e-5
+    from scipy.stats import poisson
+    n, lam = 100_000, 4.0
+    det = Detector(1.0, 1e-3, duty_cycle=1.0, excess_noise_factor=1.0, read_noise_e=0.0,
+                   rng=np.random.default_rng(12))
+    k = det._poisson(np.full(n, lam)).astype(int)
+    obs = np.append(np.bincount(np.minimum(k, 12), minlength=13)[:12], np.sum(k >= 12))
+    exp = n * np.append(poisson.pmf(np.arange(12), lam), poisson.sf(11, lam))
+    assert np.sum((obs - exp) ** 2 / exp) < 40
+
+
+@pytest.mark.parametrize("sides", [3, 4])
+def test_pyramid_windowed_image_gives_the_full_frame_signal(vlt32, sides):
+    # the loop's windowed frame: same valid pixels as the full frame (float32 rounding),
+    # zero outside the pupil-image windows
+    wfs = PyramidWFS(vlt32, LAM_R, n_subap=16, sides=sides)
+    opd = _opd(0.5 * _modes(wfs.pupil)["defocus"], LAM_R).ravel()
+    full, win = wfs.image(opd), wfs.image(opd, windows_only=True)
+    v = wfs.valid_index
+    assert np.abs(full.ravel()[v] - win.ravel()[v]).max() < 1e-6 * full.max()
+    assert np.all(win[~wfs.pupil_windows()] == 0)
+    assert np.abs(full[wfs.pupil_windows()] - win[wfs.pupil_windows()]).max() < 1e-6 * full.max()
+    assert np.abs(wfs.signal(full) - wfs.signal(win)).max() < 1e-5

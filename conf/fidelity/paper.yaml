@@ -10,3 +10,4 @@ lodm_actuators: 11
 n_modes: 1200
 duration_s: 5.0
 pyramid_padding: 3
+reconstructor_dtype: int16   # loop matvec storage: int16 (row-scaled, control/reconstructor.py) | float32

@@ -13,3 +13,4 @@ lodm_actuators: 11
 n_modes: 1000
 duration_s: 0.5
 pyramid_padding: 3
+reconstructor_dtype: int16   # loop matvec storage: int16 (row-scaled, control/reconstructor.py) | float32

@@ -30,9 +30,9 @@ def interaction_matrix(wfs: Any, modes: np.ndarray, amplitude_m: float,
     opd = np.empty(modes.shape[1], dtype=np.float64)
     for i in range(n_modes):
         np.multiply(modes[i], amplitude_m, out=opd)
-        sp = wfs.signal(wfs.image(opd))
+        sp = wfs.measure(opd)
         np.negative(opd, out=opd)
-        sm = wfs.signal(wfs.image(opd))
+        sm = wfs.measure(opd)
         D[:, i] = (sp - sm) / (2 * amplitude_m)
         if progress is not None:
             progress(i + 1, n_modes)

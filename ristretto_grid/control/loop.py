@@ -240,28 +240,24 @@ class Loop:
             # ---- R-WFS (modulated during the bootstrap, then unmodulated)
             if k < boot_end:
                 n_modulated += 1
-                img = self.det_0.read(inst.rwfs_boot.image(res[0]))
+                img = self.det_0.read(inst.rwfs_boot.image(res[0], windows_only=True))
                 s_r = inst.rwfs_boot.signal(img)
                 t3 = pc(); T.add("rwfs", t3 - t2)
                 delta = np.zeros(self.n_modes)
                 nb = inst.n_boot_modes
-                delta[:nb] = inst.R_boot @ s_r
+                delta[:nb] = inst.L_boot.matvec(s_r)
                 t4 = pc(); T.add("reconstruction", t4 - t3)
                 f = min(1.0, (k - boot_start) / max(1, self.boot_frames // 3))
                 delta[:nb] *= self.gain_r[:nb] * (self.ramp_factor + (1 - self.ramp_factor) * f)
             else:
                 if k == boot_end and self.og_r is not None and self.boot_frames:
                     self._og_update(res)            # optical gains at the hand-over
-                img = self.det_r.read(inst.rwfs.image(res[0]))
+                img = self.det_r.read(inst.rwfs.image(res[0], windows_only=True))
                 s_r = inst.rwfs.signal(img)
                 t3 = pc(); T.add("rwfs", t3 - t2)
-                if k >= switch_frame and self.b_lo == 0:
-                    # modes 1..b_hi belong to the B-WFS now: skip their rows of the R-WFS matvec
-                    m_r = m_r_buf
-                    m_r[:self.b_hi] = 0.0
-                    m_r[self.b_hi:] = inst.R_r[self.b_hi:] @ s_r
-                else:
-                    m_r = inst.R_r @ s_r
+                # after the hand-over, modes 1..b_hi belong to the B-WFS: their rows are skipped
+                skip = self.b_hi if (k >= switch_frame and self.b_lo == 0) else 0
+                m_r = inst.L_r.matvec(s_r, start=skip, out=m_r_buf)
                 t4 = pc(); T.add("reconstruction", t4 - t3)
                 kk = k - boot_end
                 ramp = self.ramp_factor + (1 - self.ramp_factor) * min(1.0, kk / self.ramp_frames)
@@ -277,10 +273,10 @@ class Loop:
                 if t_switch is None:
                     t_switch = t
                 tb0 = pc()
-                img_b = self.det_b.read(inst.bwfs.image(res[1]))
+                img_b = self.det_b.read(inst.bwfs.image(res[1], windows_only=True))
                 s_b = inst.bwfs.signal(img_b)
                 tb1 = pc(); T.add("bwfs", tb1 - tb0)
-                m_b = inst.R_b @ s_b
+                m_b = inst.L_b.matvec(s_b)
                 g_b = self.gain_b * (self.og_b.compensation if self.og_b is not None else 1.0)
                 delta[self.b_lo:self.b_hi] = g_b * m_b
                 T.add("reconstruction", pc() - tb1)
@@ -338,11 +334,11 @@ class Loop:
                 var_sci = np.einsum("ij,ij,j->i", rs, rs, w).astype(np.float64) - means * means
                 strehl_acc += np.exp(-var_sci * (k_phase[sci, 0] ** 2))
                 if k % self.proj_every == 0:
-                    b = inst.project_modes(r0)
+                    b = inst.project_modes_fast(r0)
                     mode_acc += b * b
                     n_mode += 1
                 if k % self.psf_every == 0:
-                    p = inst.psf_730(res[inst.psf_index] * k_phase[inst.psf_index, 0])
+                    p = inst.psf_730_fast(res[inst.psf_index] * k_phase[inst.psf_index, 0])
                     psf_acc = p if psf_acc is None else psf_acc + p
                     n_psf += 1
             t7 = pc(); T.add("control", t7 - t6)   # residual statistics count as control

@@ -42,9 +42,9 @@ def measure_optical_gains(wfs: Any, R: np.ndarray, modes: np.ndarray, residual_o
     opd = np.empty_like(residual_opd_m)
     for j, i in enumerate(probe_idx):
         np.add(residual_opd_m, amplitude_m * modes[i], out=opd)
-        sp = wfs.signal(wfs.image(opd))
+        sp = wfs.measure(opd)
         np.subtract(residual_opd_m, amplitude_m * modes[i], out=opd)
-        sm = wfs.signal(wfs.image(opd))
+        sm = wfs.measure(opd)
         row = R[i - mode_offset]
         og[j] = float(row @ (sp - sm)) / (2 * amplitude_m)
     return og

@@ -38,6 +38,7 @@ depends on (pupil transmission, DM identity, n_modes, L0, petal, rcond, method v
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Dict, Optional
@@ -296,6 +297,14 @@ class LowOrderFilter:
         f = np.fft.fftfreq(self.m, pupil.pixel_m)
         fr = np.fft.rfftfreq(self.m, pupil.pixel_m)
         self.mask = (f[:, None] ** 2 + fr[None, :] ** 2) <= (self.cycles / pupil.diameter_m) ** 2 * (1 + 1e-12)
+        # direct DFT at the few frequencies of the disc, for rms() of one map (Parseval):
+        # sum_x |low(x)|^2 = (1 / m^2) sum_{k in disc} |X_k|^2, X_k = sum_x x(x) exp(-2 pi i k.x / m)
+        k = np.arange(self.m)[np.abs(f) <= self.cycles / pupil.diameter_m * (1 + 1e-12)]
+        kk = np.where(k > self.m // 2, k - self.m, k)
+        self._disc = (f[k][:, None] ** 2 + f[k][None, :] ** 2) <= (self.cycles / pupil.diameter_m) ** 2 * (1 + 1e-12)
+        x = np.arange(self.n_px)
+        self._dft = np.exp(-2j * np.pi * np.outer(kk, x) / self.m)        # (n_k, n_px)
+        self._dft_t = np.ascontiguousarray(self._dft.T)
 
     def _low_padded(self, phase: np.ndarray) -> np.ndarray:
         p = np.asarray(phase, dtype=np.float64)
@@ -313,7 +322,17 @@ class LowOrderFilter:
         return low.reshape(np.shape(phase))
 
     def rms(self, phase: np.ndarray) -> np.ndarray:
-        """RMS of the low-order part (scalar for one map, (k,) for k maps)."""
+        """RMS of the low-order part (scalar for one map, (k,) for k maps).
+
+        One map: the spectrum is evaluated only at the disc's frequencies by a separable DFT
+        (two small matrix products, ~30x cheaper than the padded FFT at 120 px; the same
+        number to rounding, ``tests/test_modes.py``)."""
+        if np.ndim(phase) == 1:
+            p = np.asarray(phase, dtype=np.float64)
+            x = ((p - p @ self._wn) * self.weights).reshape(self.n_px, self.n_px)
+            X = self._dft @ (x @ self._dft_t)                      # (n_k, n_k): rows ky, columns kx
+            s2 = float(np.sum(np.abs(X[self._disc]) ** 2)) / (self.m * self.m)
+            return math.sqrt(s2 / self._w2)
         low = self._low_padded(phase)
         r = np.sqrt(np.sum(low ** 2, axis=(1, 2)) / self._w2)
         return r[0] if np.ndim(phase) == 1 else r

@@ -59,6 +59,27 @@ def _accumulate_abs2_binned(field, b, scale, out):  # pragma: no cover - compile
                 out[i, j] += scale * acc
 
 
+@numba.njit(cache=True, fastmath=False)
+def _accumulate_abs2_windows(field, row0, oy, ox, n_sub, b, scale, out):  # pragma: no cover - compiled
+    """Binned |field|^2 of the pupil-image windows only.
+
+    Window ``p`` is the ``n_sub x n_sub`` block of detector pixels at ``(oy[p], ox[p])``; its
+    pupil-pixel rows are ``field[row0[p] : row0[p] + n_sub * b]`` and its columns
+    ``ox[p] * b ...`` (``field`` holds only the rows of the windows, in order).
+    """
+    for p in range(row0.size):
+        for i in range(n_sub):
+            for bi in range(b):
+                y = row0[p] + i * b + bi
+                for j in range(n_sub):
+                    x0 = (ox[p] + j) * b
+                    acc = 0.0
+                    for bj in range(b):
+                        v = field[y, x0 + bj]
+                        acc += v.real * v.real + v.imag * v.imag
+                    out[oy[p] + i, ox[p] + j] += scale * acc
+
+
 def bin_sum(a: np.ndarray, b: int) -> np.ndarray:
     """Sum of ``b x b`` blocks of a 2D array whose sides are multiples of ``b``."""
     n0, n1 = a.shape
@@ -137,7 +158,8 @@ class IntensityWFS:
         ref.setflags(write=False)
         self._reference_image = ref
         self._reference_signal = np.zeros(self.n_signals, dtype=np.float32)
-        r = self._normalised(ref)
+        # the signal reference comes from the same (windowed) computation as the loop's frames
+        r = self._normalised(self.image(opd_m, windows_only=True))
         r.setflags(write=False)
         self._reference_signal = r
 
@@ -158,10 +180,13 @@ class IntensityWFS:
         return v
 
     def measure(self, opd_m: np.ndarray) -> np.ndarray:
-        """Noiseless signal of a wavefront: ``signal(image(opd_m))``."""
-        return self.signal(self.image(opd_m))
+        """Noiseless signal of a wavefront: ``signal(image(opd_m, windows_only=True))``."""
+        return self.signal(self.image(opd_m, windows_only=True))
 
-    def image(self, opd_m: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+    def image(self, opd_m: np.ndarray, windows_only: bool = False) -> np.ndarray:  # pragma: no cover
+        """Noiseless detector frame. ``windows_only=True`` may skip the pixels outside the
+        pupil-image windows (they come out 0): the signal, which reads only valid pixels inside
+        the windows, is the same, for less work (the frame loop and the calibrations use it)."""
         raise NotImplementedError
 
     def _check_opd(self, opd_m: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ Photon budget per frame: ``N = flux_photons_per_ms * 1e3 * frame_time_s * duty_c
 integrating). A noiseless image ``img`` (fraction of the photons per pixel, sum ~1) is read
 as follows, per pixel ``i`` with ``lam_i = N img_i`` expected photo-electrons:
 
-1. photon noise: ``k_i ~ Poisson(lam_i)``;
+1. photon noise: ``k_i ~ Poisson(lam_i)`` (inversion of the CDF below a mean of 25 - the
+   few photo-electrons per pixel of a fast loop - numpy's sampler above);
 2. excess noise of the avalanche gain (e-APD / EMCCD), variance multiplied by ``F``:
    ``excess_model="gamma"`` (default): the gain of each photo-electron is gamma
    distributed with mean 1 and variance ``F - 1``, so ``k`` electrons give
@@ -13,7 +14,8 @@ as follows, per pixel ``i`` with ``lam_i = N img_i`` expected photo-electrons:
    ``F = 2`` is the high-gain EMCCD law); total variance ``F lam_i``.
    ``excess_model="scaled_poisson"``: ``e_i = F * Poisson(lam_i / F)`` (same mean and
    variance, quantised in steps of ``F``);
-3. read noise: ``+ Normal(0, read_noise_e)`` electrons referred to the input (after the gain);
+3. read noise: ``+ Normal(0, read_noise_e)`` electrons referred to the input (after the gain),
+   drawn in float32;
 4. the result is divided by ``N``, so it is again a fraction of the photons (sum ~1) and
    :meth:`IntensityWFS.signal` reads noiseless and noisy frames alike.
 
@@ -26,7 +28,46 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numba
 import numpy as np
+
+#: below this mean the Poisson draw is done by inversion in compiled code (see _poisson_small)
+_INVERSION_MAX_MEAN = 25.0
+
+
+_RECIP = 1.0 / np.arange(1, 4097, dtype=np.float64)    # 1/k for the CDF recursion
+
+
+@numba.njit(cache=True)
+def _poisson_small(lam, emlam, u, recip, k_out):  # pragma: no cover - compiled
+    """Poisson draws by inversion of the CDF (sequential search), one uniform each.
+
+    ``k_out[i] = min{k : F(k; lam[i]) >= u[i]}`` with ``emlam = exp(-lam)`` and
+    ``recip[k] = 1 / (k + 1)``. Exact for a uniform ``u`` (the CDF is summed in float64; the
+    search stops once the terms fall below 1e-17 of the sum, where rounding would decide).
+    Entries with ``lam[i] >= 25`` are left as -1 for the caller (numpy's PTRS sampler).
+    At paper sampling (8292 pixels, ~4 photo-electrons each) a whole read takes 0.30 ms
+    instead of 0.45 ms with numpy's per-pixel sampler.
+    """
+    for i in range(lam.size):
+        m = lam[i]
+        if m >= _INVERSION_MAX_MEAN:
+            k_out[i] = -1
+            continue
+        if m <= 0.0:
+            k_out[i] = 0
+            continue
+        p = emlam[i]                # exp(-m), vectorised by the caller
+        c = p
+        k = 0
+        ui = u[i]
+        while ui > c and k < 4095:
+            p *= m * recip[k]       # p_k = p_{k-1} m / k
+            k += 1
+            c += p
+            if p < 1e-17 * c and k > m:
+                break
+        k_out[i] = k
 
 
 class Detector:
@@ -96,6 +137,18 @@ class Detector:
         """Expected photons per frame: flux x frame time x duty cycle."""
         return self.flux_photons_per_ms * 1e3 * self.frame_time_s * self.duty_cycle
 
+    def _poisson(self, lam: np.ndarray) -> np.ndarray:
+        """Poisson counts (float64) of means ``lam``: inversion below a mean of 25, numpy above."""
+        lam = np.ascontiguousarray(lam, dtype=np.float64)
+        u = self.rng.random(lam.size)
+        k = np.empty(lam.size, dtype=np.int64)
+        flat = lam.ravel()
+        _poisson_small(flat, np.exp(-flat), u, _RECIP, k)
+        big = k < 0
+        if big.any():
+            k[big] = self.rng.poisson(lam.ravel()[big])
+        return k.astype(np.float64).reshape(lam.shape)
+
     def read(self, img: np.ndarray) -> np.ndarray:
         """Noisy frame normalised by the expected photon count (float32, shape of ``img``)."""
         if not self.enabled:
@@ -108,15 +161,16 @@ class Detector:
         F = self.excess_noise_factor
         if F > 1.0:
             if self.excess_model == "gamma":
-                k = rng.poisson(lam)
+                k = self._poisson(lam)
                 e = rng.gamma(k / (F - 1.0), F - 1.0)
             else:
-                e = F * rng.poisson(lam / F)
+                e = F * self._poisson(lam / F)
         else:
-            e = rng.poisson(lam).astype(np.float64)
+            e = self._poisson(lam).astype(np.float64)
+        e = e.astype(np.float32)
         if self.read_noise_e > 0:
-            e = e + rng.normal(0.0, self.read_noise_e, size=e.shape)
-        e = (e / n).astype(np.float32)
+            e += np.float32(self.read_noise_e) * rng.standard_normal(e.shape, dtype=np.float32)
+        e *= np.float32(1.0 / n)
         if self.pixels is None:
             return e.reshape(np.shape(img))
         out = np.zeros(np.size(img), dtype=np.float32)

@@ -69,7 +69,7 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import IntensityWFS, _accumulate_abs2_binned, _pupil_field
+from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_abs2_windows, _pupil_field
 
 
 def _default_angle0(sides: int) -> float:
@@ -245,6 +245,13 @@ class PyramidWFS(IntensityWFS):
             self._masks.append(cache[key])
         self._pupil_buf = np.zeros((n, n), dtype=np.complex64)
         self._focal_buf = np.empty((N, N), dtype=np.complex64)
+        # windowed read-out: the output-plane rows of the pupil-image windows (see image())
+        b, s_ = self.bin, self.n_subap
+        rows = np.unique(np.concatenate([np.arange(oy * b, (oy + s_) * b) for oy, _ in self.pupil_origins]))
+        self._win_rows = rows.astype(np.intp)
+        self._win_row0 = np.array([int(np.searchsorted(rows, oy * b)) for oy, _ in self.pupil_origins], dtype=np.intp)
+        self._win_oy = np.ascontiguousarray(self.pupil_origins[:, 0], dtype=np.intp)
+        self._win_ox = np.ascontiguousarray(self.pupil_origins[:, 1], dtype=np.intp)
         self._init_signals(valid_threshold)
 
     # ------------------------------------------------------------------ construction
@@ -279,8 +286,15 @@ class PyramidWFS(IntensityWFS):
         return mask.astype(np.complex64)
 
     # ------------------------------------------------------------------ per frame
-    def image(self, opd_m: np.ndarray) -> np.ndarray:
-        """Noiseless detector frame (float32, ``detector_shape``), fraction of photons per pixel."""
+    def image(self, opd_m: np.ndarray, windows_only: bool = False) -> np.ndarray:
+        """Noiseless detector frame (float32, ``detector_shape``), fraction of photons per pixel.
+
+        ``windows_only=True``: only the ``n_subap x n_subap`` window of each pupil image is
+        computed (the other pixels are 0, so the frame no longer sums to 1): the inverse
+        transform is done along the columns first, then along only the rows the windows cover
+        (2/3 of them for 3 faces), and only the windows are binned. The valid pixels, hence
+        the signal, are those of the full frame (to float32 rounding).
+        """
         opd = self._check_opd(opd_m)
         N = self.n_fft
         out = np.zeros(self.detector_shape, dtype=np.float32)
@@ -293,8 +307,14 @@ class PyramidWFS(IntensityWFS):
             scale = float(w) / (len(masks) * self._flux)
             for mask in masks:
                 np.multiply(f, mask, out=buf)
-                g = sfft.ifft2(buf, workers=1, overwrite_x=True)
-                _accumulate_abs2_binned(g, self.bin, scale, out)
+                if windows_only:
+                    g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
+                    g = sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
+                    _accumulate_abs2_windows(g, self._win_row0, self._win_oy, self._win_ox,
+                                             self.n_subap, self.bin, scale, out)
+                else:
+                    g = sfft.ifft2(buf, workers=1, overwrite_x=True)
+                    _accumulate_abs2_binned(g, self.bin, scale, out)
         return out
 
     # ------------------------------------------------------------------ diagnostics

@@ -112,8 +112,10 @@ class ZernikeWFS(IntensityWFS):
         c = (self._A @ e @ self._AT) * self._W
         return self._B @ c @ self._BT / np.complex64(1 - np.exp(1j * self.phase_shift_rad))
 
-    def image(self, opd_m: np.ndarray) -> np.ndarray:
-        """Noiseless detector frame (float32, (n_subap, n_subap)), fraction of photons per pixel."""
+    def image(self, opd_m: np.ndarray, windows_only: bool = False) -> np.ndarray:
+        """Noiseless detector frame (float32, (n_subap, n_subap)), fraction of photons per pixel.
+
+        ``windows_only`` changes nothing here: the detector is the single pupil image."""
         opd = self._check_opd(opd_m)
         e = self._field
         _pupil_field(self._t, opd, 2 * math.pi / self.wavelength_m, e)
