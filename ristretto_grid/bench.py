@@ -4,8 +4,10 @@ Times the real loop (the same code path as ``simulate``) at steady state with ev
 active from the first frame: both WFS (the B-WFS switch forced to t = 0), the 7 wavelengths,
 PIAAN couplings every frame. BLAS and FFTs are limited to one thread (one core). The
 instrument is built (or loaded from the disk cache) first; ``calibration_s`` reports the
-compute time of the calibration artefacts (KL basis + interaction matrices) as recorded when
-they were built, and ``instrument_load_s`` the wall time of this build/load.
+compute time of the calibration artefacts (KL basis + the R-WFS and B-WFS interaction
+matrices and reconstructors) as recorded when they were built, ``bootstrap_calibration_s``
+that of the modulated bootstrap sensor's matrix (an extra of the loop, control/loop.py),
+``calibration_parts_s`` each part, and ``instrument_load_s`` the wall time of this build/load.
 """
 from __future__ import annotations
 
@@ -46,6 +48,8 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200, warmup
         "ms_per_frame": round(1e3 * elapsed / n_frames, 4),
         "breakdown_ms": breakdown,
         "calibration_s": round(inst.calibration_s, 3),
+        "bootstrap_calibration_s": round(inst.calibration_parts_s.get("bootstrap", 0.0), 3),
+        "calibration_parts_s": {k: round(v, 3) for k, v in inst.calibration_parts_s.items()},
         "instrument_load_s": round(load_s, 3),
         "fidelity": cfg.fidelity.name,
         "pupil_px": cfg.fidelity.pupil_px,
@@ -64,5 +68,9 @@ def format_bench(r: Dict[str, Any]) -> str:
              f"  ms_per_frame   {r['ms_per_frame']:.3f}"]
     for k, v in sorted(r["breakdown_ms"].items(), key=lambda kv: -kv[1]):
         lines.append(f"    {k:<14s} {v:.3f} ms")
-    lines.append(f"  calibration_s  {r['calibration_s']:.1f} s (compute time when built; load now {r['instrument_load_s']:.1f} s)")
+    lines.append(f"  calibration_s  {r['calibration_s']:.1f} s: KL + R-WFS + B-WFS (compute time when built; "
+                 f"load now {r['instrument_load_s']:.1f} s)")
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in r.get("calibration_parts_s", {}).items())
+    lines.append(f"    parts [s]: {parts}; the modulated bootstrap sensor's matrix is extra: "
+                 f"{r.get('bootstrap_calibration_s', 0.0):.1f} s")
     return "\n".join(lines)

@@ -138,10 +138,20 @@ class XaoConfig:
     # the same pyramid modulated at bootstrap_modulation_lod (first bootstrap_modes modes), then hands
     # over to the unmodulated sensor with its optical gains measured. 0 disables it.
     bootstrap_modulation_lod: float = 5.0
-    bootstrap_modes: int = 300
+    # capped at fidelity.n_modes, so the default is all controlled modes at quick (1000) and paper
+    # (1200): with 300, the hand-over came at 230 nm (p90 / airmass 2) with under-estimated
+    # optical gains, and each re-acquisition restarted the other modes from zero (control/loop.py)
+    bootstrap_modes: int = 1200
     bootstrap_s: float = 0.03
     # Loss of lock of the unmodulated pyramid: residual above relock_rad_1600 for relock_time_s
-    # -> re-acquire on the modulated sensor for bootstrap_s (at most max_relocks times).
+    # -> re-acquire from a flat HODM on the modulated sensor for bootstrap_s; the max_relocks-th
+    # re-acquisition is final (modulated to the end of the run); 0: no re-acquisition.
+    # R-WFS hand-over gate: the loop leaves the modulated bootstrap sensor for the unmodulated one
+    # only once the latter's mean optical gain on the residual is >= this (re-checked every
+    # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s). Measured at
+    # quick (goal) after the acquisition: 0.63 at p90 / airmass 2, 0.736-0.91 at p10-p75 / X1,
+    # p75 / X2, p90 / X1 and X1.25; 0.68 keeps p90 / X2 modulated (no loss of lock, ~2.5x slower).
+    rwfs_min_optical_gain: float = 0.0
     relock_rad_1600: float = 0.8
     relock_time_s: float = 0.002
     max_relocks: int = 10
@@ -410,6 +420,7 @@ def validate(cfg: Any) -> None:
     check("xao.offload_modes", x["offload_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_modes", x["bootstrap_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_s", x["bootstrap_s"] >= 0, "must be >= 0 s")
+    check("xao.rwfs_min_optical_gain", 0 <= x["rwfs_min_optical_gain"] < 2, "dimensionless, 0 (off) to < 2")
     check("xao.optical_gain", x["optical_gain"] in ("none", "convolutional"), "one of none, convolutional")
     b = x["bwfs"]
     check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= f["n_modes"],

@@ -138,6 +138,8 @@ class Instrument:
                               base_inputs, rcond=float(x.reconstructor_rcond))
         self.D_r, self.R_r = cal_r["D"], cal_r["R"]
         calib_s = float(cal_r["calibration_s"]) + float(getattr(kl, "build_s", 0.0))
+        #: compute time [s] of each calibration artefact when it was built (cached ones: as recorded)
+        self.calibration_parts_s = {"kl": float(getattr(kl, "build_s", 0.0)), "rwfs": float(cal_r["calibration_s"])}
         if self.bwfs is not None:
             lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
             cal_b = calibrate_wfs(f"bwfs-{lo}-{hi}", self.bwfs, self.modes[lo:hi], self.bwfs_wavelength_m,
@@ -145,6 +147,7 @@ class Instrument:
                                   rcond=float(x.reconstructor_rcond))
             self.D_b, self.R_b = cal_b["D"], cal_b["R"]
             calib_s += float(cal_b["calibration_s"])
+            self.calibration_parts_s["bwfs"] = float(cal_b["calibration_s"])
         # modulated bootstrap sensor of an unmodulated pyramid (see control/loop.py)
         self.rwfs_boot = None
         r_boot = float(x.bootstrap_modulation_lod)
@@ -160,7 +163,9 @@ class Instrument:
             cal_0 = calibrate_wfs(f"rwfs-boot-{r_boot:g}", self.rwfs_boot, self.modes[:self.n_boot_modes],
                                   self.rwfs_wavelength_m, base_inputs, rcond=float(x.reconstructor_rcond))
             self.R_boot = cal_0["R"]
-            calib_s += float(cal_0["calibration_s"])
+            self.calibration_parts_s["bootstrap"] = float(cal_0["calibration_s"])
+        #: KL basis + R-WFS + B-WFS (the issue's calibration figure); the modulated bootstrap
+        #: sensor's matrix is counted apart in calibration_parts_s["bootstrap"]
         self.calibration_s = calib_s
         # the loop's copies of the reconstructors (int16 by default: control/reconstructor.py)
         from .control.reconstructor import LoopMatrix

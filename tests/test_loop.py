@@ -121,3 +121,67 @@ def test_optical_gain_compensation_brings_modal_response_to_set_gain():
     assert np.all(og < 0.95), og            # there is an optical gain to compensate
     response = og * loop.og_r.compensation[idx]
     assert np.all(np.abs(response - 1.0) < 0.2), dict(zip(idx.tolist(), response.round(3).tolist()))
+
+
+class _StepAtmosphere:
+    """A static OPD ``before_m`` until ``t_step_s``, then ``before_m + step_m`` (every wavelength)."""
+
+    def __init__(self, before_m: np.ndarray, step_m: np.ndarray, t_step_s: float, n_wl: int):
+        self._a = np.repeat(before_m[None, :], n_wl, axis=0).astype(np.float32)
+        self._b = np.repeat((before_m + step_m)[None, :], n_wl, axis=0).astype(np.float32)
+        self.t_step_s = t_step_s
+
+    def opd_m(self, t_s, out=None):
+        return self._a if t_s < self.t_step_s else self._b
+
+
+def _in_dm_space(inst, rms_m: float, n: int, seed: int) -> np.ndarray:
+    """An OPD [m] of ``rms_m`` RMS on the first ``n`` KL modes (1/sqrt(i) spectrum)."""
+    rng = np.random.default_rng(seed)
+    coeffs = np.zeros(inst.n_modes)
+    coeffs[:n] = rng.normal(0, 1, n) / np.sqrt(np.arange(1, n + 1))
+    opd = (coeffs @ inst.modes).astype(np.float64)
+    return opd * rms_m / np.sqrt(inst.pupil_weights @ opd ** 2)
+
+
+@pytest.mark.parametrize("max_relocks,modulated_fraction", [(10, 0.6), (1, 0.78)])
+def test_loss_of_lock_reacquires_from_a_flat_mirror(max_relocks, modulated_fraction):
+    """A 900 nm RMS step (modes 1-300, 3.5 rad at 1600 nm) at 50 ms, after the hand-over to the
+    unmodulated pyramid (30 ms) and to the B-WFS (40 ms): no noise, no turbulence, HODM only.
+
+    The unmodulated pyramid cannot close on it (optical gain ~0): one loss of lock, then a
+    re-acquisition on the modulated sensor from a flat HODM with the B-WFS paused, and the residual
+    goes to ~0 (< 1 % of the step). Measured: 0.0 nm; keeping the HODM state left 87-113 nm,
+    keeping the Zernike B-WFS on modes 1-100 diverged. With max_relocks=1 that re-acquisition is
+    final: modulated from the loss of lock (frame 208: the step at frame 200 + the 2 ms detection)
+    to the end, fraction (120 + 192) / 400 = 0.78 instead of (120 + 120) / 400 = 0.6.
+    """
+    dur = 0.1
+    cfg = _cfg("atmosphere.enabled=false", "noise.enabled=false", f"duration_s={dur}", "piaan.enabled=false",
+               "dm.lodm_enabled=false", "xao.t_switch_s=0.04", f"xao.max_relocks={max_relocks}")
+    c = as_structured(cfg)
+    inst = Instrument.build(cfg)
+    loop = Loop(inst, c, dur)
+    loop.atm = _StepAtmosphere(_in_dm_space(inst, 50e-9, 60, 3), _in_dm_space(inst, 900e-9, 300, 4), 0.05,
+                               len(inst.wavelengths_m))
+    out = loop.run()
+    assert out["n_relocks"] == 1
+    assert out["rwfs_modulated_fraction"] == pytest.approx(modulated_fraction, abs=0.01)
+    assert out["t_bwfs_switch_s"] == pytest.approx(0.04)
+    assert out["wfe_nm_t"][-1] < 9.0, out["wfe_nm_t"]
+
+
+def test_rwfs_gate_keeps_the_modulated_sensor():
+    """``xao.rwfs_min_optical_gain`` above any optical gain (1.5): the loop never hands over to the
+    unmodulated pyramid (modulated fraction 1), the B-WFS still takes its modes at t_switch, and a
+    static 50 nm aberration still goes to ~0 (< 1 %)."""
+    cfg = _cfg("atmosphere.enabled=false", "noise.enabled=false", "duration_s=0.06", "piaan.enabled=false",
+               "dm.lodm_enabled=false", "xao.t_switch_s=0.04", "xao.rwfs_min_optical_gain=1.5")
+    c = as_structured(cfg)
+    inst = Instrument.build(cfg)
+    loop = Loop(inst, c, 0.06)
+    loop.atm = _StaticAtmosphere(_in_dm_space(inst, 50e-9, 60, 3), len(inst.wavelengths_m))
+    out = loop.run()
+    assert out["rwfs_modulated_fraction"] == 1.0 and out["n_relocks"] == 0
+    assert out["t_bwfs_switch_s"] == pytest.approx(0.04)
+    assert out["wfe_nm_t"][-1] < 0.5, out["wfe_nm_t"]

@@ -20,7 +20,17 @@ Every 1/offload_rate_hz the HODM's first ``offload_modes`` KL modes are offloade
 Bootstrap from open loop: the modal gains ramp linearly from ``bootstrap_gain_factor`` to 1
 over ``bootstrap_frames`` frames, and optical gains are first measured once the residual has
 come down (after the ramp), so the unmodulated pyramid closes from its non-linear regime on
-low gains. Divergence: after a grace period (ramp + 20 ms), a residual RMS phase at 1600 nm
+low gains. An unmodulated pyramid R-WFS first runs for ``bootstrap_s`` on the same pyramid
+modulated at ``bootstrap_modulation_lod``, on its first ``bootstrap_modes`` modes (default: all
+controlled modes), then hands over with its optical gains measured on the residual. All modes,
+because with the first 300 only (measured, p90 / airmass 2, quick) the hand-over came at 230 nm
+with 140 nm in the uncontrolled modes 300-1000: the optical gains measured there (0.30-0.49)
+were those of a worse residual than the unmodulated loop's (true 0.57-0.67 at 150 nm), so the
+compensated gain stood at 1.35-1.95 (delay-1 limit 2) until the next update, and every
+re-acquisition had to restart modes 300-1000 from zero; with all modes the modulated loop
+reaches the unmodulated one's 150 nm and the measured gains match (0.57-0.65 measured at the
+hand-over, 0.58-0.67 true just after).
+Divergence: after a grace period (ramp + 20 ms), a residual RMS phase at 1600 nm
 above ``divergence_rad_1600`` for longer than ``divergence_time_s`` (or a non-finite value)
 stops the run; it is reported ``diverged`` with the time and no numbers.
 
@@ -28,12 +38,30 @@ B-WFS hand-over gate: at t_switch the B-WFS optical gain is measured on the resi
 mean is below ``xao.bwfs.min_optical_gain`` the hand-over waits (re-checked every
 ``optical_gain_update_s``); the time it happened is ``t_bwfs_switch_s``.
 
+R-WFS hand-over gate (optional, ``xao.rwfs_min_optical_gain``, 0 = off): the hand-over from the
+modulated to the unmodulated pyramid waits while the unmodulated sensor's mean optical gain on
+the residual is below it (re-checked every ``optical_gain_update_s``; the B-WFS may take its
+modes meanwhile). Measured at quick, goal, after the modulated acquisition (seeds 0, 1): mean
+OG 0.63 at p90 / airmass 2; 0.736-0.91 at p10, p50, p75 / airmass 1, p75 / airmass 2 and p90 /
+airmass 1 and 1.25. At 0.68 p90 / airmass 2 stays modulated (150 nm over 0.5 s, no loss of lock,
+~2.5x the wall time at quick) and those other points hand over as before.
+
 Loss of lock: if, after the hand-over, the residual exceeds ``relock_rad_1600`` for
-``relock_time_s``, the loop re-acquires on the modulated sensor for ``bootstrap_s`` (at most
-``max_relocks`` times; counted in ``n_relocks`` and ``rwfs_modulated_fraction``), and the
-divergence check pauses for 20 ms (a stable modulated loop is back below the divergence
-threshold by then); the modes beyond ``bootstrap_modes`` restart from
-zero (the modulated sensor does not control them). A loop that is unstable also when modulated still diverges.
+``relock_time_s``, the loop re-acquires from scratch on the modulated sensor (counted in
+``n_relocks`` and ``rwfs_modulated_fraction``): the HODM modal state and the delay line restart
+flat (the LODM keeps its shape), the modulated sensor runs for ``bootstrap_s`` on all its
+``bootstrap_modes`` modes (gains ramped as at the start), the B-WFS gives its modes back until the
+re-acquisition ends and then passes its gate again, and the divergence check pauses for 20 ms (a
+stable modulated loop is back below the divergence threshold by then). The ``max_relocks``-th
+re-acquisition is final: the loop stays on the modulated sensor to the end of the run. A loop
+that is unstable also when modulated still diverges. Why (measured at p90 / airmass 2, quick,
+goal): the loss of lock is a local run-away of rim actuators (outer edge and central
+obstruction), where the unmodulated pyramid's closed-loop actuator gain (1.7 on a flat
+wavefront) falls to ~0 at a local residual of 1.3-1.6 rad at 1600 nm and is negative (-0.37)
+at 4.7 rad; the integrator then drives them to the stroke (3.5 um OPD bumps, local slopes ~17x the 5 lambda/D modulation), out of the
+capture range of both sensors. Keeping that state, or keeping the pi/8 Zernike (far in its
+non-linear regime at the relock residual) on modes 1-100, made the re-acquisition fail and the
+run diverge; restarting flat re-closes in ~5-10 ms, as from open loop.
 
 Averaging rule for long-exposure quantities: from t_conv = t_switch + 20 ms when the B-WFS is
 used (t_conv = 20 ms + ramp otherwise), capped at half the run duration, to the end.
@@ -125,6 +153,7 @@ class Loop:
         self.leak = float(x.leak)
         self.switch_frame = int(round(x.t_switch_s * self.rate_hz)) if self.use_b else self.n_frames + 1
         self.b_gate = float(x.bwfs.min_optical_gain)
+        self.r_gate = float(x.rwfs_min_optical_gain)
         self.ramp_frames = max(1, int(x.bootstrap_frames))
         self.ramp_factor = float(x.bootstrap_gain_factor)
         self.ramp_modes = float(x.bootstrap_mode_fraction)
@@ -208,9 +237,11 @@ class Loop:
         lost = 0
         n_relocks = 0
         n_modulated = 0
-        boot_start, boot_end = 0, self.boot_frames
+        boot_start, boot_end = 0, self.boot_frames   # modulated R-WFS for boot_start <= k < boot_end
+        acq_end = self.boot_frames                    # end of the (re-)acquisition: no B-WFS before it
         switch_frame = self.switch_frame
         t_switch = None
+        b_on = False                                  # the B-WFS controls its modes
         m_r_buf = np.zeros(self.n_modes, dtype=np.float32)
         div_from = self.grace_frames
         rad_per_m_1600 = 2 * np.pi / 1600e-9
@@ -229,14 +260,19 @@ class Loop:
             np.subtract(atm_opd, dm_opd[None, :], out=res)
             t2 = pc(); T.add("dm", t2 - t1)
 
-            if k == switch_frame and t_switch is None and self.og_b is not None and self.b_gate > 0:
-                if k < boot_end:                     # no hand-over while (re)bootstrapping
-                    switch_frame = boot_end
+            if k == switch_frame and not b_on and self.og_b is not None and self.b_gate > 0:
+                if k < acq_end:                      # no hand-over while (re-)acquiring
+                    switch_frame = acq_end
                 else:
                     self.og_b.update(res[1])         # hand-over gate on the B-WFS linearity
                     if float(np.mean(self.og_b.og)) < self.b_gate:
                         switch_frame += self.og_update_frames
 
+            b_active = k >= switch_frame and k >= acq_end
+            if k == boot_end and self.og_r is not None and self.boot_frames:
+                self._og_update(res)                # optical gains at the hand-over
+                if float(np.mean(self.og_r.og)) < self.r_gate:
+                    boot_end += self.og_update_frames   # R-WFS hand-over gate: stay modulated
             # ---- R-WFS (modulated during the bootstrap, then unmodulated)
             if k < boot_end:
                 n_modulated += 1
@@ -250,13 +286,11 @@ class Loop:
                 f = min(1.0, (k - boot_start) / max(1, self.boot_frames // 3))
                 delta[:nb] *= self.gain_r[:nb] * (self.ramp_factor + (1 - self.ramp_factor) * f)
             else:
-                if k == boot_end and self.og_r is not None and self.boot_frames:
-                    self._og_update(res)            # optical gains at the hand-over
                 img = self.det_r.read(inst.rwfs.image(res[0], windows_only=True))
                 s_r = inst.rwfs.signal(img)
                 t3 = pc(); T.add("rwfs", t3 - t2)
                 # after the hand-over, modes 1..b_hi belong to the B-WFS: their rows are skipped
-                skip = self.b_hi if (k >= switch_frame and self.b_lo == 0) else 0
+                skip = self.b_hi if (b_active and self.b_lo == 0) else 0
                 m_r = inst.L_r.matvec(s_r, start=skip, out=m_r_buf)
                 t4 = pc(); T.add("reconstruction", t4 - t3)
                 kk = k - boot_end
@@ -269,7 +303,8 @@ class Loop:
                     f = min(1.0, kk / self.ramp_frames)
                     n_on = max(1, int(self.n_modes * (self.ramp_modes + (1 - self.ramp_modes) * f)))
                     delta[n_on:] = 0.0
-            if k >= switch_frame:
+            if b_active:
+                b_on = True
                 if t_switch is None:
                     t_switch = t
                 tb0 = pc()
@@ -302,12 +337,17 @@ class Loop:
                 raise Divergence(t, f"non-finite residual at t={t:.4f} s")
             if self.boot_frames and k >= boot_end + self.ramp_frames and n_relocks < self.max_relocks:
                 lost = lost + 1 if rms_rad > self.relock_rad else 0
-                if lost >= self.relock_frames:      # loss of lock: re-acquire modulated
-                    boot_start, boot_end = k + 1, k + 1 + self.boot_frames
+                if lost >= self.relock_frames:      # loss of lock: clean re-acquisition, modulated
                     n_relocks += 1
+                    boot_start, acq_end = k + 1, k + 1 + self.boot_frames
+                    # the last allowed re-acquisition stays on the modulated sensor to the end
+                    boot_end = acq_end if n_relocks < self.max_relocks else self.n_frames + 1
                     lost = above = 0
                     div_from = boot_start + int(round(0.02 * self.rate_hz))
-                    a[inst.n_boot_modes:] = 0.0     # modes the modulated sensor does not control restart flat
+                    a[:] = 0.0                      # HODM restarts flat (the LODM keeps its shape)
+                    ring[:] = 0.0
+                    b_on = False                    # B-WFS modes back to the R-WFS until acq_end,
+                    switch_frame = max(switch_frame, acq_end)   # then its gate again
             if k >= div_from:
                 above = above + 1 if rms_rad > self.div_rad else 0
                 if above >= self.div_frames:
