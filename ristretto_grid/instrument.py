@@ -161,7 +161,8 @@ class Instrument:
             self.rwfs_boot = make_wfs(wc, pupil, int(f.n_subap), int(f.pyramid_padding))
             self.n_boot_modes = min(int(x.bootstrap_modes), self.n_modes)
             cal_0 = calibrate_wfs(f"rwfs-boot-{r_boot:g}", self.rwfs_boot, self.modes[:self.n_boot_modes],
-                                  self.rwfs_wavelength_m, base_inputs, rcond=float(x.reconstructor_rcond))
+                                  self.rwfs_wavelength_m, base_inputs, rcond=float(x.reconstructor_rcond),
+                                  method="linear")
             self.R_boot = cal_0["R"]
             self.calibration_parts_s["bootstrap"] = float(cal_0["calibration_s"])
         #: KL basis + R-WFS + B-WFS (the issue's calibration figure); the modulated bootstrap

@@ -168,3 +168,17 @@ def test_interrupted_changes_of_structure_are_repaired(plan, tmp_path):
     assert ds.sizes["run"] == 8 and ds.sizes["time"] == 30
     assert ds["status"].values[0] == "ok" and list(ds["status"].values[1:]) == [""] * 7
     np.testing.assert_array_equal(ds["rho_star"].values[0], fake_record(plan.points[0].config)["rho_star"].values)
+
+
+def test_float32_variables_roundtrip_with_nan_padding(plan, tmp_path):
+    # a float32 record variable keeps its dtype and reopens (its NaN fill value is encoded as
+    # xarray expects); the psf image of a record made float32 here
+    path = tmp_path / "f32.zarr"
+    st = Store.create(path, plan, provenance())
+    r = fake_record(plan.points[0].config)
+    r["psf_730"] = r["psf_730"].astype(np.float32)
+    assert st.write_run(0, r, _meta(0)) == "ok"
+    ds = open_store(path)
+    assert ds["psf_730"].dtype == np.float32
+    np.testing.assert_array_equal(ds["psf_730"].values[0], r["psf_730"].values)
+    assert np.isnan(ds["psf_730"].values[1]).all()          # a run not written yet: NaN

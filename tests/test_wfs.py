@@ -422,3 +422,22 @@ def test_pyramid_windowed_image_gives_the_full_frame_signal(vlt32, sides):
     assert np.all(win[~wfs.pupil_windows()] == 0)
     assert np.abs(full[wfs.pupil_windows()] - win[wfs.pupil_windows()]).max() < 1e-6 * full.max()
     assert np.abs(wfs.signal(full) - wfs.signal(win)).max() < 1e-5
+
+
+@pytest.mark.parametrize("kw", [dict(modulation_lod=0.0), dict(modulation_lod=3.0, modulation_steps=19),
+                                dict(modulation_lod=2.0, modulation_steps=13,
+                                     polychromatic_wavelengths_m=[1500e-9, 1600e-9, 1700e-9])])
+def test_pyramid_linear_response_is_the_push_pull_limit(vlt32, kw):
+    # push-pull at +-0.01 rad differs from the exact derivative by O(0.01^2) x |cubic / linear|:
+    # measured 2e-5 - 6e-4 per mode (float32 rounding included); bound 2e-3
+    from ristretto_grid.control.calibration import interaction_matrix, push_pull_amplitude_m
+    wfs = PyramidWFS(vlt32, LAM_R, n_subap=16, **kw)
+    m = _modes(wfs.pupil)
+    x = np.asarray(wfs.pupil.grid.x) / 8.0
+    modes = np.array([m["defocus"], np.cos(2 * np.pi * 3 * x), np.random.default_rng(0).standard_normal(x.size)])
+    modes /= np.sqrt(np.mean(modes ** 2, axis=1, keepdims=True))
+    D = interaction_matrix(wfs, modes, push_pull_amplitude_m(LAM_R))
+    J = wfs.linear_response(modes)
+    assert J.shape == D.shape and J.dtype == np.float32
+    rel = np.linalg.norm(D - J, axis=0) / np.linalg.norm(D, axis=0)
+    assert np.all(rel < 2e-3), rel

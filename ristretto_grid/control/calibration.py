@@ -60,16 +60,25 @@ def reconstructor(D: np.ndarray, rcond: float = 1e-3, regularisation: Optional[f
 
 def calibrate_wfs(name: str, wfs: Any, modes: np.ndarray, wavelength_m: float,
                   cache_inputs: Dict[str, Any], rcond: float = 1e-3,
-                  use_cache: bool = True) -> Dict[str, np.ndarray]:
-    """Interaction matrix ``D``, reconstructor ``R`` and ``calibration_s`` for one WFS (cached)."""
+                  use_cache: bool = True, method: str = "push-pull") -> Dict[str, np.ndarray]:
+    """Interaction matrix ``D``, reconstructor ``R`` and ``calibration_s`` for one WFS (cached).
+
+    ``method="push-pull"`` (the R-WFS and B-WFS): +-0.01 rad pokes of each mode.
+    ``method="linear"``: the sensor's exact first-order response (``wfs.linear_response``; the
+    pyramid has it), which push-pull approximates to O(0.01^2) = 1e-4 relative (measured in
+    ``tests/test_wfs.py``) at half the cost: used for the 32-point modulated bootstrap sensor.
+    """
+    if method not in ("push-pull", "linear"):
+        raise ValueError(f"method={method!r}: push-pull | linear")
+
     def build() -> Dict[str, np.ndarray]:
         t0 = time.perf_counter()
         amp = push_pull_amplitude_m(wavelength_m)
-        D = interaction_matrix(wfs, modes, amp)
+        D = interaction_matrix(wfs, modes, amp) if method == "push-pull" else wfs.linear_response(modes)
         R = reconstructor(D, rcond=rcond)
         return {"D": D, "R": R, "calibration_s": np.array(time.perf_counter() - t0)}
 
     inputs = dict(cache_inputs)
     inputs.update({"wfs": name, "n_modes": int(modes.shape[0]), "rcond": float(rcond),
-                   "method": "push-pull-0.01rad-v1"})
+                   "method": "push-pull-0.01rad-v1" if method == "push-pull" else "linear-v1"})
     return cached_arrays(f"calib-{name}", inputs, build, enabled=use_cache)

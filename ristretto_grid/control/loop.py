@@ -379,7 +379,7 @@ class Loop:
                     n_mode += 1
                 if k % self.psf_every == 0:
                     p = inst.psf_730_fast(res[inst.psf_index] * k_phase[inst.psf_index, 0])
-                    psf_acc = p if psf_acc is None else psf_acc + p
+                    psf_acc = p.astype(np.float64) if psf_acc is None else psf_acc + p
                     n_psf += 1
             t7 = pc(); T.add("control", t7 - t6)   # residual statistics count as control
 

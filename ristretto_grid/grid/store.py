@@ -329,7 +329,9 @@ class Store:
         chunks = chunks or tuple(1 if d == RUN else max(1, s) for d, s in zip(dims, shape))
         at = dict(attrs)
         if kind == "float":
-            at["_FillValue"] = "AAAAAAAA+H8=" if np.dtype(dt) == np.float64 else "AADAfw=="
+            # NaN as xarray encodes it for zarr v3 (always the 8-byte double, also for float32:
+            # xarray's FillValueCoder.decode unpacks '<d' whatever the dtype)
+            at["_FillValue"] = "AAAAAAAA+H8="
         with _quiet():
             return self.group.create_array(name, shape=shape, chunks=chunks, dtype=dt, fill_value=fill,
                                            dimension_names=dims, attributes=at)

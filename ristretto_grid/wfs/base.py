@@ -80,6 +80,24 @@ def _accumulate_abs2_windows(field, row0, oy, ox, n_sub, b, scale, out):  # prag
                     out[oy[p] + i, ox[p] + j] += scale * acc
 
 
+@numba.njit(cache=True, fastmath=False)
+def _accumulate_cross_windows(field0, field, row0, oy, ox, n_sub, b, scale, out):  # pragma: no cover
+    """As :func:`_accumulate_abs2_windows` for ``2 Re(conj(field0) field)`` (the first-order
+    change of ``|field0 + field|^2``)."""
+    for p in range(row0.size):
+        for i in range(n_sub):
+            for bi in range(b):
+                y = row0[p] + i * b + bi
+                for j in range(n_sub):
+                    x0 = (ox[p] + j) * b
+                    acc = 0.0
+                    for bj in range(b):
+                        u = field0[y, x0 + bj]
+                        v = field[y, x0 + bj]
+                        acc += u.real * v.real + u.imag * v.imag
+                    out[oy[p] + i, ox[p] + j] += 2.0 * scale * acc
+
+
 def bin_sum(a: np.ndarray, b: int) -> np.ndarray:
     """Sum of ``b x b`` blocks of a 2D array whose sides are multiples of ``b``."""
     n0, n1 = a.shape

@@ -69,7 +69,8 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_abs2_windows, _pupil_field
+from .base import (IntensityWFS, _accumulate_abs2_binned, _accumulate_abs2_windows,
+                   _accumulate_cross_windows, _pupil_field)
 
 
 def _default_angle0(sides: int) -> float:
@@ -316,6 +317,59 @@ class PyramidWFS(IntensityWFS):
                     g = sfft.ifft2(buf, workers=1, overwrite_x=True)
                     _accumulate_abs2_binned(g, self.bin, scale, out)
         return out
+
+    # ------------------------------------------------------------------ calibration
+    def _windowed_fields(self, spectrum: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Output-plane field on the window rows for a focal spectrum and one mask."""
+        buf = self._focal_buf
+        np.multiply(spectrum, mask, out=buf)
+        g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
+        return sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
+
+    def _spectrum(self, field: np.ndarray) -> np.ndarray:
+        N = self.n_fft
+        f = sfft.fft(field, n=N, axis=1, workers=1)
+        return sfft.fft(f, n=N, axis=0, workers=1, overwrite_x=True)
+
+    def linear_response(self, modes_opd_m: np.ndarray, progress=None) -> np.ndarray:
+        """Exact first-order signal response [signal units per m OPD] to each mode around a flat
+        wavefront, ``(n_signals, n_modes)`` float32: the derivative that a push-pull
+        interaction matrix approximates to O(amplitude^2).
+
+        ``dI = sum_(lambda, step) 2 Re(conj(E0) dE)`` with ``dE`` the pyramid's (linear) image of
+        the field ``i k m e0`` and ``E0`` the reference fields, then the derivative of the
+        normalised signal ``n I_v / sum(I_v)``. It costs one propagation per modulation point and
+        mode instead of two, the point of it for the 32-point modulated bootstrap sensor.
+        """
+        modes = np.asarray(modes_opd_m)
+        n_modes = modes.shape[0]
+        n = self.n_px
+        ref_fields = []                  # per wavelength: (k, weight scale, [E0 per mask])
+        for lam, w, masks in zip(self.wavelengths_m, self.weights, self._masks):
+            e0 = np.empty((n, n), dtype=np.complex64)
+            _pupil_field(self._t, np.zeros(n * n), 2 * math.pi / lam, e0)
+            F0 = self._spectrum(e0)
+            ref_fields.append((2 * math.pi / lam, float(w) / (len(masks) * self._flux), e0,
+                               [self._windowed_fields(F0, m) for m in masks]))
+        ref = self.image(np.zeros(n * n), windows_only=True)
+        Iv = np.take(ref.ravel(), self.valid_index).astype(np.float64)
+        S = Iv.sum()
+        D = np.empty((self.n_signals, n_modes), dtype=np.float32)
+        dimg = np.zeros(self.detector_shape, dtype=np.float64)
+        for i in range(n_modes):
+            dimg[:] = 0.0
+            m = modes[i].reshape(n, n)
+            for (k, scale, e0, E0s), masks in zip(ref_fields, self._masks):
+                dF = self._spectrum((1j * k * m * e0).astype(np.complex64))
+                for mask, E0 in zip(masks, E0s):
+                    dE = self._windowed_fields(dF, mask)
+                    _accumulate_cross_windows(E0, dE, self._win_row0, self._win_oy, self._win_ox,
+                                              self.n_subap, self.bin, scale, dimg)
+            dIv = np.take(dimg.ravel(), self.valid_index)
+            D[:, i] = self._norm * (dIv / S - Iv * (dIv.sum() / (S * S)))
+            if progress is not None:
+                progress(i + 1, n_modes)
+        return D
 
     # ------------------------------------------------------------------ diagnostics
     def pupil_windows(self) -> np.ndarray:
