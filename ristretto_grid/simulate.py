@@ -106,7 +106,8 @@ def summary_dict(ds: xr.Dataset) -> Dict[str, Any]:
     """Scalar summary of a record (JSON-friendly)."""
     d: Dict[str, Any] = {"status": str(ds["status"].values), "reason": str(ds["reason"].values)}
     for name in ("wfe_nm", "wfe_low_order_nm", "wfe_open_loop_nm", "rho_star_mean", "rho_planet_mean",
-                 "relative_integration_time", "ms_per_frame", "wall_s", "calibration_s", "t_end_s"):
+                 "relative_integration_time", "n_relocks", "rwfs_modulated_fraction", "t_bwfs_switch_s",
+                 "ms_per_frame", "wall_s", "calibration_s", "t_end_s"):
         if name in ds:
             v = float(ds[name].values)
             d[name] = v if math.isfinite(v) else None
@@ -137,6 +138,9 @@ def summary_text(ds: xr.Dataset) -> str:
     if s["status"] == "ok" and "rho_star" in ds:
         lines.append("  rho_star per wavelength      " + "  ".join(
             f"{w * 1e9:.0f}nm: {v:.2e}" for w, v in zip(ds.wavelength.values, ds["rho_star"].isel(fiber=slice(1, None)).mean("fiber").values)))
+    fmt("n_relocks", "re-acquisitions on the modulated sensor", "{:.0f}")
+    fmt("rwfs_modulated_fraction", "of the frames on the modulated bootstrap sensor", "{:.3f}")
+    fmt("t_bwfs_switch_s", "s (B-WFS hand-over)", "{:.3f}")
     fmt("ms_per_frame", "ms/frame", "{:.2f}")
     fmt("wall_s", "s (loop)", "{:.1f}")
     fmt("calibration_s", "s (instrument build/load)", "{:.1f}")
