@@ -60,30 +60,15 @@ def _accumulate_abs2_binned(field, b, scale, out):  # pragma: no cover - compile
 
 
 @numba.njit(cache=True, fastmath=False)
-def _accumulate_abs2_windows(field, row0, oy, ox, n_sub, b, scale, out):  # pragma: no cover - compiled
-    """Binned |field|^2 of the pupil-image windows only.
+def _accumulate_windows(field0, field, row0, oy, ox, n_sub, b, scale, out):  # pragma: no cover - compiled
+    """Binned ``Re(conj(field0) field)`` over the pupil-image windows only.
 
+    ``field0 is field`` gives the intensity ``|field|^2``; a reference field and a field
+    change give half the first-order intensity change (the caller doubles ``scale``).
     Window ``p`` is the ``n_sub x n_sub`` block of detector pixels at ``(oy[p], ox[p])``; its
     pupil-pixel rows are ``field[row0[p] : row0[p] + n_sub * b]`` and its columns
-    ``ox[p] * b ...`` (``field`` holds only the rows of the windows, in order).
+    ``ox[p] * b ...`` (the fields hold only the rows of the windows, in order).
     """
-    for p in range(row0.size):
-        for i in range(n_sub):
-            for bi in range(b):
-                y = row0[p] + i * b + bi
-                for j in range(n_sub):
-                    x0 = (ox[p] + j) * b
-                    acc = 0.0
-                    for bj in range(b):
-                        v = field[y, x0 + bj]
-                        acc += v.real * v.real + v.imag * v.imag
-                    out[oy[p] + i, ox[p] + j] += scale * acc
-
-
-@numba.njit(cache=True, fastmath=False)
-def _accumulate_cross_windows(field0, field, row0, oy, ox, n_sub, b, scale, out):  # pragma: no cover
-    """As :func:`_accumulate_abs2_windows` for ``2 Re(conj(field0) field)`` (the first-order
-    change of ``|field0 + field|^2``)."""
     for p in range(row0.size):
         for i in range(n_sub):
             for bi in range(b):
@@ -95,7 +80,7 @@ def _accumulate_cross_windows(field0, field, row0, oy, ox, n_sub, b, scale, out)
                         u = field0[y, x0 + bj]
                         v = field[y, x0 + bj]
                         acc += u.real * v.real + u.imag * v.imag
-                    out[oy[p] + i, ox[p] + j] += 2.0 * scale * acc
+                    out[oy[p] + i, ox[p] + j] += scale * acc
 
 
 def bin_sum(a: np.ndarray, b: int) -> np.ndarray:

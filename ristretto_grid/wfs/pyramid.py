@@ -69,8 +69,7 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import (IntensityWFS, _accumulate_abs2_binned, _accumulate_abs2_windows,
-                   _accumulate_cross_windows, _pupil_field)
+from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, _pupil_field
 
 
 def _default_angle0(sides: int) -> float:
@@ -297,28 +296,24 @@ class PyramidWFS(IntensityWFS):
         the signal, are those of the full frame (to float32 rounding).
         """
         opd = self._check_opd(opd_m)
-        N = self.n_fft
         out = np.zeros(self.detector_shape, dtype=np.float32)
         buf = self._focal_buf
         for lam, w, masks in zip(self.wavelengths_m, self.weights, self._masks):
             _pupil_field(self._t, opd, 2 * math.pi / lam, self._pupil_buf)
-            # pruned forward FFT: rows of the pupil first, then all columns
-            f = sfft.fft(self._pupil_buf, n=N, axis=1, workers=1)
-            f = sfft.fft(f, n=N, axis=0, workers=1, overwrite_x=True)
+            f = self._spectrum(self._pupil_buf)
             scale = float(w) / (len(masks) * self._flux)
             for mask in masks:
-                np.multiply(f, mask, out=buf)
                 if windows_only:
-                    g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
-                    g = sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
-                    _accumulate_abs2_windows(g, self._win_row0, self._win_oy, self._win_ox,
-                                             self.n_subap, self.bin, scale, out)
+                    g = self._windowed_fields(f, mask)
+                    _accumulate_windows(g, g, self._win_row0, self._win_oy, self._win_ox,
+                                        self.n_subap, self.bin, scale, out)
                 else:
+                    np.multiply(f, mask, out=buf)
                     g = sfft.ifft2(buf, workers=1, overwrite_x=True)
                     _accumulate_abs2_binned(g, self.bin, scale, out)
         return out
 
-    # ------------------------------------------------------------------ calibration
+    # ------------------------------------------------------------------ propagation helpers
     def _windowed_fields(self, spectrum: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """Output-plane field on the window rows for a focal spectrum and one mask."""
         buf = self._focal_buf
@@ -327,10 +322,13 @@ class PyramidWFS(IntensityWFS):
         return sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
 
     def _spectrum(self, field: np.ndarray) -> np.ndarray:
+        """Focal-plane spectrum of an ``n x n`` pupil field, zero-padded to ``N x N``: pruned
+        forward FFT (the ``n`` rows of the pupil first, then all ``N`` columns)."""
         N = self.n_fft
         f = sfft.fft(field, n=N, axis=1, workers=1)
         return sfft.fft(f, n=N, axis=0, workers=1, overwrite_x=True)
 
+    # ------------------------------------------------------------------ calibration
     def linear_response(self, modes_opd_m: np.ndarray, progress=None) -> np.ndarray:
         """Exact first-order signal response [signal units per m OPD] to each mode around a flat
         wavefront, ``(n_signals, n_modes)`` float32: the derivative that a push-pull
@@ -363,8 +361,8 @@ class PyramidWFS(IntensityWFS):
                 dF = self._spectrum((1j * k * m * e0).astype(np.complex64))
                 for mask, E0 in zip(masks, E0s):
                     dE = self._windowed_fields(dF, mask)
-                    _accumulate_cross_windows(E0, dE, self._win_row0, self._win_oy, self._win_ox,
-                                              self.n_subap, self.bin, scale, dimg)
+                    _accumulate_windows(E0, dE, self._win_row0, self._win_oy, self._win_ox,
+                                        self.n_subap, self.bin, 2.0 * scale, dimg)
             dIv = np.take(dimg.ravel(), self.valid_index)
             D[:, i] = self._norm * (dIv / S - Iv * (dIv.sum() / (S * S)))
             if progress is not None:
