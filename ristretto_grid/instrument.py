@@ -171,7 +171,7 @@ class Instrument:
         # the loop's copies of the reconstructors (int16 by default: control/reconstructor.py)
         from .control.reconstructor import LoopMatrix
 
-        rdt = str(getattr(f, "reconstructor_dtype", "int16"))
+        rdt = str(f.reconstructor_dtype)
         self.L_r = LoopMatrix(self.R_r, rdt)
         self.L_b = LoopMatrix(self.R_b, rdt) if self.bwfs is not None else None
         self.L_boot = LoopMatrix(self.R_boot, rdt) if self.rwfs_boot is not None else None
@@ -233,13 +233,12 @@ class Instrument:
         return img.reshape(self._psf_shape)
 
     def psf_730_fast(self, phase_rad: np.ndarray) -> np.ndarray:
-        """:meth:`psf_730` as two complex64 matrix products (the separable MFT; ~20x cheaper,
-        same image to float32 rounding - ``tests/test_loop.py``)."""
+        """:meth:`psf_730` as two complex64 matrix products (the separable MFT; ~5x cheaper,
+        same image to float32 rounding - ``tests/test_instrument.py``)."""
+        from .wfs.base import pupil_field
+
         n = self.pupil.n_px
-        ph = np.asarray(phase_rad, dtype=np.float32)
-        e = np.empty((n * n, 2), dtype=np.float32)
-        np.cos(ph, out=e[:, 0])
-        np.sin(ph, out=e[:, 1])
-        e *= self._psf_t32[:, None]
-        f = self._psf_ax @ e.view(np.complex64).reshape(n, n) @ self._psf_ax_t
+        e = np.empty((n, n), dtype=np.complex64)
+        pupil_field(self._psf_t32, phase_rad, 1.0, e)          # phase [rad]: k = 1
+        f = self._psf_ax @ e @ self._psf_ax_t
         return (f.real ** 2 + f.imag ** 2) / np.float32(self._psf_peak_fast)

@@ -109,5 +109,3 @@ class LoopMatrix:
         else:
             _matvec_int16(self._Q, self._scale, x, start, out)
         return out
-
-    __matmul__ = matvec

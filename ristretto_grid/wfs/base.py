@@ -29,9 +29,10 @@ import numba
 import numpy as np
 
 
-def _pupil_field(t, opd, k, out):
-    """out[y, x] = t * exp(i k opd): ``t`` complex64 or float32 and ``opd`` flat (n*n,),
-    ``out`` (n, n) complex64. The phase, its cosine and sine are computed in float32 with
+def pupil_field(t, opd, k, out):
+    """out[y, x] = t * exp(i k opd): ``t`` complex64 or float32 and ``opd`` flat (n*n,) [m]
+    with ``k = 2 pi / lambda`` [rad/m] (or a phase [rad] with ``k = 1``), ``out`` (n, n)
+    complex64. Shared by the sensors and the loop's PSF. The phase, its cosine and sine are computed in float32 with
     numpy's vectorised kernels (5x faster than a scalar float64 loop at 120 px; the field is
     complex64 anyway, phase error ~1e-7 x the phase)."""
     ph = np.multiply(opd, np.float32(k), dtype=np.float32)

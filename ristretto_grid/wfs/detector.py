@@ -146,7 +146,7 @@ class Detector:
         _poisson_small(flat, np.exp(-flat), u, _RECIP, k)
         big = k < 0
         if big.any():
-            k[big] = self.rng.poisson(lam.ravel()[big])
+            k[big] = self.rng.poisson(flat[big])
         return k.astype(np.float64).reshape(lam.shape)
 
     def read(self, img: np.ndarray) -> np.ndarray:
@@ -166,7 +166,7 @@ class Detector:
             else:
                 e = F * self._poisson(lam / F)
         else:
-            e = self._poisson(lam).astype(np.float64)
+            e = self._poisson(lam)
         e = e.astype(np.float32)
         if self.read_noise_e > 0:
             e += np.float32(self.read_noise_e) * rng.standard_normal(e.shape, dtype=np.float32)

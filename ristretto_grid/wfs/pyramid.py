@@ -69,7 +69,7 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, _pupil_field
+from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, pupil_field
 
 
 def _default_angle0(sides: int) -> float:
@@ -299,7 +299,7 @@ class PyramidWFS(IntensityWFS):
         out = np.zeros(self.detector_shape, dtype=np.float32)
         buf = self._focal_buf
         for lam, w, masks in zip(self.wavelengths_m, self.weights, self._masks):
-            _pupil_field(self._t, opd, 2 * math.pi / lam, self._pupil_buf)
+            pupil_field(self._t, opd, 2 * math.pi / lam, self._pupil_buf)
             f = self._spectrum(self._pupil_buf)
             scale = float(w) / (len(masks) * self._flux)
             for mask in masks:
@@ -345,7 +345,7 @@ class PyramidWFS(IntensityWFS):
         ref_fields = []                  # per wavelength: (k, weight scale, [E0 per mask])
         for lam, w, masks in zip(self.wavelengths_m, self.weights, self._masks):
             e0 = np.empty((n, n), dtype=np.complex64)
-            _pupil_field(self._t, np.zeros(n * n), 2 * math.pi / lam, e0)
+            pupil_field(self._t, np.zeros(n * n), 2 * math.pi / lam, e0)
             F0 = self._spectrum(e0)
             ref_fields.append((2 * math.pi / lam, float(w) / (len(masks) * self._flux), e0,
                                [self._windowed_fields(F0, m) for m in masks]))

@@ -35,7 +35,7 @@ from typing import Optional
 
 import numpy as np
 
-from .base import IntensityWFS, _accumulate_abs2_binned, _pupil_field
+from .base import IntensityWFS, _accumulate_abs2_binned, pupil_field
 
 
 def _dot_weights(m: int, supersampling: int = 16) -> np.ndarray:
@@ -109,7 +109,7 @@ class ZernikeWFS(IntensityWFS):
         """``b`` = the pupil-plane field of the light inside the dot, (n_px, n_px) complex64."""
         opd = self._check_opd(opd_m)
         e = np.empty((self.n_px, self.n_px), dtype=np.complex64)
-        _pupil_field(self._t32, opd, 2 * math.pi / self.wavelength_m, e)
+        pupil_field(self._t32, opd, 2 * math.pi / self.wavelength_m, e)
         c = (self._A @ e @ self._AT) * self._W
         return self._B @ c @ self._BT / np.complex64(1 - np.exp(1j * self.phase_shift_rad))
 
@@ -119,7 +119,7 @@ class ZernikeWFS(IntensityWFS):
         ``windows_only`` changes nothing here: the detector is the single pupil image."""
         opd = self._check_opd(opd_m)
         e = self._field
-        _pupil_field(self._t32, opd, 2 * math.pi / self.wavelength_m, e)
+        pupil_field(self._t32, opd, 2 * math.pi / self.wavelength_m, e)
         c = self._A @ e                 # (m, n)
         c = c @ self._AT                # (m, m): focal field on the dot grid
         c *= self._W                    # dot weights x (1 - e^{i theta})
