@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 ARCSEC_RAD = 4.84813681109536e-06
@@ -44,15 +44,26 @@ class ConditionConfig:
 
 
 @dataclass
+class WindProfileConfig:
+    """A reference profile whose winds are interpolated at each height of a profile that has none."""
+    heights_m: List[float] = MISSING
+    fractions: List[float] = MISSING
+    speeds_mps: List[float] = MISSING
+    directions_deg: List[float] = MISSING
+
+
+@dataclass
 class AtmosphereConfig:
-    name: str = "paranal10"
+    # The profile itself (heights, fractions, winds) comes from conf/atmosphere/*.yaml only.
+    name: str = MISSING
     enabled: bool = True
     outer_scale_m: float = 20.0
-    heights_m: List[float] = field(default_factory=lambda: [30.0, 140.0, 281.0, 562.0, 1125.0, 2250.0, 4500.0, 7750.0, 11000.0, 14000.0])
-    fractions: List[float] = field(default_factory=lambda: [0.59, 0.02, 0.04, 0.06, 0.01, 0.05, 0.09, 0.04, 0.05, 0.05])
-    # Optional: when null the 10-layer Paranal winds are interpolated at each height.
-    speeds_mps: Optional[List[float]] = field(default_factory=lambda: [6.6, 5.9, 5.1, 4.5, 5.1, 8.3, 16.3, 10.2, 14.3, 17.5])
-    directions_deg: Optional[List[float]] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 90.0, -90.0, -90.0, 90.0, 0.0, 0.0])
+    heights_m: List[float] = MISSING
+    fractions: List[float] = MISSING
+    # null: the winds of ``wind_reference`` interpolated at each height (SPEC section 1)
+    speeds_mps: Optional[List[float]] = MISSING
+    directions_deg: Optional[List[float]] = MISSING
+    wind_reference: Optional[WindProfileConfig] = None
     # site conditions for the refractive index (Ciddor 1996)
     pressure_hpa: float = 744.0
     temperature_c: float = 10.0
@@ -91,31 +102,44 @@ class DetectorConfig:
 
 
 @dataclass
-class RWFSConfig:
+class WFSConfig:
+    """Optics of a wavefront sensor; every type reads its own fields (SPEC section 3).
+
+    pyramid: ``sides``, ``modulation_lod``, ``modulation_steps``, ``polychromatic``,
+    ``n_wavelengths``, ``band_m``; zernike: ``phase_shift_rad``, ``dot_diameter_lod``.
+    The R-WFS and the B-WFS have all of them, so either sensor can be either type and the
+    end-to-end and Fourier models read the same values.
+    """
     type: str = "pyramid"          # pyramid | zernike
+    wavelength_m: float = 1600e-9
+    band_m: List[float] = field(default_factory=lambda: [1500e-9, 1700e-9])
+    # pyramid
     sides: int = 3
     modulation_lod: float = 0.0    # modulation radius in lambda/D (0: unmodulated)
     modulation_steps: int = 12
-    wavelength_m: float = 1600e-9
-    band_m: List[float] = field(default_factory=lambda: [1500e-9, 1700e-9])
     polychromatic: bool = False
     n_wavelengths: int = 3         # when polychromatic
+    # zernike
+    phase_shift_rad: float = 0.39269908169872414   # pi/8
+    dot_diameter_lod: float = 1.06
     valid_threshold: float = 0.5   # min. illumination of a subaperture for its signals to be used
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
 
 @dataclass
-class BWFSConfig:
+class RWFSConfig(WFSConfig):
+    pass
+
+
+@dataclass
+class BWFSConfig(WFSConfig):
     enabled: bool = True
     type: str = "zernike"
-    phase_shift_rad: float = 0.39269908169872414   # pi/8
-    dot_diameter_lod: float = 1.06
     wavelength_m: float = 925e-9
     band_m: List[float] = field(default_factory=lambda: [850e-9, 1000e-9])
     first_mode: int = 1            # KL modes handed to the B-WFS after t_switch (1-based, inclusive)
     last_mode: int = 100
     gain: float = 0.5
-    valid_threshold: float = 0.5
     # hand-over gate: the B-WFS takes its modes only once its mean optical gain on the residual
     # is >= this (a pi/8 Zernike WFS far in its non-linear regime would destabilise the loop);
     # re-checked every xao.optical_gain_update_s. 0 disables the gate.
@@ -155,8 +179,10 @@ class XaoConfig:
     relock_rad_1600: float = 0.8
     relock_time_s: float = 0.002
     max_relocks: int = 10
-    optical_gain: str = "convolutional"  # none | convolutional
-    optical_gain_update_s: float = 0.05  # OG re-estimated from the running long-exposure PSF
+    # optical gains of the pyramid / Zernike WFS measured by modal probes on the closed-loop
+    # residual (control/optical_gain.py) and compensated in the modal gains | none
+    optical_gain: str = "probes"
+    optical_gain_update_s: float = 0.05  # optical gains re-measured every ... [s]
     offload_rate_hz: float = 500.0
     offload_gain: float = 0.3
     offload_modes: int = 20              # KL modes offloaded from the HODM to the LODM
@@ -193,14 +219,6 @@ class PiaanConfig:
     planet_separation_lod: Optional[float] = None   # null: planet centred on each outer fiber
     decimation: int = 1                  # couplings every `decimation` frames
     wavelengths_m: List[float] = field(default_factory=lambda: list(SCIENCE_WAVELENGTHS_M))
-
-
-@dataclass
-class LowWindConfig:
-    enabled: bool = False
-    kind: str = "petal"                  # petal | smooth | cooling
-    amplitude_m: float = 0.0
-    frequency_hz: float = 1.0
 
 
 @dataclass
@@ -263,7 +281,6 @@ class RunConfig:
     dm: DMConfig = field(default_factory=DMConfig)
     piaan: PiaanConfig = field(default_factory=PiaanConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    low_wind: LowWindConfig = field(default_factory=LowWindConfig)
     airmass: float = 1.0
     duration_s: Optional[float] = None   # null: the fidelity's default
     seed: int = 1
@@ -399,6 +416,9 @@ def validate(cfg: Any) -> None:
     for k in ("speeds_mps", "directions_deg"):
         if a[k] is not None:
             check(f"atmosphere.{k}", len(a[k]) == n, f"needs {n} values (one per height) or null")
+        else:
+            check(f"atmosphere.{k}", a["wind_reference"] is not None,
+                  "null needs atmosphere.wind_reference (the profile whose winds are interpolated)")
     check("atmosphere.subpixel", a["subpixel"] in ("oversampled", "bilinear"), "one of oversampled, bilinear")
     f = c["fidelity"]
     check("fidelity.pupil_px", f["pupil_px"] >= 16, "at least 16 px across the pupil")
@@ -412,16 +432,30 @@ def validate(cfg: Any) -> None:
     check("xao.rate_hz", x["rate_hz"] > 0, "loop rate must be > 0 Hz")
     check("xao.delay_frames", x["delay_frames"] >= 1, "delay must be >= 1 frame")
     check("xao.gain", x["gain"] >= 0, "gain must be >= 0")
-    check("xao.rwfs.type", x["rwfs"]["type"] in ("pyramid", "zernike"), "unknown WFS type (pyramid | zernike)")
-    check("xao.bwfs.type", x["bwfs"]["type"] in ("pyramid", "zernike"), "unknown WFS type (pyramid | zernike)")
-    check("xao.rwfs.sides", x["rwfs"]["sides"] in (3, 4), "a pyramid has 3 or 4 sides")
-    check("xao.rwfs.modulation_lod", x["rwfs"]["modulation_lod"] >= 0, "must be >= 0 lambda/D")
+    for w in ("rwfs", "bwfs"):
+        wc = x[w]
+        key = f"xao.{w}"
+        check(f"{key}.type", wc["type"] in ("pyramid", "zernike"), "unknown WFS type (pyramid | zernike)")
+        if wc["type"] == "pyramid":
+            check(f"{key}.sides", wc["sides"] in (3, 4), "a pyramid has 3 or 4 sides")
+            check(f"{key}.modulation_lod", wc["modulation_lod"] >= 0, "must be >= 0 lambda/D")
+            check(f"{key}.modulation_steps", wc["modulation_steps"] >= 1, "must be >= 1")
+            if wc["polychromatic"]:
+                check(f"{key}.n_wavelengths", wc["n_wavelengths"] >= 1, "must be >= 1")
+                check(f"{key}.band_m", len(wc["band_m"]) == 2 and 0 < wc["band_m"][0] <= wc["band_m"][1],
+                      "[lo, hi] in metres")
+        else:
+            check(f"{key}.phase_shift_rad", 0 < wc["phase_shift_rad"] < 3.1416, "in (0, pi) rad")
+            check(f"{key}.dot_diameter_lod", wc["dot_diameter_lod"] > 0, "must be > 0 lambda/D")
+        check(f"{key}.valid_threshold", 0 <= wc["valid_threshold"] <= 1, "a fraction in [0, 1]")
     check("xao.bootstrap_modulation_lod", x["bootstrap_modulation_lod"] >= 0, "must be >= 0 lambda/D")
     check("xao.offload_modes", x["offload_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_modes", x["bootstrap_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_s", x["bootstrap_s"] >= 0, "must be >= 0 s")
     check("xao.rwfs_min_optical_gain", 0 <= x["rwfs_min_optical_gain"] < 2, "dimensionless, 0 (off) to < 2")
-    check("xao.optical_gain", x["optical_gain"] in ("none", "convolutional"), "one of none, convolutional")
+    check("xao.optical_gain", x["optical_gain"] in ("none", "probes"),
+          "one of probes (modal probes on the residual, control/optical_gain.py), none"
+          + ("; 'convolutional' was the old name of probes" if x["optical_gain"] == "convolutional" else ""))
     b = x["bwfs"]
     check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= f["n_modes"],
           "B-WFS modes must lie within 1..fidelity.n_modes")

@@ -43,12 +43,10 @@ def simulate(config: Any, *, progress: Any = None) -> xr.Dataset:
 
     ``config``: a composed DictConfig, a plain dict or a :class:`RunConfig`. ``progress``:
     True for a tqdm bar, a callable ``(done, total)``, or None. A run that diverges returns a
-    record with ``status='diverged'`` and NaN numbers; an exception inside the simulator is
-    returned as ``status='failed'`` with the message (configuration errors still raise).
+    record with ``status='diverged'`` and NaN numbers; an exception inside the simulator
+    (instrument build or loop) is returned as ``status='failed'`` with the exception's type and
+    message in ``reason`` (configuration errors still raise :class:`ConfigError`, before any work).
     """
-    from .control.loop import Divergence, FrameTimer, Loop
-    from .instrument import Instrument
-
     validate(config)
     cfg = as_structured(config)
     if cfg.model == "fourier":
@@ -61,12 +59,28 @@ def simulate(config: Any, *, progress: Any = None) -> xr.Dataset:
              "seed": int(cfg.seed), "host": socket.gethostname(), "pid": os.getpid(),
              "duration_s": dur}
     t_start = time.time()
+    try:
+        return _simulate_e2e(config, cfg, dur, wl_sci, attrs, t_start, progress)
+    except Exception as exc:  # a run's own error becomes its record (documented above)
+        import traceback
+
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+        return record.failed_record(record.STATUS_FAILED, f"{type(exc).__name__}: {exc}{where}", wl_sci,
+                                    attrs={**attrs, "start_time": t_start, "end_time": time.time()})
+
+
+def _simulate_e2e(config: Any, cfg: Any, dur: float, wl_sci: list, attrs: Dict[str, Any], t_start: float,
+                  progress: Any) -> xr.Dataset:
+    from .control.loop import Divergence, FrameTimer, Loop
+    from .instrument import Instrument
+
     with _threads_one():
         tc = time.perf_counter()
         inst = Instrument.build(config)
         calib_s = time.perf_counter() - tc
         timer = FrameTimer()
-        loop = Loop(inst, cfg, dur, timer=timer)
+        loop = Loop.from_config(inst, cfg, dur, timer=timer)
         bar = None
         cb = progress if callable(progress) else None
         if progress is True:
@@ -94,7 +108,7 @@ def simulate(config: Any, *, progress: Any = None) -> xr.Dataset:
     if "mode_residual_var" in out:
         coords["mode"] = np.arange(1, len(out["mode_residual_var"]) + 1)
     if "psf_730" in out:
-        ax = inst.psf_axis_lod
+        ax = inst.psf.axis_lod
         coords["psf_y"] = ax
         coords["psf_x"] = ax
     attrs.update({"start_time": t_start, "end_time": time.time(),

@@ -74,10 +74,15 @@ def test_scaled_profile_has_condition_wind(profile, condition, wind):
     assert cfg.condition.wind_mps == wind
 
 
+def _paranal10():
+    """The 10-layer Paranal profile as the config tree has it (conf/atmosphere_profile/)."""
+    from ristretto_grid.config import compose
+    return compose(["atmosphere=paranal10"]).atmosphere
+
+
 def test_paranal10_unscaled_veff():
     # the TIPTOP 10-layer profile's own 5/3-moment speed (hand sum: 8.97 m/s)
-    p = A.layer_profile({"heights_m": A.PARANAL10_HEIGHTS_M, "fractions": A.PARANAL10_FRACTIONS,
-                         "speeds_mps": A.PARANAL10_SPEEDS_MPS, "directions_deg": A.PARANAL10_DIRECTIONS_DEG})
+    p = A.layer_profile(_paranal10())
     assert p.v_eff_mps == pytest.approx(8.97, abs=0.01)
 
 
@@ -434,9 +439,7 @@ def test_no_repetition_over_the_run():
 
 def test_seeds():
     pup = make_pupil(16)
-    prof = A.scale_winds(A.layer_profile({"heights_m": A.PARANAL10_HEIGHTS_M, "fractions": A.PARANAL10_FRACTIONS,
-                                          "speeds_mps": A.PARANAL10_SPEEDS_MPS,
-                                          "directions_deg": A.PARANAL10_DIRECTIONS_DEG}), 9.5)
+    prof = A.scale_winds(A.layer_profile(_paranal10()), 9.5)
     mk = lambda s: A.Atmosphere(pup, prof, 0.13, [1600e-9, 620e-9], duration_s=0.2, seed=s, airmass=1.25)
     a, b, c = mk(1), mk(1), mk(2)
     np.testing.assert_array_equal(a.opd_m(0.1), b.opd_m(0.1))

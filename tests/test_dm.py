@@ -53,8 +53,8 @@ def test_separable_equals_sparse(hodm17):
     np.testing.assert_allclose(hodm17.opd_m(C)[1], hodm17.opd_m(C[1]), rtol=1e-5, atol=1e-14)
 
 
-def test_active_selection(pupil48, hodm17):
-    dm = hodm17
+def test_active_selection(pupil48):
+    dm = HODM(pupil48, n_across=17, min_illumination=0.02)   # a low threshold: the rim actuators too
     r = np.hypot(*dm.positions_m.T)
     iy, ix = np.divmod(np.arange(17 * 17), 17)
     xa = (ix - 8) * dm.pitch_m

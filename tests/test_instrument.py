@@ -17,20 +17,20 @@ def inst():
 def test_fast_psf_is_the_mft_psf(inst):
     # separable complex64 MFT vs hcipy's MatrixFourierTransform: same image to float32 rounding
     ph = (np.random.default_rng(0).standard_normal(inst.pupil.n_px ** 2) * 0.5).astype(np.float32)
-    ref, fast = inst.psf_730(ph), inst.psf_730_fast(ph)
+    ref, fast = inst.psf.image(ph), inst.psf.image_fast(ph)
     assert fast.shape == ref.shape
     assert np.abs(fast - ref).max() < 1e-5 * ref.max()
     # normalised to the unaberrated peak: 1 for a flat wavefront
-    assert inst.psf_730_fast(np.zeros_like(ph)).max() == pytest.approx(1.0, rel=1e-5)
+    assert inst.psf.image_fast(np.zeros_like(ph)).max() == pytest.approx(1.0, rel=1e-5)
 
 
 def test_loop_matrices_match_the_float32_ones(inst):
     rng = np.random.default_rng(1)
     opd = (rng.standard_normal(inst.pupil.n_px ** 2) * 50e-9).astype(np.float32)
-    p, pf = inst.project_modes(opd), inst.project_modes_fast(opd)
+    p, pf = inst.projection.coefficients(opd), inst.projection.coefficients_fast(opd)
     assert np.abs(pf - p).max() < 1e-4 * np.abs(p).max()
-    s = inst.rwfs.measure(opd.astype(np.float64))
-    m, mf = inst.R_r @ s, inst.L_r.matvec(s)
+    s = inst.rwfs.sensor.measure(opd.astype(np.float64))
+    m, mf = inst.rwfs.reconstructor @ s, inst.rwfs.loop_matrix.matvec(s)
     assert np.abs(mf - m).max() < 1e-4 * np.abs(m).max()
 
 

@@ -47,8 +47,7 @@ def test_static_aberration_converges_to_zero(lodm, tol_nm):
     coeffs[:60] = rng.normal(0, 1, 60) / np.sqrt(np.arange(1, 61))   # in-DM-space aberration
     opd = (coeffs @ inst.modes).astype(np.float64)
     opd *= 50e-9 / np.sqrt(inst.pupil_weights @ opd ** 2)             # 50 nm RMS
-    loop = Loop(inst, c, 0.06)
-    loop.atm = _StaticAtmosphere(opd, len(inst.wavelengths_m))
+    loop = Loop.from_config(inst, c, 0.06, atmosphere=_StaticAtmosphere(opd, len(inst.wavelengths_m)))
     out = loop.run()
     assert out["wfe_nm_t"][0] > 45
     assert out["wfe_nm_t"][-1] < tol_nm, out["wfe_nm_t"]
@@ -112,14 +111,15 @@ def test_optical_gain_compensation_brings_modal_response_to_set_gain():
                "piaan.enabled=false", "xao.optical_gain_update_s=0.02")
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
-    loop = Loop(inst, c, 0.1)
+    loop = Loop.from_config(inst, c, 0.1)
     loop.run()
-    probes = set(loop.og_r.probe_idx.tolist())
+    probes = set(loop.og.rwfs.probe_idx.tolist())
     idx = np.array([i for i in (3, 8, 30, 75, 150, 300, 600, 900) if i not in probes and i < inst.n_modes])
-    og = measure_optical_gains(inst.rwfs, inst.R_r, inst.modes, loop.last_residual_m[0].astype(np.float64),
-                               idx, push_pull_amplitude_m(inst.rwfs_wavelength_m, 0.05))
+    og = measure_optical_gains(inst.rwfs.sensor, inst.rwfs.reconstructor, inst.modes,
+                               loop.last_residual_m[inst.rows.rwfs].astype(np.float64),
+                               idx, push_pull_amplitude_m(inst.rwfs.wavelength_m, 0.05))
     assert np.all(og < 0.95), og            # there is an optical gain to compensate
-    response = og * loop.og_r.compensation[idx]
+    response = og * loop.og.rwfs.compensation[idx]
     assert np.all(np.abs(response - 1.0) < 0.2), dict(zip(idx.tolist(), response.round(3).tolist()))
 
 
@@ -161,9 +161,8 @@ def test_loss_of_lock_reacquires_from_a_flat_mirror(max_relocks, modulated_fract
                "dm.lodm_enabled=false", "xao.t_switch_s=0.04", f"xao.max_relocks={max_relocks}")
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
-    loop = Loop(inst, c, dur)
-    loop.atm = _StepAtmosphere(_in_dm_space(inst, 50e-9, 60, 3), _in_dm_space(inst, 900e-9, 300, 4), 0.05,
-                               len(inst.wavelengths_m))
+    loop = Loop.from_config(inst, c, dur, atmosphere=_StepAtmosphere(
+        _in_dm_space(inst, 50e-9, 60, 3), _in_dm_space(inst, 900e-9, 300, 4), 0.05, len(inst.wavelengths_m)))
     out = loop.run()
     assert out["n_relocks"] == 1
     assert out["rwfs_modulated_fraction"] == pytest.approx(modulated_fraction, abs=0.01)
@@ -179,8 +178,8 @@ def test_rwfs_gate_keeps_the_modulated_sensor():
                "dm.lodm_enabled=false", "xao.t_switch_s=0.04", "xao.rwfs_min_optical_gain=1.5")
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
-    loop = Loop(inst, c, 0.06)
-    loop.atm = _StaticAtmosphere(_in_dm_space(inst, 50e-9, 60, 3), len(inst.wavelengths_m))
+    loop = Loop.from_config(inst, c, 0.06,
+                            atmosphere=_StaticAtmosphere(_in_dm_space(inst, 50e-9, 60, 3), len(inst.wavelengths_m)))
     out = loop.run()
     assert out["rwfs_modulated_fraction"] == 1.0 and out["n_relocks"] == 0
     assert out["t_bwfs_switch_s"] == pytest.approx(0.04)

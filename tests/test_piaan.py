@@ -258,7 +258,7 @@ def test_planet_separation_and_config():
     ref = PiaanIFU(pupil, wavelengths_m=LAMBDAS)
     cfg = RunConfig()
     a = PiaanIFU.from_config(cfg, pupil)                                    # RunConfig
-    b = PiaanIFU.from_config(dataclasses.asdict(cfg)["piaan"], pupil)      # plain section
+    b = PiaanIFU.from_config(cfg.piaan, pupil)                              # the piaan section
     np.testing.assert_allclose(a.flat_coupling()[1][1:], ref.flat_coupling()[1][1:], rtol=1e-12)
     np.testing.assert_allclose(b.flat_coupling()[0], a.flat_coupling()[0], rtol=1e-12)
     np.testing.assert_allclose(a.fiber_angles_deg[1:], 60.0 * np.arange(6))

@@ -22,7 +22,7 @@ def test_stored_average_is_mean_of_instantaneous_couplings(monkeypatch):
         return s, p
 
     monkeypatch.setattr(inst.ifu, "couple", spy)
-    out = Loop(inst, c, 0.04).run()
+    out = Loop.from_config(inst, c, 0.04).run()
     assert len(seen) > 5
     s_mean = np.mean([s for s, _ in seen], axis=0)
     p_mean = np.mean([p for _, p in seen], axis=0)

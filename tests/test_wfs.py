@@ -371,16 +371,15 @@ def test_factory_from_config(vlt32):
     from ristretto_grid.config import BWFSConfig, RWFSConfig
     from ristretto_grid.wfs.factory import band_wavelengths, make_wfs
 
-    r = make_wfs(RWFSConfig(), vlt32, 16)
+    r = make_wfs(RWFSConfig(), vlt32, 16, 3)
     assert isinstance(r, PyramidWFS) and r.sides == 3 and r.modulation_lod == 0 and r.wavelength_m == 1600e-9
-    b = make_wfs(BWFSConfig(), vlt32, 16)
+    b = make_wfs(BWFSConfig(), vlt32, 16, 3)
     assert isinstance(b, ZernikeWFS) and b.phase_shift_rad == pytest.approx(math.pi / 8)
-    poly = make_wfs({"type": "pyramid", "polychromatic": True, "n_wavelengths": 2,
-                     "band_m": [1500e-9, 1700e-9], "wavelength_m": 1600e-9}, vlt32, 16)
+    poly = make_wfs(RWFSConfig(polychromatic=True, n_wavelengths=2, band_m=[1500e-9, 1700e-9]), vlt32, 16, 3)
     assert np.allclose(poly.wavelengths_m, [1550e-9, 1650e-9])
     assert np.allclose(band_wavelengths([1500e-9, 1700e-9], 3), [1533.33e-9, 1600e-9, 1666.67e-9], rtol=1e-5)
     with pytest.raises(ValueError):
-        make_wfs({"type": "shack"}, vlt32, 16)
+        make_wfs(RWFSConfig(type="shack"), vlt32, 16, 3)
 
 
 @pytest.mark.parametrize("lam", [0.05, 1.0, 4.2, 12.0, 24.9, 40.0])

@@ -54,10 +54,11 @@ def layers_from_config(c: Mapping[str, Any]) -> Layers:
     none), every speed scaled by ``condition.wind_mps / v_eff``, r0 = 0.976 * 500 nm / seeing
     times ``airmass**(-3/5)``, distances ``h * airmass``, winds unchanged by the airmass.
     """
+    from ..config import as_structured
     from ..optics import atmosphere as atm
 
     airmass = float(c["airmass"])
-    prof = atm.scale_winds(atm.layer_profile(c["atmosphere"]), float(c["condition"]["wind_mps"]))
+    prof = atm.scale_winds(atm.layer_profile(as_structured(c).atmosphere), float(c["condition"]["wind_mps"]))
     v = prof.velocities_mps
     return Layers(heights_m=np.asarray(prof.heights_m, dtype=float),
                   distances_m=np.asarray(prof.heights_m, dtype=float) * airmass,
@@ -96,10 +97,10 @@ def dar_shifts_m(layers: Layers, wfs_wavelength_m: float, sci_wavelength_m: floa
 
     a = c["atmosphere"]
     n = layers.heights_m.size
-    if not a.get("chromatic_shift", True) or layers.airmass <= 1.0:
+    if not a["chromatic_shift"] or layers.airmass <= 1.0:
         return np.zeros((n, 2))
     s = np.asarray(dar_shift_m(layers.heights_m, sci_wavelength_m, wfs_wavelength_m, layers.zenith_rad,
-                               site=_site(c), density_weighted=bool(a.get("density_weighted_height", True))),
+                               site=_site(c), density_weighted=bool(a["density_weighted_height"])),
                    dtype=float).reshape(n)
-    pa = np.deg2rad(float(a.get("parallactic_angle_deg", 0.0)))
+    pa = np.deg2rad(float(a["parallactic_angle_deg"]))
     return np.stack([s * np.cos(pa), s * np.sin(pa)], axis=1)

@@ -115,10 +115,10 @@ class FourierModel:
         self.turbulence = bool(c["atmosphere"]["enabled"])
         x = c["xao"]
         self.ctrl_r = terms.Controller(float(x["rate_hz"]), int(x["delay_frames"]), float(x["gain"]),
-                                       float(x.get("leak", 0.0)))
+                                       float(x["leak"]))
         self.bwfs_on = bool(x["bwfs"]["enabled"])
         self.ctrl_b = terms.Controller(float(x["rate_hz"]), int(x["delay_frames"]), float(x["bwfs"]["gain"]),
-                                       float(x.get("leak", 0.0)))
+                                       float(x["leak"]))
         self._coupling = coupling
         self.pupil_area_m2 = 0.25 * np.pi * (VLT_DIAMETER_M ** 2 - VLT_OBSTRUCTION_M ** 2)
         self.wfs_r = self._wfs_model(x["rwfs"])
@@ -133,16 +133,14 @@ class FourierModel:
         kind = str(w["type"])
         zs2 = 0.0
         if kind == "zernike":
-            zs2 = _zernike_s2(self.n_px, float(w.get("phase_shift_rad", np.pi / 2)),
-                              float(w.get("dot_diameter_lod", 1.06)))
+            zs2 = _zernike_s2(self.n_px, float(w["phase_shift_rad"]), float(w["dot_diameter_lod"]))
         return terms.WfsModel(kind=kind, wavelength_m=float(w["wavelength_m"]),
                               n_subap=int(c["fidelity"]["n_subap"]), diameter_m=self.diameter_m,
                               pupil_area_m2=self.pupil_area_m2, photons_per_frame=n_ph,
                               excess_noise_factor=float(det["excess_noise_factor"]),
                               read_noise_e=float(det["read_noise_e"]),
-                              sides=int(w.get("sides", 4)), modulation_lod=float(w.get("modulation_lod", 0.0)),
-                              zernike_sensitivity2=zs2,
-                              dot_diameter_lod=float(w.get("dot_diameter_lod", 1.06)))
+                              sides=int(w["sides"]), modulation_lod=float(w["modulation_lod"]),
+                              zernike_sensitivity2=zs2, dot_diameter_lod=float(w["dot_diameter_lod"]))
 
     @property
     def coupling(self) -> Optional[CoherenceCoupling]:
@@ -332,7 +330,9 @@ def _coupling_cached(key: str) -> CoherenceCoupling:
     def build() -> Dict[str, np.ndarray]:
         from ..piaan import PiaanIFU
 
-        ifu = PiaanIFU.from_config({"piaan": k["piaan"]}, make_pupil(int(k["pupil_px"])))
+        from ..config import PiaanConfig
+
+        ifu = PiaanIFU.from_config(PiaanConfig(**k["piaan"]), make_pupil(int(k["pupil_px"])))
         cc = from_piaan(ifu)
         return {"star_corr": cc.star_corr, "planet_corr": cc.planet_corr, "pupil_corr": cc.pupil_corr,
                 "norm": np.array(cc.norm), "wavelengths_m": cc.wavelengths_m}

@@ -65,12 +65,6 @@ R0_WAVELENGTH_M = 500e-9
 #: C = (24/5 Gamma(6/5))^(5/6) Gamma(11/6)^2 / (2 pi^(11/3)) = 0.0228956.
 PSD_COEFFICIENT = 0.02289558710855519
 
-#: The 10-layer Paranal profile of TIPTOP's SPHERE model (SPEC section 1).
-PARANAL10_HEIGHTS_M = (30.0, 140.0, 281.0, 562.0, 1125.0, 2250.0, 4500.0, 7750.0, 11000.0, 14000.0)
-PARANAL10_FRACTIONS = (0.59, 0.02, 0.04, 0.06, 0.01, 0.05, 0.09, 0.04, 0.05, 0.05)
-PARANAL10_SPEEDS_MPS = (6.6, 5.9, 5.1, 4.5, 5.1, 8.3, 16.3, 10.2, 14.3, 17.5)
-PARANAL10_DIRECTIONS_DEG = (0.0, 0.0, 0.0, 0.0, 90.0, -90.0, -90.0, 90.0, 0.0, 0.0)
-
 
 # --------------------------------------------------------------------------- profiles
 @dataclass(frozen=True)
@@ -99,18 +93,15 @@ class LayerProfile:
         return np.stack([self.speeds_mps * np.cos(a), self.speeds_mps * np.sin(a)], axis=1)
 
 
-def _plain(obj: Any) -> dict:
-    if isinstance(obj, dict):
-        return obj
-    from ristretto_grid.config import to_plain
-    return to_plain(obj)
+def _interp_winds(heights_m, reference: Any):
+    """Speed and direction of the reference profile's winds at ``heights_m`` (module doc).
 
-
-def _interp_winds(heights_m):
-    """Speed and direction of the 10-layer Paranal winds at ``heights_m`` (see module doc)."""
-    h10 = np.asarray(PARANAL10_HEIGHTS_M)
-    s10 = np.asarray(PARANAL10_SPEEDS_MPS)
-    a10 = np.deg2rad(PARANAL10_DIRECTIONS_DEG)
+    ``reference``: an object with ``heights_m``, ``speeds_mps``, ``directions_deg``
+    (:class:`ristretto_grid.config.WindProfileConfig`; the 10-layer Paranal profile for paranal9).
+    """
+    h10 = np.asarray(reference.heights_m, dtype=float)
+    s10 = np.asarray(reference.speeds_mps, dtype=float)
+    a10 = np.deg2rad(np.asarray(reference.directions_deg, dtype=float))
     h = np.asarray(heights_m, dtype=float)
     speed = np.interp(h, h10, s10)
     vx = np.interp(h, h10, s10 * np.cos(a10))
@@ -124,23 +115,25 @@ def _interp_winds(heights_m):
 
 
 def layer_profile(atm: Any) -> LayerProfile:
-    """The layers of an AtmosphereConfig-like object (dataclass, DictConfig or dict).
+    """The layers of an :class:`ristretto_grid.config.AtmosphereConfig`.
 
-    Fractions are normalised to sum 1.  ``speeds_mps``/``directions_deg`` null: the
-    10-layer Paranal winds interpolated at each height (module docstring).  Speeds are
-    the profile's own; scale them with :func:`scale_winds`.
+    Fractions are normalised to sum 1.  ``speeds_mps``/``directions_deg`` null: the winds of
+    ``atm.wind_reference`` interpolated at each height (module docstring).  Speeds are the
+    profile's own; scale them with :func:`scale_winds`.
     """
-    a = _plain(atm)
-    h = np.asarray(a["heights_m"], dtype=float)
-    w = np.asarray(a["fractions"], dtype=float)
+    h = np.asarray(atm.heights_m, dtype=float)
+    w = np.asarray(atm.fractions, dtype=float)
     if h.ndim != 1 or w.shape != h.shape:
         raise ValueError(f"heights_m and fractions must be 1-D of the same length, got {h.shape}, {w.shape}")
     if np.any(w < 0) or w.sum() <= 0:
         raise ValueError("fractions must be >= 0 with a positive sum")
     if np.any(h < 0):
         raise ValueError("heights_m must be >= 0 (above the site)")
-    speeds, dirs = a.get("speeds_mps"), a.get("directions_deg")
-    s_i, d_i = _interp_winds(h)
+    speeds, dirs = atm.speeds_mps, atm.directions_deg
+    if speeds is None or dirs is None:
+        if atm.wind_reference is None:
+            raise ValueError("speeds_mps/directions_deg null need a wind_reference profile")
+        s_i, d_i = _interp_winds(h, atm.wind_reference)
     s = s_i if speeds is None else np.asarray(speeds, dtype=float)
     d = d_i if dirs is None else np.asarray(dirs, dtype=float)
     if s.shape != h.shape or d.shape != h.shape:
@@ -606,30 +599,24 @@ class Atmosphere:
         the reference wavelength ``xao.rwfs.wavelength_m`` (default 1600 nm) and the
         duration (``duration_s`` argument, else the run's).  ``overrides`` go to the constructor.
         """
-        from ristretto_grid.config import duration_s as cfg_duration
-        c = _plain(cfg)
-        a, cond = c["atmosphere"], c["condition"]
-        prof = scale_winds(layer_profile(a), float(cond["wind_mps"]))
-        site = refraction.Site(pressure_pa=float(a.get("pressure_hpa", 744.0)) * 100.0,
-                               temperature_k=float(a.get("temperature_c", 10.0)) + 273.15,
-                               relative_humidity=float(a.get("relative_humidity", 0.15)),
-                               co2_ppm=float(a.get("co2_ppm", 450.0)))
-        ref = 1600e-9
-        try:
-            ref = float(c["xao"]["rwfs"]["wavelength_m"])
-        except (KeyError, TypeError):
-            pass
+        from ristretto_grid.config import as_structured, duration_s as cfg_duration
+        c = as_structured(cfg)
+        a, cond = c.atmosphere, c.condition
+        prof = scale_winds(layer_profile(a), float(cond.wind_mps))
+        site = refraction.Site(pressure_pa=float(a.pressure_hpa) * 100.0,
+                               temperature_k=float(a.temperature_c) + 273.15,
+                               relative_humidity=float(a.relative_humidity), co2_ppm=float(a.co2_ppm))
         if duration_s is None:
-            duration_s = cfg_duration(c) if "fidelity" in c else float(c["duration_s"])
+            duration_s = cfg_duration(c)
         kwargs = dict(
-            airmass=float(c.get("airmass", 1.0)), outer_scale_m=float(a.get("outer_scale_m", 20.0)),
-            seed=int(c.get("seed", 1)), reference_wavelength_m=ref,
-            parallactic_angle_rad=np.deg2rad(float(a.get("parallactic_angle_deg", 0.0))),
-            chromatic_shift=bool(a.get("chromatic_shift", True)), site=site,
-            density_weighted=bool(a.get("density_weighted_height", True)),
-            subpixel=str(a.get("subpixel", "oversampled")), enabled=bool(a.get("enabled", True)))
+            airmass=float(c.airmass), outer_scale_m=float(a.outer_scale_m),
+            seed=int(c.seed), reference_wavelength_m=float(c.xao.rwfs.wavelength_m),
+            parallactic_angle_rad=np.deg2rad(float(a.parallactic_angle_deg)),
+            chromatic_shift=bool(a.chromatic_shift), site=site,
+            density_weighted=bool(a.density_weighted_height),
+            subpixel=str(a.subpixel), enabled=bool(a.enabled))
         kwargs.update(overrides)
-        return cls(pupil, prof, r0_m(float(cond["seeing_arcsec"])), wavelengths_m, float(duration_s), **kwargs)
+        return cls(pupil, prof, r0_m(float(cond.seeing_arcsec)), wavelengths_m, float(duration_s), **kwargs)
 
 
 # --------------------------------------------------------------------------- benchmark
@@ -637,12 +624,10 @@ def bench_atmosphere(n_px: int = 120, n_frames: int = 200, repeats: int = 5, rat
                      airmass: float = 1.27, seed: int = 1) -> float:
     """Milliseconds per frame of :meth:`Atmosphere.opd_m` (minimum over ``repeats``):
     10-layer Paranal profile at p50, 7 wavelengths (1600, 925 and the 5 science ones)."""
-    from ristretto_grid.config import SCIENCE_WAVELENGTHS_M
+    from ristretto_grid.config import SCIENCE_WAVELENGTHS_M, as_structured, compose
     from ristretto_grid.optics.pupil import make_pupil
     pupil = make_pupil(n_px)
-    prof = scale_winds(layer_profile({"heights_m": PARANAL10_HEIGHTS_M, "fractions": PARANAL10_FRACTIONS,
-                                      "speeds_mps": PARANAL10_SPEEDS_MPS,
-                                      "directions_deg": PARANAL10_DIRECTIONS_DEG}), 9.5)
+    prof = scale_winds(layer_profile(as_structured(compose(["atmosphere=paranal10"])).atmosphere), 9.5)
     wl = [1600e-9, 925e-9] + list(SCIENCE_WAVELENGTHS_M)
     atm = Atmosphere(pupil, prof, r0_m(0.76), wl, duration_s=n_frames / rate_hz, airmass=airmass,
                      parallactic_angle_rad=0.3, seed=seed)

@@ -70,6 +70,12 @@ def _gauss_sigma(pitch_m: float, coupling: float) -> float:
     return pitch_m / np.sqrt(-2.0 * np.log(coupling))
 
 
+from ..config import DMConfig as _DMConfig, FidelityConfig as _FidelityConfig
+
+#: constructor defaults are the schema's (ristretto_grid.config: the one place defaults live)
+_DM_DEFAULTS = _DMConfig()
+_FIDELITY_DEFAULTS = _FidelityConfig()
+
 class GaussianDM:
     """A continuous-facesheet DM with Gaussian influence functions on a square grid.
 
@@ -97,7 +103,8 @@ class GaussianDM:
     kind = "dm"
 
     def __init__(self, pupil: Pupil, n_across: int, coupling: float, stroke_m: float,
-                 active: Optional[Sequence[int]] = None, min_illumination: float = 0.02,
+                 active: Optional[Sequence[int]] = None,
+                 min_illumination: float = _DM_DEFAULTS.hodm_min_illumination,
                  cutoff_pitch: float = 3.0, dead_actuators: Iterable[int] = ()):
         if n_across < 2:
             raise ValueError(f"n_across={n_across}: at least 2 actuators across")
@@ -312,9 +319,10 @@ class HODM(GaussianDM):
 
     kind = "hodm"
 
-    def __init__(self, pupil: Pupil, n_across: int = 41, coupling: float = 0.15,
-                 stroke_m: float = 3.5e-6, dynamics: bool = False, resonance_hz: float = 4000.0,
-                 damping: float = 0.99, frame_dt_s: Optional[float] = None, **kw):
+    def __init__(self, pupil: Pupil, n_across: int = _FIDELITY_DEFAULTS.hodm_actuators,
+                 coupling: float = _DM_DEFAULTS.hodm_coupling, stroke_m: float = _DM_DEFAULTS.hodm_stroke_m,
+                 dynamics: bool = _DM_DEFAULTS.hodm_dynamics, resonance_hz: float = _DM_DEFAULTS.hodm_resonance_hz,
+                 damping: float = _DM_DEFAULTS.hodm_damping, frame_dt_s: Optional[float] = None, **kw):
         super().__init__(pupil, n_across, coupling, stroke_m, **kw)
         if resonance_hz <= 0 or damping <= 0:
             raise ValueError("resonance_hz and damping must be > 0")
@@ -329,15 +337,15 @@ class HODM(GaussianDM):
     @classmethod
     def from_config(cls, cfg: Any, pupil: Pupil) -> "HODM":
         """HODM of a run config (``fidelity.hodm_actuators``, ``dm.*``, frame = 1/xao.rate_hz)."""
-        from ..config import to_plain
-        c = to_plain(cfg)
-        d = c["dm"]
-        return cls(pupil, n_across=int(c["fidelity"]["hodm_actuators"]), coupling=float(d["hodm_coupling"]),
-                   stroke_m=float(d["hodm_stroke_m"]), dynamics=bool(d["hodm_dynamics"]),
-                   resonance_hz=float(d["hodm_resonance_hz"]), damping=float(d["hodm_damping"]),
-                   frame_dt_s=1.0 / float(c["xao"]["rate_hz"]),
-                   dead_actuators=list(d.get("dead_actuators") or []),
-                   min_illumination=float(d.get("hodm_min_illumination", 0.02)))
+        from ..config import as_structured
+        c = as_structured(cfg)
+        d = c.dm
+        return cls(pupil, n_across=int(c.fidelity.hodm_actuators), coupling=float(d.hodm_coupling),
+                   stroke_m=float(d.hodm_stroke_m), dynamics=bool(d.hodm_dynamics),
+                   resonance_hz=float(d.hodm_resonance_hz), damping=float(d.hodm_damping),
+                   frame_dt_s=1.0 / float(c.xao.rate_hz),
+                   dead_actuators=list(d.dead_actuators),
+                   min_illumination=float(d.hodm_min_illumination))
 
     def discretisation(self, dt_s: float) -> np.ndarray:
         """Exact ZOH discretisation [[a00, a01, b0], [a10, a11, b1]] of the 2nd-order response.
@@ -408,8 +416,9 @@ class LODM(GaussianDM):
 
     kind = "lodm"
 
-    def __init__(self, pupil: Pupil, n_across: int = 11, coupling: float = 0.3,
-                 stroke_m: float = 40e-6, rise_time_s: float = 1e-3, **kw):
+    def __init__(self, pupil: Pupil, n_across: int = _FIDELITY_DEFAULTS.lodm_actuators,
+                 coupling: float = _DM_DEFAULTS.lodm_coupling, stroke_m: float = _DM_DEFAULTS.lodm_stroke_m,
+                 rise_time_s: float = _DM_DEFAULTS.lodm_rise_time_s, **kw):
         kw.setdefault("active", alpao_active(n_across))
         super().__init__(pupil, n_across, coupling, stroke_m, **kw)
         if rise_time_s < 0:
@@ -422,11 +431,11 @@ class LODM(GaussianDM):
     @classmethod
     def from_config(cls, cfg: Any, pupil: Pupil) -> "LODM":
         """LODM of a run config (``fidelity.lodm_actuators``, ``dm.lodm_*``)."""
-        from ..config import to_plain
-        c = to_plain(cfg)
-        d = c["dm"]
-        return cls(pupil, n_across=int(c["fidelity"]["lodm_actuators"]), coupling=float(d["lodm_coupling"]),
-                   stroke_m=float(d["lodm_stroke_m"]), rise_time_s=float(d["lodm_rise_time_s"]))
+        from ..config import as_structured
+        c = as_structured(cfg)
+        d = c.dm
+        return cls(pupil, n_across=int(c.fidelity.lodm_actuators), coupling=float(d.lodm_coupling),
+                   stroke_m=float(d.lodm_stroke_m), rise_time_s=float(d.lodm_rise_time_s))
 
     def step(self, commands_m: Optional[np.ndarray], dt_s: float) -> int:
         """Set the command (None: keep the current one) and advance by ``dt_s`` [s].

@@ -143,18 +143,21 @@ class PiaanIFU:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_config(cls, cfg: Any, pupil: Pupil, **kwargs) -> "PiaanIFU":
-        """Build from ``cfg.piaan`` (a RunConfig, DictConfig or dict, or the piaan section itself).
+        """Build from ``cfg.piaan`` of a run config, or from a
+        :class:`ristretto_grid.config.PiaanConfig` itself.
 
         ``enabled`` and ``decimation`` are the loop's business and are ignored here; extra
         keyword arguments go to the constructor.
         """
-        sec = _section(cfg)
-        return cls(pupil, wavelengths_m=list(sec["wavelengths_m"]), n_nulls=int(sec["n_nulls"]),
-                   null_positions_lod=list(sec["null_positions_lod"]),
-                   gaussian_width=float(sec["gaussian_width"]),
-                   fiber_separation_lod=float(sec["fiber_separation_lod"]),
-                   lambda0_m=float(sec["lambda0_m"]),
-                   planet_separation_lod=sec.get("planet_separation_lod"), **kwargs)
+        from ..config import PiaanConfig, as_structured
+
+        sec = cfg if isinstance(cfg, PiaanConfig) else as_structured(cfg).piaan
+        return cls(pupil, wavelengths_m=list(sec.wavelengths_m), n_nulls=int(sec.n_nulls),
+                   null_positions_lod=list(sec.null_positions_lod),
+                   gaussian_width=float(sec.gaussian_width),
+                   fiber_separation_lod=float(sec.fiber_separation_lod),
+                   lambda0_m=float(sec.lambda0_m),
+                   planet_separation_lod=sec.planet_separation_lod, **kwargs)
 
     def _subpoints(self, grid_x, grid_y, pixel_m):
         ss = self.supersampling
@@ -469,22 +472,6 @@ class PiaanIFU:
 
 
 # ---------------------------------------------------------------------- helpers
-def _section(cfg: Any) -> Mapping:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-        if isinstance(cfg, DictConfig):
-            cfg = OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    if not isinstance(cfg, Mapping):
-        import dataclasses
-        if dataclasses.is_dataclass(cfg):
-            cfg = dataclasses.asdict(cfg)
-        else:
-            raise TypeError(f"cannot read a piaan config from {type(cfg).__name__}")
-    return cfg["piaan"] if "piaan" in cfg else cfg
-
-
 def _recognise_aperture(pupil: Pupil):
     """(generator, obstruction diameter) of a pupil made by ``optics.pupil``, or (None, guess)."""
     t = np.asarray(pupil.transmission)

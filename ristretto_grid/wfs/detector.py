@@ -8,11 +8,11 @@ as follows, per pixel ``i`` with ``lam_i = N img_i`` expected photo-electrons:
 1. photon noise: ``k_i ~ Poisson(lam_i)`` (inversion of the CDF below a mean of 25 - the
    few photo-electrons per pixel of a fast loop - numpy's sampler above);
 2. excess noise of the avalanche gain (e-APD / EMCCD), variance multiplied by ``F``:
-   ``excess_model="gamma"`` (default): the gain of each photo-electron is gamma
+   ``excess_model="gamma"``: the gain of each photo-electron is gamma
    distributed with mean 1 and variance ``F - 1``, so ``k`` electrons give
    ``e_i ~ Gamma(shape=k_i / (F - 1), scale=F - 1)`` (mean ``k_i``, variance ``(F-1) k_i``;
    ``F = 2`` is the high-gain EMCCD law); total variance ``F lam_i``.
-   ``excess_model="scaled_poisson"``: ``e_i = F * Poisson(lam_i / F)`` (same mean and
+   ``excess_model="scaled_poisson"`` (the default of ``DetectorConfig``): ``e_i = F * Poisson(lam_i / F)`` (same mean and
    variance, quantised in steps of ``F``);
 3. read noise: ``+ Normal(0, read_noise_e)`` electrons referred to the input (after the gain),
    drawn in float32;
@@ -30,6 +30,10 @@ from typing import Optional
 
 import numba
 import numpy as np
+
+from ..config import DetectorConfig as _DetectorConfig
+
+_DEFAULTS = _DetectorConfig()
 
 #: below this mean the Poisson draw is done by inversion in compiled code (see _poisson_small)
 _INVERSION_MAX_MEAN = 25.0
@@ -92,13 +96,16 @@ class Detector:
     pixels : array of int or None
         flat indices of the pixels to read (None: all).
     excess_model : str
-        "gamma" (default) or "scaled_poisson" (see the module docstring).
+        "gamma" or "scaled_poisson" (see the module docstring). Defaults: the schema's
+        (:class:`ristretto_grid.config.DetectorConfig`).
     """
 
-    def __init__(self, flux_photons_per_ms: float, frame_time_s: float, duty_cycle: float = 0.8,
-                 excess_noise_factor: float = 1.3, read_noise_e: float = 0.3,
+    def __init__(self, flux_photons_per_ms: float, frame_time_s: float,
+                 duty_cycle: float = _DEFAULTS.duty_cycle,
+                 excess_noise_factor: float = _DEFAULTS.excess_noise_factor,
+                 read_noise_e: float = _DEFAULTS.read_noise_e,
                  rng: Optional[np.random.Generator] = None, enabled: bool = True,
-                 pixels: Optional[np.ndarray] = None, excess_model: str = "gamma"):
+                 pixels: Optional[np.ndarray] = None, excess_model: str = _DEFAULTS.excess_model):
         if flux_photons_per_ms <= 0 or frame_time_s <= 0:
             raise ValueError("flux_photons_per_ms and frame_time_s must be > 0")
         if not 0 < duty_cycle <= 1:
@@ -124,13 +131,10 @@ class Detector:
     @classmethod
     def from_config(cls, det_cfg, frame_time_s: float, rng: Optional[np.random.Generator],
                     enabled: bool = True, pixels: Optional[np.ndarray] = None) -> "Detector":
-        """From a :class:`ristretto_grid.config.DetectorConfig` (or a dict with its keys)."""
-        g = det_cfg.get if isinstance(det_cfg, dict) else (lambda k: getattr(det_cfg, k))
-        return cls(g("flux_photons_per_ms"), frame_time_s, duty_cycle=g("duty_cycle"),
-                   excess_noise_factor=g("excess_noise_factor"), read_noise_e=g("read_noise_e"),
-                   rng=rng, enabled=enabled, pixels=pixels,
-                   excess_model=(det_cfg.get("excess_model", "gamma") if isinstance(det_cfg, dict)
-                                 else getattr(det_cfg, "excess_model", "gamma")))
+        """From a :class:`ristretto_grid.config.DetectorConfig` (every field read, no fallback)."""
+        return cls(det_cfg.flux_photons_per_ms, frame_time_s, duty_cycle=det_cfg.duty_cycle,
+                   excess_noise_factor=det_cfg.excess_noise_factor, read_noise_e=det_cfg.read_noise_e,
+                   rng=rng, enabled=enabled, pixels=pixels, excess_model=det_cfg.excess_model)
 
     @property
     def n_photons(self) -> float:

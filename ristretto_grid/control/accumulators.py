@@ -1,0 +1,159 @@
+"""Long-exposure accumulators of a run: ``add(frame)`` every frame, ``result()`` at the end.
+
+Each accumulator reads a :class:`Frame` (the residual OPD of every wavelength row, the
+turbulent OPD, the HODM clipping count, whether the frame is in the averaging window) and
+returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
+
+- :class:`ResidualStatistics`: residual WFE at the R-WFS wavelength row (variance averaged
+  over the averaging window), the low-order part (within 3 cycles per pupil) and the
+  open-loop WFE every ``1 ms``, Marechal Strehl per science wavelength, residual variance per
+  KL mode every 5 ms, HODM clipping, and the decimated time series;
+- :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
+- :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
+  wavelength every ``piaan.decimation`` frames (the mean of the instantaneous couplings).
+
+Averages run over the frames with ``frame.averaging`` (from ``t_converged_s`` on, see
+control/sequence.py).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List
+
+import numpy as np
+
+from ..record import N_FIBERS
+
+
+@dataclass
+class Frame:
+    """What the accumulators see of frame ``k``."""
+
+    k: int
+    t_s: float
+    residual_m: np.ndarray         # (n_rows, N) float32 residual OPD [m] per wavelength row
+    turbulence_m: np.ndarray       # (n_rows, N) float32 turbulent OPD [m] (before correction)
+    residual_var_m2: float         # pupil variance of the residual at the R-WFS row [m^2]
+    n_clipped: int                 # HODM actuators clipped at the stroke in this frame
+    averaging: bool
+
+
+class ResidualStatistics:
+    """WFE, low-order WFE, open-loop WFE, Strehl, per-mode variance, clipping, time series."""
+
+    def __init__(self, inst: Any, rate_hz: float, n_frames: int):
+        self.inst = inst
+        rows = inst.rows
+        self.row = rows.rwfs
+        self.sci = rows.science
+        self.k_sci2 = ((2 * np.pi / np.asarray(rows.wavelengths_m)) ** 2)[self.sci]
+        self.w64 = inst.pupil_weights
+        self.w = self.w64.astype(np.float32)
+        self.n_frames = n_frames
+        self.ts_every = max(1, int(round(rate_hz * 1e-3)))     # 1 ms time series
+        self.proj_every = max(1, int(round(rate_hz * 5e-3)))   # modal projection every 5 ms
+        self.n_avg = 0
+        self.var_acc = 0.0
+        self.strehl_acc = np.zeros(rows.n_science)
+        self.lo_acc, self.n_lo = 0.0, 0
+        self.ol_acc, self.n_ol = 0.0, 0
+        self.mode_acc = np.zeros(inst.n_modes)
+        self.n_mode = 0
+        self.clipped_acc = 0
+        self.ts_t: List[float] = []
+        self.ts_wfe: List[float] = []
+        self.ts_lo: List[float] = []
+
+    def add(self, f: Frame) -> None:
+        self.clipped_acc += f.n_clipped
+        r0 = f.residual_m[self.row]
+        if f.k % self.ts_every == 0:
+            self.ts_t.append(f.t_s)
+            self.ts_wfe.append(math.sqrt(max(f.residual_var_m2, 0.0)) * 1e9)
+            lo = self.inst.low_order_rms_m(r0)
+            self.ts_lo.append(lo * 1e9)
+            am = f.turbulence_m[self.row]
+            mo = float(self.w @ am)
+            self.ol_acc += float(self.w @ (am * am)) - mo * mo
+            self.n_ol += 1
+            if f.averaging:
+                self.lo_acc += lo * lo
+                self.n_lo += 1
+        if f.averaging:
+            self.n_avg += 1
+            self.var_acc += f.residual_var_m2
+            rs = f.residual_m[self.sci]
+            means = (rs @ self.w).astype(np.float64)
+            var_sci = np.einsum("ij,ij,j->i", rs, rs, self.w).astype(np.float64) - means * means
+            self.strehl_acc += np.exp(-var_sci * self.k_sci2)
+            if f.k % self.proj_every == 0:
+                b = self.inst.projection.coefficients_fast(r0)
+                self.mode_acc += b * b
+                self.n_mode += 1
+
+    def result(self) -> Dict[str, Any]:
+        out: Dict[str, Any] = {
+            "wfe_nm": math.sqrt(self.var_acc / max(self.n_avg, 1)) * 1e9,
+            "wfe_low_order_nm": math.sqrt(self.lo_acc / max(self.n_lo, 1)) * 1e9 if self.n_lo else float("nan"),
+            "wfe_open_loop_nm": math.sqrt(self.ol_acc / max(self.n_ol, 1)) * 1e9,
+            "strehl": self.strehl_acc / max(self.n_avg, 1),
+            "hodm_clipped": self.clipped_acc / self.n_frames,
+            "_time": np.asarray(self.ts_t),
+            "wfe_nm_t": np.asarray(self.ts_wfe),
+            "wfe_low_order_nm_t": np.asarray(self.ts_lo),
+        }
+        if self.n_mode:
+            out["mode_residual_var"] = self.mode_acc / self.n_mode * 1e18
+        return out
+
+
+class PsfAccumulator:
+    """Long-exposure PSF at 730 nm (``inst.psf``), one instantaneous PSF every 2.5 ms."""
+
+    def __init__(self, inst: Any, rate_hz: float):
+        self.psf = inst.psf
+        self.row = inst.rows.psf
+        self.k_phase = (2 * np.pi / np.asarray(inst.rows.wavelengths_m))[self.row]   # float64 [rad/m]
+        self.every = max(1, int(round(rate_hz * 2.5e-3)))
+        self.acc = None
+        self.n = 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            p = self.psf.image_fast(f.residual_m[self.row] * self.k_phase)
+            self.acc = p.astype(np.float64) if self.acc is None else self.acc + p
+            self.n += 1
+
+    def result(self) -> Dict[str, Any]:
+        return {"psf_730": self.acc / self.n} if self.n else {}
+
+
+class CouplingAccumulator:
+    """PIAAN couplings (``inst.ifu.couple``) of the residual phase at the science rows."""
+
+    def __init__(self, inst: Any, decimation: int):
+        self.ifu = inst.ifu
+        rows = inst.rows
+        self.sci = rows.science
+        self.k_sci32 = (2 * np.pi / np.asarray(rows.wavelengths_m))[self.sci, None].astype(np.float32)
+        self.every = max(1, int(decimation))
+        self.phase = np.empty((rows.n_science, inst.pupil.n_px ** 2), dtype=np.float32)
+        self.star = np.zeros((N_FIBERS, rows.n_science))
+        self.planet = np.zeros((N_FIBERS, rows.n_science))
+        self.n = 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            np.multiply(f.residual_m[self.sci], self.k_sci32, out=self.phase)
+            s_, p_ = self.ifu.couple(self.phase)
+            self.star += s_
+            self.planet += p_
+            self.n += 1
+
+    def result(self) -> Dict[str, Any]:
+        if not self.n:
+            return {}
+        planet = self.planet / self.n
+        planet[0] = np.nan                # no planet in the central fiber
+        return {"rho_star": self.star / self.n, "rho_planet": planet}

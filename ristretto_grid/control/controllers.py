@@ -1,0 +1,129 @@
+"""Modal controllers of the loop: one interface, the integrator of SPEC section 4.
+
+A controller turns the modal measurement of each frame into the modal command the DMs apply
+``delay_frames`` frames later (a measurement of frame k acts from frame k + d). The loop
+(control/loop.py) calls, in every frame k::
+
+    applied = controller.applied_m()     # command acting during frame k (computed at k - d)
+    ...                                  # the sensors measure the residual of frame k
+    controller.step(measurement_m, gain_scale, b_active, compensation)
+
+and, on a loss of lock, ``controller.reset()`` (flat command, empty delay line). The LODM
+offload reads ``controller.state_m()``.
+
+Arguments of :meth:`Controller.step`, all ``(n_modes,)`` arrays:
+
+- ``measurement_m``: the reconstructors' output of this frame [m OPD RMS] (R-WFS on its modes,
+  the B-WFS on modes ``b_modes`` when it is active), in calibration units: an unmodulated
+  pyramid with optical gain ``og`` reports ``og x`` the residual;
+- ``gain_scale``: the sequencer's multiplier of the loop gain of each mode in this frame (the
+  bootstrap ramp; 0 for a mode that is not controlled in this frame; 1 on the B-WFS modes);
+- ``compensation``: the optical-gain compensation ``1 / og`` per mode (None: 1), so
+  ``compensation * measurement_m`` is the residual estimate and
+  ``compensation * measurement_m + applied_m()`` the pseudo-open-loop (POL) signal of the frame.
+
+``gains`` (n_modes,) are the base loop gains of the R-WFS modes and ``gains_b`` those of the
+B-WFS modes (``b_modes``), used where ``b_active``; controllers that tune them (optimized
+modal gains) or predict (a predictive controller) implement the same interface.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, Optional
+
+import numpy as np
+
+
+class Controller(ABC):
+    """Interface of a modal controller with a ``delay_frames`` delay line (module docstring)."""
+
+    def __init__(self, n_modes: int, delay_frames: int, gains: np.ndarray, gains_b: Optional[np.ndarray] = None,
+                 b_modes: Optional[slice] = None):
+        if delay_frames < 1:
+            raise ValueError(f"delay_frames={delay_frames}: must be >= 1")
+        self.n_modes = int(n_modes)
+        self.delay_frames = int(delay_frames)
+        self.gains = np.asarray(gains, dtype=np.float64).copy()
+        if self.gains.shape != (self.n_modes,):
+            raise ValueError(f"gains of shape {self.gains.shape} for {self.n_modes} modes")
+        self.b_modes = b_modes
+        self.gains_b = None if gains_b is None else np.asarray(gains_b, dtype=np.float64).copy()
+        if (self.gains_b is None) != (b_modes is None):
+            raise ValueError("gains_b and b_modes go together")
+        if b_modes is not None and self.gains_b.shape != (b_modes.stop - b_modes.start,):
+            raise ValueError(f"gains_b of shape {self.gains_b.shape} for modes {b_modes}")
+        self._ring = np.zeros((self.delay_frames, self.n_modes))   # commands waiting to be applied
+        self._k = 0                                                  # frames stepped
+
+    def applied_m(self) -> np.ndarray:
+        """The modal command [m OPD RMS] acting during the current frame (read-only view)."""
+        return self._ring[self._k % self.delay_frames]
+
+    def effective_gains(self, gain_scale: np.ndarray, b_active: bool,
+                        compensation: Optional[np.ndarray]) -> np.ndarray:
+        """Per-mode gain of this frame: ``((gains or gains_b) * gain_scale) * compensation``."""
+        g = self.gains * gain_scale
+        if b_active and self.b_modes is not None:
+            b = self.b_modes
+            g[b] = self.gains_b * gain_scale[b]
+        if compensation is not None:
+            g *= compensation
+        return g
+
+    def _push(self, command_m: np.ndarray) -> None:
+        """Enter this frame's command into the delay line (it acts ``delay_frames`` later)."""
+        self._ring[self._k % self.delay_frames] = command_m
+        self._k += 1
+
+    @abstractmethod
+    def state_m(self) -> np.ndarray:
+        """The latest command state [m OPD RMS] (what the LODM offload reads and moves)."""
+
+    @abstractmethod
+    def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool,
+             compensation: Optional[np.ndarray] = None) -> None:
+        """One frame (module docstring)."""
+
+    @abstractmethod
+    def reset(self) -> None:
+        """Flat command and empty delay line (a clean re-acquisition)."""
+
+
+class ModalIntegrator(Controller):
+    """The modal integrator of SPEC section 4: ``a <- (1 - leak) a + g * measurement``.
+
+    ``g`` is :meth:`Controller.effective_gains` (loop gain x sequencer ramp x optical-gain
+    compensation per mode); ``a`` enters the delay line every frame.
+    """
+
+    def __init__(self, n_modes: int, delay_frames: int, gains: np.ndarray, gains_b: Optional[np.ndarray] = None,
+                 b_modes: Optional[slice] = None, leak: float = 0.0):
+        super().__init__(n_modes, delay_frames, gains, gains_b, b_modes)
+        if not 0.0 <= leak < 1.0:
+            raise ValueError(f"leak={leak}: must be in [0, 1)")
+        self.leak = float(leak)
+        self._a = np.zeros(self.n_modes)
+
+    def state_m(self) -> np.ndarray:
+        return self._a
+
+    def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool,
+             compensation: Optional[np.ndarray] = None) -> None:
+        delta = self.effective_gains(gain_scale, b_active, compensation) * measurement_m
+        if self.leak:
+            self._a *= (1 - self.leak)
+        self._a += delta
+        self._push(self._a)
+
+    def reset(self) -> None:
+        self._a[:] = 0.0
+        self._ring[:] = 0.0
+
+
+def make_controller(cfg: Any, n_modes: int, b_modes: Optional[slice]) -> Controller:
+    """The controller of a run config (``xao.gain``, ``xao.bwfs.gain``, ``xao.leak``,
+    ``xao.delay_frames``); ``b_modes`` is the B-WFS mode range (None: no B-WFS)."""
+    x = cfg.xao
+    gains_b = None if b_modes is None else np.full(b_modes.stop - b_modes.start, float(x.bwfs.gain))
+    return ModalIntegrator(n_modes, int(x.delay_frames), np.full(n_modes, float(x.gain)), gains_b, b_modes,
+                           leak=float(x.leak))
