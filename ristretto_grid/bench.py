@@ -10,6 +10,16 @@ cache) first; ``calibration_s`` reports the compute time of the calibration arte
 basis + the R-WFS and B-WFS interaction matrices and reconstructors) as recorded when they
 were built, ``bootstrap_calibration_s`` that of the modulated bootstrap sensor's matrix,
 ``calibration_parts_s`` each part, and ``instrument_load_s`` the wall time of this build/load.
+
+Machine floor (``floor_ms``, measured in the same process, one thread): the frame's
+irreducible operations on this machine at this sampling - the R-WFS pyramid's forward and
+inverse 2-D FFTs of its focal-plane field (complex64, ``n_fft`` square), one read of the R-WFS
+loop reconstructor's bytes, and one PIAAN coupling of a flat phase. ``ms_per_frame / floor_ms``
+(``floor_ratio``) is a speed figure that holds across machines and days, where ms do not.
+
+``run_simulate_bench`` (``bench --run``) times a whole ``simulate`` of the config (default
+duration) instead and splits its wall time: calibration load, the modulated bootstrap frames,
+the optical-gain probes, statistics, PSF, the rest of the frames, and the record assembly.
 """
 from __future__ import annotations
 
@@ -49,11 +59,16 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
 
         out = loop.run(progress=start_clock)
         elapsed = time.perf_counter() - state["t"]
+        floor = machine_floor_ms(inst)
     timed = loop.n_frames - k0
     breakdown = {k: round(v, 4) for k, v in timer.breakdown_ms().items()}
+    ms = 1e3 * elapsed / timed
     return {
-        "ms_per_frame": round(1e3 * elapsed / timed, 4),
+        "ms_per_frame": round(ms, 4),
         "breakdown_ms": breakdown,
+        "floor_ms": round(floor["floor_ms"], 4),
+        "floor_parts_ms": {k: round(v, 4) for k, v in floor.items() if k != "floor_ms"},
+        "floor_ratio": round(ms / floor["floor_ms"], 3),
         "calibration_s": round(inst.calibration_s, 3),
         "bootstrap_calibration_s": round(inst.calibration_parts_s.get("bootstrap", 0.0), 3),
         "calibration_parts_s": {k: round(v, 3) for k, v in inst.calibration_parts_s.items()},
@@ -73,11 +88,110 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
     }
 
 
+def _best_ms(f, repeats: int = 7, number: int = 5) -> float:
+    """Minimum over ``repeats`` of the mean time [ms] of ``number`` calls of ``f``."""
+    f()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            f()
+        best = min(best, (time.perf_counter() - t0) / number)
+    return 1e3 * best
+
+
+def machine_floor_ms(inst: Any) -> Dict[str, float]:
+    """The frame's irreducible operations on this machine, one thread [ms] (module docstring)."""
+    import numpy as np
+    import scipy.fft as sfft
+
+    sensor = inst.rwfs.sensor
+    n = int(getattr(sensor, "n_fft", 3 * inst.pupil.n_px))
+    field = (np.random.default_rng(0).standard_normal((n, n)) + 0j).astype(np.complex64)
+    fft_ms = _best_ms(lambda: sfft.ifft2(sfft.fft2(field, workers=1), workers=1))
+    lm = inst.rwfs.loop_matrix
+    stored = lm._M if lm.dtype == "float32" else lm._Q
+    flat = stored.reshape(-1)
+    words = flat[: flat.size - flat.size % 4].view(np.int64)
+    read_ms = _best_ms(lambda: np.bitwise_or.reduce(words))
+    piaan_ms = 0.0
+    if inst.ifu is not None:
+        ph = np.zeros((inst.rows.n_science, inst.pupil.n_px ** 2), dtype=np.float32)
+        piaan_ms = _best_ms(lambda: inst.ifu.couple(ph))
+    return {"floor_ms": fft_ms + read_ms + piaan_ms, "pyramid_ffts": fft_ms, "reconstructor_read": read_ms,
+            "piaan_coupling": piaan_ms}
+
+
+def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
+    """Time a whole ``simulate`` of ``overrides`` (its default duration) and split its wall time."""
+    from .config import as_structured, compose, duration_s
+    from .control.loop import FrameTimer, Loop
+    from .instrument import Instrument
+    from .simulate import _threads_one
+
+    cfg_dc = compose(list(overrides or []))
+    cfg = as_structured(cfg_dc)
+    dur = duration_s(cfg_dc)
+    with _threads_one():
+        t0 = time.perf_counter()
+        inst = Instrument.build(cfg)
+        t1 = time.perf_counter()
+        timer = FrameTimer()
+        loop = Loop.from_config(inst, cfg, dur, timer=timer)
+        t2 = time.perf_counter()
+        out = loop.run()
+        t3 = time.perf_counter()
+        from . import record
+
+        rec_t0 = time.perf_counter()         # what simulate adds after the loop: the record
+        vals = {k: v for k, v in out.items() if not k.startswith("_")}
+        record.make_record({**vals, "status": "ok", "reason": ""}, list(cfg.piaan.wavelengths_m),
+                           coords={"time": out["_time"]})
+        record_s = time.perf_counter() - rec_t0
+        floor = machine_floor_ms(inst)
+    n = loop.n_frames
+    d = timer.details
+    mod_s = d.get("modulated_frames", 0.0)
+    loop_s = t3 - t2
+    split = {"calibration_load": t1 - t0, "loop_setup": t2 - t1, "bootstrap_frames": mod_s,
+             "optical_gain_probes": d.get("optical_gain_probes", 0.0), "statistics": d.get("statistics", 0.0),
+             "psf": d.get("psf", 0.0), "record": record_s}
+    split["other_frames"] = loop_s - mod_s - split["optical_gain_probes"] - split["statistics"] - split["psf"]
+    ms = 1e3 * loop_s / n
+    return {
+        "mode": "run", "duration_s": dur, "frames": n, "ms_per_frame": round(ms, 4),
+        "stored_ms_per_frame": round(float(out["ms_per_frame"]), 4),
+        "wall_s": round(t3 - t0 + record_s, 3),
+        "split_s": {k: round(v, 3) for k, v in split.items()},
+        "bootstrap_ms_per_frame": round(1e3 * mod_s / timer.n_modulated, 4) if timer.n_modulated else None,
+        "unmodulated_ms_per_frame": round(1e3 * (loop_s - mod_s) / max(n - timer.n_modulated, 1), 4),
+        "n_modulated_frames": timer.n_modulated,
+        "breakdown_ms": {k: round(v, 4) for k, v in timer.breakdown_ms().items()},
+        "floor_ms": round(floor["floor_ms"], 4), "floor_ratio": round(ms / floor["floor_ms"], 3),
+        "fidelity": cfg.fidelity.name, "rate_hz": float(cfg.xao.rate_hz), "threads": 1,
+        "machine": platform.processor() or platform.machine(),
+    }
+
+
+def format_run_bench(r: Dict[str, Any]) -> str:
+    lines = [f"fidelity={r['fidelity']}: a whole run of {r['duration_s']:g} s ({r['frames']} frames) on 1 thread",
+             f"  ms_per_frame   {r['ms_per_frame']:.3f} (stored in the record: {r['stored_ms_per_frame']:.3f}); "
+             f"{r['floor_ratio']:.2f} x the machine floor ({r['floor_ms']:.3f} ms)"]
+    if r["bootstrap_ms_per_frame"] is not None:
+        lines.append(f"  modulated bootstrap: {r['bootstrap_ms_per_frame']:.3f} ms per frame over "
+                     f"{r['n_modulated_frames']} frames; unmodulated {r['unmodulated_ms_per_frame']:.3f}")
+    lines.append(f"  wall {r['wall_s']:.1f} s, split [s]:")
+    for k, v in r["split_s"].items():
+        lines.append(f"    {k:<20s} {v:.3f}")
+    return "\n".join(lines)
+
+
 def format_bench(r: Dict[str, Any]) -> str:
     lines = [f"fidelity={r['fidelity']} ({r['pupil_px']} px, {r['n_modes']} modes, {r['n_wavelengths']} wavelengths), "
              f"{r['frames']} frames from t={r['timed_from_s']:g} s (steady state: B-WFS "
              f"{'on' if r['bwfs_on'] else 'off'}) on 1 thread",
-             f"  ms_per_frame   {r['ms_per_frame']:.3f}"]
+             f"  ms_per_frame   {r['ms_per_frame']:.3f} = {r['floor_ratio']:.2f} x the machine floor "
+             f"({r['floor_ms']:.3f} ms: pyramid FFTs, reconstructor read, PIAAN coupling)"]
     for k, v in sorted(r["breakdown_ms"].items(), key=lambda kv: -kv[1]):
         lines.append(f"    {k:<14s} {v:.3f} ms")
     lines.append(f"  calibration_s  {r['calibration_s']:.1f} s: KL + R-WFS + B-WFS (compute time when built; "

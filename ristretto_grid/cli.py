@@ -1,7 +1,7 @@
 """The ``ristretto-grid`` command line: thin, it parses, calls the library and prints.
 
     ristretto-grid simulate [overrides] [--out FILE] [--json]
-    ristretto-grid bench    [overrides] [--json] [--frames N]
+    ristretto-grid bench    [overrides] [--json] [--frames N] [--run]
     ristretto-grid sweep    [overrides] [--extend] [--no-progress]
     ristretto-grid status   STORE
     ristretto-grid show     STORE [--vs-fourier]
@@ -44,8 +44,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import run_bench, format_bench
+    from .bench import format_bench, format_run_bench, run_bench, run_simulate_bench
 
+    if args.run:
+        result = run_simulate_bench(args.overrides)
+        print(json.dumps(result) if args.json else format_run_bench(result))
+        return 0
     result = run_bench(args.overrides, n_frames=args.frames)
     print(json.dumps(result) if args.json else format_bench(result))
     return 0
@@ -80,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="milliseconds per closed-loop frame and its breakdown")
     b.add_argument("overrides", nargs="*")
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--frames", type=int, default=200, help="frames to time (after warm-up)")
+    b.add_argument("--frames", type=int, default=200, help="frames to time at least (from steady state)")
+    b.add_argument("--run", action="store_true",
+                   help="time a whole simulate of the default duration and split it (bootstrap, probes, ...)")
     b.set_defaults(func=_cmd_bench)
 
     w = sub.add_parser("sweep", help="run a grid of configurations into a Zarr store")

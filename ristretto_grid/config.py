@@ -155,9 +155,12 @@ class XaoConfig:
     gain: float = 1.0
     leak: float = 0.0                    # integrator leak per frame
     t_switch_s: float = 0.1              # R-WFS alone until then, then the B-WFS takes its modes
-    bootstrap_frames: int = 40           # gains ramped from bootstrap_gain_factor to 1 over these frames
-    bootstrap_gain_factor: float = 0.3
-    bootstrap_mode_fraction: float = 0.1 # controlled modes grow from this fraction to all over the ramp
+    # after closing (and after each hand-over to the unmodulated pyramid) the modal gains ramp from
+    # gain_ramp_start x gain to the gain over gain_ramp_frames frames; without a modulated
+    # bootstrap the number of controlled modes grows from gain_ramp_mode_fraction of them to all
+    gain_ramp_frames: int = 40
+    gain_ramp_start: float = 0.3
+    gain_ramp_mode_fraction: float = 0.1
     # Modulated bootstrap of an unmodulated pyramid R-WFS: for the first bootstrap_s the loop runs on
     # the same pyramid modulated at bootstrap_modulation_lod (first bootstrap_modes modes), then hands
     # over to the unmodulated sensor with its optical gains measured. 0 disables it.
@@ -452,6 +455,11 @@ def validate(cfg: Any) -> None:
     check("xao.offload_modes", x["offload_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_modes", x["bootstrap_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_s", x["bootstrap_s"] >= 0, "must be >= 0 s")
+    check("xao.gain_ramp_frames", x["gain_ramp_frames"] >= 1, "must be >= 1 frame")
+    check("xao.gain_ramp_start", 0 < x["gain_ramp_start"] <= 1, "a fraction of the gain in (0, 1]")
+    check("xao.gain_ramp_mode_fraction", 0 < x["gain_ramp_mode_fraction"] <= 1, "a fraction of the modes in (0, 1]")
+    check("xao.leak", 0 <= x["leak"] < 1, "per frame, in [0, 1)")
+    check("xao.bwfs.gain", x["bwfs"]["gain"] >= 0, "gain must be >= 0")
     check("xao.rwfs_min_optical_gain", 0 <= x["rwfs_min_optical_gain"] < 2, "dimensionless, 0 (off) to < 2")
     check("xao.optical_gain", x["optical_gain"] in ("none", "probes"),
           "one of probes (modal probes on the residual, control/optical_gain.py), none"

@@ -68,3 +68,88 @@ def test_vlt_pupil():
     # the 4 quadrants tile the pupil (spider pixels excepted)
     assert p.segments.sum() == pytest.approx(p.transmission.sum(), rel=2e-2)
     assert np.all(p.segments.sum(axis=0) <= p.transmission + 1e-9)
+
+
+# ------------------------------------------------------------------ one home for every default (issue 11)
+def test_constructor_defaults_are_the_schemas():
+    """The schema is the only place defaults live: the physics classes' keyword defaults are
+    read from it (a changed schema default changes them too)."""
+    from ristretto_grid.config import DetectorConfig, DMConfig
+    from ristretto_grid.optics.dm import HODM, LODM
+    from ristretto_grid.wfs.detector import Detector
+
+    d, s = Detector(1e5, 1e-3, enabled=False), DetectorConfig()
+    assert (d.duty_cycle, d.excess_noise_factor, d.read_noise_e, d.excess_model) == (
+        s.duty_cycle, s.excess_noise_factor, s.read_noise_e, s.excess_model) == (0.8, 1.3, 0.3, "scaled_poisson")
+    p, dm = make_pupil(32), DMConfig()
+    h = HODM(p, n_across=9)
+    assert (h.coupling, h.stroke_m, h.min_illumination) == (dm.hodm_coupling, dm.hodm_stroke_m,
+                                                           dm.hodm_min_illumination)
+    lo = LODM(p)
+    assert (lo.coupling, lo.stroke_m, lo.rise_time_s) == (dm.lodm_coupling, dm.lodm_stroke_m, dm.lodm_rise_time_s)
+
+
+def test_paranal_profile_written_once_in_conf():
+    """paranal9 interpolates the winds of the 10-layer profile: its wind_reference is exactly
+    the paranal10 layers, both from conf/atmosphere_profile/paranal10.yaml."""
+    a10 = compose(["atmosphere=paranal10"]).atmosphere
+    a9 = compose(["atmosphere=paranal9"]).atmosphere
+    for k in ("heights_m", "fractions", "speeds_mps", "directions_deg"):
+        assert list(a9.wind_reference[k]) == list(a10[k])
+    with pytest.raises(ConfigError, match="wind_reference"):
+        compose(["atmosphere=paranal10", "atmosphere.speeds_mps=null"])
+
+
+@pytest.mark.parametrize("sensor,kind,key,value", [
+    ("rwfs", "zernike", "phase_shift_rad", 1.5707963267948966),   # a pi/2 Zernike R-WFS
+    ("bwfs", "pyramid", "sides", 4),                                # a 4-sided pyramid B-WFS
+])
+def test_every_wfs_type_reads_its_fields_in_both_models(sensor, kind, key, value):
+    """Either sensor can be either type: the e2e sensor and the Fourier model read the same
+    configured optics (no silent pi/8 / 3 sides in one model and pi/2 / 4 in the other)."""
+    from ristretto_grid.config import as_structured
+    from ristretto_grid.fourier.model import FourierModel
+    from ristretto_grid.wfs.factory import make_wfs
+
+    over = [f"xao.{sensor}.type={kind}", f"xao.{sensor}.{key}={value}"]
+    cfg = as_structured(compose(over))
+    wc = getattr(cfg.xao, sensor)
+    w = make_wfs(wc, make_pupil(32), 16, 3)
+    assert getattr(w, key) == pytest.approx(value)
+    fm = FourierModel(compose(over + ["piaan.enabled=false"]))
+    wm = fm.wfs_r if sensor == "rwfs" else fm.wfs_b
+    assert wm.kind == kind
+    if key == "sides":
+        assert wm.sides == value
+    else:                         # the Fourier model's Zernike sensitivity at the configured shift
+        from ristretto_grid.fourier.model import _zernike_s2
+        assert wm.zernike_sensitivity2 == pytest.approx(_zernike_s2(fm.n_px, value, wc.dot_diameter_lod))
+
+
+@pytest.mark.parametrize("override,needle", [
+    (["xao.optical_gain=convolutional"], "old name of probes"),
+    (["xao.bwfs.type=pyramid", "xao.bwfs.sides=5"], "xao.bwfs.sides"),
+    (["xao.rwfs.type=zernike", "xao.rwfs.phase_shift_rad=4"], "xao.rwfs.phase_shift_rad"),
+    (["xao.leak=1.5"], "xao.leak"),
+    (["xao.gain_ramp_start=0"], "xao.gain_ramp_start"),
+])
+def test_validate_names_the_key(override, needle):
+    with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
+        compose(override)
+
+
+def test_simulate_returns_exceptions_as_failed_records(monkeypatch):
+    """A run's own exception is its record: status failed, the type and message in reason."""
+    from ristretto_grid import simulate as S
+    from ristretto_grid.instrument import Instrument
+
+    def boom(*a, **k):
+        raise RuntimeError("calibration exploded")
+
+    monkeypatch.setattr(Instrument, "build", classmethod(lambda cls, *a, **k: boom()))
+    ds = S.simulate(compose(["duration_s=0.01"]))
+    assert str(ds.status.values) == "failed"
+    assert "RuntimeError: calibration exploded" in str(ds.reason.values)
+    assert np.isnan(float(ds.wfe_nm))
+    with pytest.raises(ConfigError):              # configuration errors still raise, before any work
+        S.simulate({**to_plain(compose([])), "airmass": 0.5})

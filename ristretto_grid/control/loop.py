@@ -24,8 +24,8 @@ One time step is one loop frame at ``xao.rate_hz``. In frame k:
 Every 1/offload_rate_hz the HODM's first ``offload_modes`` KL modes are offloaded to the LODM
 (its least-squares fit of those modes, times ``offload_gain``); the fast loop then releases them.
 
-Bootstrap from open loop: the modal gains ramp linearly from ``bootstrap_gain_factor`` to 1
-over ``bootstrap_frames`` frames, and optical gains are first measured once the residual has
+Bootstrap from open loop: the modal gains ramp linearly from ``gain_ramp_start`` to 1
+over ``gain_ramp_frames`` frames, and optical gains are first measured once the residual has
 come down (after the ramp), so the unmodulated pyramid closes from its non-linear regime on
 low gains. An unmodulated pyramid R-WFS first runs for ``bootstrap_s`` on the same pyramid
 modulated at ``bootstrap_modulation_lod``, on its first ``bootstrap_modes`` modes (default: all
@@ -91,13 +91,26 @@ RAD_PER_M_1600 = 2 * np.pi / 1600e-9
 
 @dataclass
 class FrameTimer:
-    """Accumulated wall time per part of the frame [s] (keys of SPEC section 10)."""
+    """Accumulated wall time per part of the frame [s].
+
+    ``parts`` has the keys of SPEC section 10 (atmosphere, dm, rwfs, bwfs, reconstruction,
+    control, piaan) and sums to the frame; ``details`` splits some of them further (they overlap
+    the parts): ``optical_gain_probes`` (the gates' and the periodic optical-gain probes, in
+    control), ``statistics`` and ``psf`` (the accumulators, in control), and
+    ``modulated_frames`` (the whole frames run on the modulated bootstrap sensor, with their
+    count in ``n_modulated``).
+    """
 
     parts: Dict[str, float] = field(default_factory=dict)
+    details: Dict[str, float] = field(default_factory=dict)
     frames: int = 0
+    n_modulated: int = 0
 
     def add(self, name: str, dt: float) -> None:
         self.parts[name] = self.parts.get(name, 0.0) + dt
+
+    def add_detail(self, name: str, dt: float) -> None:
+        self.details[name] = self.details.get(name, 0.0) + dt
 
     def breakdown_ms(self) -> Dict[str, float]:
         n = max(self.frames, 1)
@@ -295,9 +308,8 @@ class Loop:
         self._m_r = np.zeros(inst.n_modes, dtype=np.float32)
         dms = inst.new_dm_stack()
         stats = ResidualStatistics(inst, s.rate_hz, self.n_frames)
-        accumulators = [stats, PsfAccumulator(inst, s.rate_hz)]
-        if inst.ifu is not None:
-            accumulators.append(CouplingAccumulator(inst, s.piaan_decimation))
+        psf = PsfAccumulator(inst, s.rate_hz)
+        couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
         t_wall0 = pc()
         for k in range(self.n_frames):
             T, t = self.timer, k * self.dt
@@ -313,15 +325,18 @@ class Loop:
             t1 = pc(); T.add("atmosphere", t1 - t0)
             dm_opd, n_clip = dms.opd_m(ctrl.applied_m(), self.dt)  # 2. DMs: the command of frame k - d
             np.subtract(atm_opd, dm_opd[None, :], out=res)
-            T.add("dm", pc() - t1)
+            t2 = pc(); T.add("dm", t2 - t1)
             plan = seq.plan(k, *self._gates(res))                   # 3. sensors -> controller
+            t3 = pc(); T.add("control", t3 - t2); T.add_detail("optical_gain_probes", t3 - t2)
             self._sense(plan, res)
             t5 = pc()
             ctrl.step(self._meas, self._scale, plan.b_active, self._comp)
             if s.offload_every and k % s.offload_every == s.offload_every - 1:
                 dms.offload(ctrl.state_m(), s.offload_gain)
             if self.og.rwfs is not None and plan.update_optical_gains:
+                t_og = pc()
                 self.og.update(res, rows)
+                T.add_detail("optical_gain_probes", pc() - t_og)
             t6 = pc(); T.add("control", t6 - t5)
             r0 = res[rows.rwfs].astype(np.float64)                  # 4. residual -> sequence, statistics
             mean0 = float(w64 @ r0)
@@ -332,20 +347,25 @@ class Loop:
             if event is FrameEvent.RELOCK:
                 ctrl.reset()                                        # HODM flat (the LODM keeps its shape)
             frame = Frame(k, t, res, atm_opd, var0, n_clip, plan.averaging)
-            for acc in accumulators[:2]:
-                acc.add(frame)
-            t7 = pc(); T.add("control", t7 - t6)                   # residual statistics count as control
-            for acc in accumulators[2:]:                            # 5. PIAAN couplings
-                acc.add(frame)
-            T.add("piaan", pc() - t7)
+            stats.add(frame)
+            t_psf = pc(); T.add_detail("statistics", t_psf - t6)
+            psf.add(frame)
+            t7 = pc(); T.add("control", t7 - t6); T.add_detail("psf", t7 - t_psf)   # statistics count as control
+            if couplings is not None:                               # 5. PIAAN couplings
+                couplings.add(frame)
+            t8 = pc(); T.add("piaan", t8 - t7)
             T.frames += 1
+            if plan.modulated:
+                T.n_modulated += 1
+                T.add_detail("modulated_frames", t8 - t0)
             if progress is not None:
                 progress(k + 1, self.n_frames)
         wall = pc() - t_wall0
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
         out: Dict[str, Any] = {}
-        for acc in accumulators:
-            out.update(acc.result())
+        for acc in (stats, psf, couplings):
+            if acc is not None:
+                out.update(acc.result())
         out.update({"n_relocks": seq.n_relocks, "t_bwfs_switch_s": seq.t_bwfs_switch_s,
                     "rwfs_modulated_fraction": seq.modulated_fraction, "t_end_s": self.n_frames * self.dt,
                     "t_converged_s": seq.timing.conv_s, "ms_per_frame": 1e3 * wall / self.n_frames,

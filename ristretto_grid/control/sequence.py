@@ -10,7 +10,8 @@ happen.
 
 The sequence (SPEC section 4 and control/loop.py's docstring for the measurements behind it):
 
-1. **Modulated bootstrap** (an unmodulated pyramid R-WFS only, ``bootstrap_frames`` > 0):
+1. **Modulated bootstrap** (an unmodulated pyramid R-WFS only, ``bootstrap_frames`` > 0,
+   from ``xao.bootstrap_s``):
    frames ``[boot_start, boot_end)`` read the same pyramid modulated at
    ``xao.bootstrap_modulation_lod``; its modes' gains ramp from ``ramp_factor`` to 1 over
    the first third of the bootstrap.
@@ -82,8 +83,8 @@ class SequenceTiming:
         settle = int(round(0.02 * rate))
         conv_s = averaging_start_s(cfg, duration_s)
         return cls(n_frames=n_frames, n_modes=int(n_modes), bootstrap_frames=boot,
-                   ramp_frames=max(1, int(x.bootstrap_frames)), ramp_factor=float(x.bootstrap_gain_factor),
-                   ramp_mode_fraction=float(x.bootstrap_mode_fraction),
+                   ramp_frames=max(1, int(x.gain_ramp_frames)), ramp_factor=float(x.gain_ramp_start),
+                   ramp_mode_fraction=float(x.gain_ramp_mode_fraction),
                    switch_frame=int(round(x.t_switch_s * rate)) if use_b else n_frames + 1,
                    og_update_frames=frames(x.optical_gain_update_s), grace_frames=boot + settle,
                    settle_frames=settle, divergence_rad=float(x.divergence_rad_1600),
@@ -96,7 +97,7 @@ def averaging_start_s(cfg: Any, duration_s: float) -> float:
     """Start of the averaging window of the long-exposure quantities [s]: t_switch + 20 ms when
     the B-WFS is used (20 ms + the gain ramp otherwise), capped at half the run duration."""
     x = cfg.xao
-    ramp_s = x.bootstrap_frames / x.rate_hz
+    ramp_s = x.gain_ramp_frames / x.rate_hz
     t = (x.t_switch_s + 0.02) if (x.bwfs.enabled and x.t_switch_s < duration_s) else (0.02 + ramp_s)
     return min(t, 0.5 * duration_s)
 
