@@ -71,6 +71,9 @@ class AtmosphereConfig:
     co2_ppm: float = 450.0
     parallactic_angle_deg: float = 0.0   # direction of the DAR pupil shift in the pupil plane
     chromatic_shift: bool = True          # per-wavelength layer footprints (DAR)
+    # the OPD of each wavelength scales with the air refractivity n(lambda) - 1 (Ciddor, site
+    # conditions) relative to 500 nm, where r0 is defined; false: the same OPD at every wavelength
+    index_chromatism: bool = True
     density_weighted_height: bool = True  # H_eff(h) = int_0^h rho/rho0, else h
     subpixel: str = "oversampled"         # sub-pixel translation: oversampled (x4 screens + bilinear) | bilinear
 
@@ -226,7 +229,26 @@ class PiaanConfig:
 
 @dataclass
 class NoiseConfig:
-    enabled: bool = True
+    """Photon, excess and read noise of the WFS detectors (SPEC section 3)."""
+    enabled: bool = True     # all sensors (false: none, whatever the per-sensor switches say)
+    rwfs: bool = True        # the R-WFS (and its modulated bootstrap sensor)
+    bwfs: bool = True        # the B-WFS
+
+
+@dataclass
+class AblationConfig:
+    """Error-budget switches of the end-to-end model (README "Ablations"; each removes one term).
+
+    ``ideal_sensor``: every sensor's measurement is the modal projection of the residual OPD at
+    its own wavelength row (no WFS optics: no non-linearity, no optical gain, no aliasing; the
+    optical-gain compensation is off); ``ideal_sensor_noise`` adds to it Gaussian noise of the
+    real sensor's calibrated per-mode variance (detector and reconstructor, on a flat wavefront).
+    ``lag_free``: the command computed from a frame's measurement acts on that same frame (no
+    servo lag; the integrator's own response remains).
+    """
+    ideal_sensor: bool = False
+    ideal_sensor_noise: bool = False
+    lag_free: bool = False
 
 
 @dataclass
@@ -284,6 +306,7 @@ class RunConfig:
     dm: DMConfig = field(default_factory=DMConfig)
     piaan: PiaanConfig = field(default_factory=PiaanConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    ablation: AblationConfig = field(default_factory=AblationConfig)
     airmass: float = 1.0
     duration_s: Optional[float] = None   # null: the fidelity's default
     seed: int = 1
@@ -483,6 +506,9 @@ def validate(cfg: Any) -> None:
     if c.get("duration_s") is not None:
         check("duration_s", c["duration_s"] > 0, "must be > 0 s")
     check("model", c["model"] in ("e2e", "fourier"), "one of e2e, fourier")
+    ab = c["ablation"]
+    check("ablation.ideal_sensor_noise", ab["ideal_sensor"] or not ab["ideal_sensor_noise"],
+          "needs ablation.ideal_sensor=true (the noise of the ideal sensor)")
     if errs:
         raise ConfigError("bad configuration: " + "; ".join(errs))
 

@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 def _err(msg: str) -> int:
     print(f"ristretto-grid: {msg}", file=sys.stderr)
@@ -17,7 +19,7 @@ def _err(msg: str) -> int:
 
 
 def add_parsers(sub: Any) -> None:
-    """Add the three subcommands to the CLI's subparsers."""
+    """Add the subcommands plot, compare, bless and budget to the CLI's subparsers."""
     pl = sub.add_parser("plot", help="PNG figures of a results store")
     pl.add_argument("store")
     pl.add_argument("--out", help="folder for the PNGs (default: <store>-figures beside the store)")
@@ -47,6 +49,14 @@ def add_parsers(sub: Any) -> None:
     bl.add_argument("--message", "-m", default="", help="why this store becomes the baseline")
     bl.add_argument("--allow-incomplete", action="store_true", help="bless even with runs not done")
     bl.set_defaults(func=bless_main)
+
+    bu = sub.add_parser("budget", help="error budget of one configuration: its ablation set as a small sweep")
+    bu.add_argument("overrides", nargs="*", help="Hydra overrides of the configuration (and store=, cluster.*, "
+                    "seed=1,2,3 for the seeds)")
+    bu.add_argument("--out", help="folder for budget.md, budget.png, budget.json (default <store>-budget)")
+    bu.add_argument("--no-fourier", action="store_true", help="leave out the Fourier model's terms")
+    bu.add_argument("--no-progress", action="store_true")
+    bu.set_defaults(func=budget_main)
 
 
 def plot_main(args: argparse.Namespace) -> int:
@@ -109,3 +119,39 @@ def bless_main(args: argparse.Namespace) -> int:
               f"{SIZE_LIMIT_BYTES / 2**20:.0f} MiB a committed baseline should stay under", file=sys.stderr)
     print(f"commit {prov['path']} and {Path(prov['path']).with_suffix('.json')}")
     return 0
+
+
+def budget_main(args: argparse.Namespace) -> int:
+    """``ristretto-grid budget [overrides]``: run the ablation set of one configuration
+    (conf/grid/budget.yaml) on the cluster, then print and plot its error budget."""
+    import json
+    from pathlib import Path
+
+    from ..grid.sweeper import Sweep
+    from ..grid.store import open_store
+    from . import budget as B
+
+    overrides = [o for o in (args.overrides or []) if not o.startswith("grid=")]
+    sw = Sweep(["grid=budget", *overrides], extend=True)        # every point composed and validated
+    full = next(p for p in sw.plan.points if B.variant_names_of_config(p.config) == "full")
+    print(f"budget: {len(sw.plan.points)} runs (10 variants x seeds) -> {sw.store_path}", flush=True)
+    res = sw.run(progress=not args.no_progress and sys.stderr.isatty(),
+                 log=lambda s: print(s, file=sys.stderr, flush=True))
+    ds = open_store(res.store)
+    ids = {p.run_id for p in sw.plan.points}
+    keep = [i for i, r in enumerate(np.asarray(ds["run"].values).tolist()) if str(r) in ids]
+    b = B.budget(ds.isel(run=keep))
+    if not args.no_fourier:
+        b.fourier = B.fourier_terms(full.config)
+    text = B.budget_text(b)
+    print(text)
+    out = Path(args.out) if args.out else Path(str(res.store).rstrip("/") + "-budget")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "budget.md").write_text(text + "\n")
+    fig = B.budget_figure(b)
+    fig.savefig(out / "budget.png", dpi=120)
+    summary = {t: {m: [float(x) for x in np.atleast_1d(s.mean)] for m, s in d.items()} for t, d in b.terms.items()}
+    (out / "budget.json").write_text(json.dumps({"seeds": b.seeds, "terms": summary,
+                                                 "missing": b.missing}, indent=1))
+    print(f"budget written to {out}/ (budget.md, budget.png, budget.json)")
+    return 0 if not b.missing else 1

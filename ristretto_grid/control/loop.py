@@ -139,15 +139,16 @@ class Detectors:
         from ..wfs.detector import Detector
 
         ss_r, ss_b, ss_0 = np.random.SeedSequence(int(cfg.seed), spawn_key=(7919,)).spawn(3)
-        noise, x = bool(cfg.noise.enabled), cfg.xao
+        n, x = cfg.noise, cfg.xao
+        noise_r, noise_b = bool(n.enabled and n.rwfs), bool(n.enabled and n.bwfs)
 
-        def det(wc: Any, ch: Any, ss: Any) -> Any:
+        def det(wc: Any, ch: Any, ss: Any, noise: bool) -> Any:
             return Detector.from_config(wc.detector, frame_s, np.random.default_rng(ss), noise,
                                         pixels=ch.sensor.valid_index)
 
-        return cls(rwfs=det(x.rwfs, inst.rwfs, ss_r),
-                   bwfs=det(x.bwfs, inst.bwfs, ss_b) if inst.bwfs is not None else None,
-                   bootstrap=det(x.rwfs, inst.bootstrap, ss_0) if inst.bootstrap is not None else None)
+        return cls(rwfs=det(x.rwfs, inst.rwfs, ss_r, noise_r),
+                   bwfs=det(x.bwfs, inst.bwfs, ss_b, noise_b) if inst.bwfs is not None else None,
+                   bootstrap=det(x.rwfs, inst.bootstrap, ss_0, noise_r) if inst.bootstrap is not None else None)
 
 
 @dataclass
@@ -167,7 +168,7 @@ class OpticalGains:
         from .optical_gain import OpticalGainTracker
 
         x = cfg.xao
-        if x.optical_gain == "none":
+        if x.optical_gain == "none" or cfg.ablation.ideal_sensor:   # an ideal sensor has optical gain 1
             return cls()
 
         def tracker(ch: Any) -> Any:
@@ -193,13 +194,34 @@ class LoopSettings:
     offload_every: int             # frames between LODM offloads (0: no LODM)
     offload_gain: float
     piaan_decimation: int
+    lag_free: bool = False         # ablation: a frame's command acts on that same frame
 
     @classmethod
     def from_config(cls, cfg: Any, inst: Any) -> "LoopSettings":
         x = cfg.xao
         rate = float(x.rate_hz)
         return cls(rate_hz=rate, offload_every=max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0,
-                   offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation))
+                   offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
+                   lag_free=bool(cfg.ablation.lag_free))
+
+
+def ideal_sensors(cfg: Any, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
+    """The ideal sensors of ``ablation.ideal_sensor`` by channel name (empty when off)."""
+    from ..wfs.ideal import IdealSensor, calibrated_noise_rms_m
+
+    if not cfg.ablation.ideal_sensor:
+        return {}
+    ss_cal, ss_run = np.random.SeedSequence(int(cfg.seed), spawn_key=(7920,)).spawn(2)
+    rng_cal, rng_run = np.random.default_rng(ss_cal), np.random.default_rng(ss_run)
+    dtype = str(cfg.fidelity.reconstructor_dtype)
+    out = {}
+    for ch, det in ((inst.rwfs, detectors.rwfs), (inst.bwfs, detectors.bwfs), (inst.bootstrap, detectors.bootstrap)):
+        if ch is None:
+            continue
+        noisy = bool(cfg.ablation.ideal_sensor_noise and det is not None and det.enabled)
+        sigma = calibrated_noise_rms_m(ch, det, rng_cal) if noisy else None
+        out[ch.name] = IdealSensor(inst, ch, dtype, sigma, rng_run if noisy else None)
+    return out
 
 
 class Loop:
@@ -215,10 +237,12 @@ class Loop:
 
     def __init__(self, inst: Any, settings: LoopSettings, sequencer: AcquisitionSequencer, atmosphere: Any,
                  detectors: Detectors, controller: Controller, optical_gains: OpticalGains,
-                 disturbances: Sequence[Any] = (), timer: Optional[FrameTimer] = None):
+                 disturbances: Sequence[Any] = (), timer: Optional[FrameTimer] = None,
+                 ideal: Optional[Dict[str, Any]] = None):
         self.inst, self.settings, self.seq = inst, settings, sequencer
         self.atm, self.det, self.ctrl, self.og = atmosphere, detectors, controller, optical_gains
         self.disturbances = list(disturbances)
+        self.ideal = ideal or {}               # ablation: ideal sensors by channel name
         self.timer = timer or FrameTimer()
         self.n_frames = sequencer.timing.n_frames
         self.dt = 1.0 / settings.rate_hz
@@ -240,7 +264,7 @@ class Loop:
         if controller is None:
             controller = make_controller(cfg, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
         return cls(inst, settings, AcquisitionSequencer(timing), atmosphere, detectors, controller,
-                   OpticalGains.from_config(cfg, inst), disturbances, timer)
+                   OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors))
 
     # ------------------------------------------------------------------ one frame's parts
     def _gates(self, res: np.ndarray):
@@ -263,6 +287,10 @@ class Loop:
         """One sensor: image of its residual row -> detector -> signal -> modal estimate."""
         T, pc = self.timer, time.perf_counter
         t0 = pc()
+        if self.ideal:                         # ablation: the modal projection (+ calibrated noise)
+            m = self.ideal[channel.name].measure(res[channel.row])
+            T.add(part, pc() - t0)
+            return m
         s = channel.sensor.signal(detector.read(channel.sensor.image(res[channel.row], windows_only=True)))
         t1 = pc(); T.add(part, t1 - t0)
         m = channel.loop_matrix.matvec(s, start=skip, out=out)
@@ -307,6 +335,7 @@ class Loop:
         self._meas, self._scale, self._comp = np.zeros(inst.n_modes), np.zeros(inst.n_modes), np.ones(inst.n_modes)
         self._m_r = np.zeros(inst.n_modes, dtype=np.float32)
         dms = inst.new_dm_stack()
+        last_dm = np.zeros(N, dtype=np.float32)                    # lag-free ablation: the DM shape of k - 1
         stats = ResidualStatistics(inst, s.rate_hz, self.n_frames)
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
@@ -323,7 +352,10 @@ class Loop:
                         atm_opd = turb
                     atm_opd += extra[None, :]
             t1 = pc(); T.add("atmosphere", t1 - t0)
-            dm_opd, n_clip = dms.opd_m(ctrl.applied_m(), self.dt)  # 2. DMs: the command of frame k - d
+            if s.lag_free:                                          # 2. DMs: the command of frame k - d
+                dm_opd, n_clip = last_dm, 0                         #    (lag-free: sense on the last shape)
+            else:
+                dm_opd, n_clip = dms.opd_m(ctrl.applied_m(), self.dt)
             np.subtract(atm_opd, dm_opd[None, :], out=res)
             t2 = pc(); T.add("dm", t2 - t1)
             plan = seq.plan(k, *self._gates(res))                   # 3. sensors -> controller
@@ -331,6 +363,10 @@ class Loop:
             self._sense(plan, res)
             t5 = pc()
             ctrl.step(self._meas, self._scale, plan.b_active, self._comp)
+            if s.lag_free:                                          # ablation: this command, this frame
+                dm_opd, n_clip = dms.opd_m(ctrl.state_m(), self.dt)
+                np.copyto(last_dm, dm_opd)
+                np.subtract(atm_opd, dm_opd[None, :], out=res)
             if s.offload_every and k % s.offload_every == s.offload_every - 1:
                 dms.offload(ctrl.state_m(), s.offload_gain)
             if self.og.rwfs is not None and plan.update_optical_gains:

@@ -398,6 +398,9 @@ class Atmosphere:
         Screen grid refinement for "oversampled" (default 4).
     enabled : bool
         False: no screens, zero OPD.
+    index_chromatism : bool
+        True: row w is the OPD times ``(n(lambda_w) - 1) / (n(500 nm) - 1)`` (Ciddor at ``site``;
+        r0 is defined at 500 nm); False: the same (achromatic) OPD at every wavelength.
     max_screen_bytes : float
         Refuse (MemoryError) to build screens larger than this (long runs at fine sampling).
     """
@@ -407,7 +410,7 @@ class Atmosphere:
                  reference_wavelength_m: float = 1600e-9, parallactic_angle_rad: float = 0.0,
                  chromatic_shift: bool = True, site: refraction.Site = refraction.PARANAL,
                  density_weighted: bool = True, subpixel: str = "oversampled", oversampling: int = 4,
-                 enabled: bool = True, max_screen_bytes: float = 4e9):
+                 enabled: bool = True, max_screen_bytes: float = 4e9, index_chromatism: bool = False):
         if duration_s <= 0:
             raise ValueError("duration_s must be > 0")
         if airmass < 1.0:
@@ -441,6 +444,12 @@ class Atmosphere:
             raise ValueError("oversampling must be >= 1")
         self.enabled = bool(enabled)
         self.fine_pixel_m = self.pixel_m / self.oversampling
+        self.index_chromatism = bool(index_chromatism)
+        refr = np.array([float(site.index(w)) - 1.0 for w in self.wavelengths_m])
+        #: OPD scale of each wavelength row: (n - 1) / (n(500 nm) - 1), or 1
+        self.index_ratio = (refr / (float(site.index(R0_WAVELENGTH_M)) - 1.0) if self.index_chromatism
+                            else np.ones_like(refr))
+        self._index_ratio32 = self.index_ratio.astype(np.float32)[:, None]
 
         nl, nw = layers.n_layers, self.wavelengths_m.size
         # DAR: signed shift along the parallactic direction, (n_layers, n_wavelengths) [m]
@@ -565,7 +574,8 @@ class Atmosphere:
         """OPD [m] at time t [s] for each wavelength: float32 (n_wavelengths, n_px * n_px).
 
         Row w is the sum over layers of the screen seen at wavelength w's DAR footprint
-        (pupil pixel order of ``pupil.grid``: x fastest).  Phase = 2 pi OPD / lambda.
+        (pupil pixel order of ``pupil.grid``: x fastest), times ``index_ratio[w]`` with
+        ``index_chromatism``.  Phase = 2 pi OPD / lambda.
         """
         n2 = self.n_px * self.n_px
         if out is None:
@@ -579,6 +589,8 @@ class Atmosphere:
             return out
         _accumulate_layers(self._data, self._bases, self._plane_ny, self._plane_nx, self.oversampling,
                            self.fine_offsets(t_s), self.n_px, out)
+        if self.index_chromatism:
+            out *= self._index_ratio32
         return out
 
     def fine_screen(self, layer: int) -> np.ndarray:
@@ -614,7 +626,7 @@ class Atmosphere:
             parallactic_angle_rad=np.deg2rad(float(a.parallactic_angle_deg)),
             chromatic_shift=bool(a.chromatic_shift), site=site,
             density_weighted=bool(a.density_weighted_height),
-            subpixel=str(a.subpixel), enabled=bool(a.enabled))
+            subpixel=str(a.subpixel), enabled=bool(a.enabled), index_chromatism=bool(a.index_chromatism))
         kwargs.update(overrides)
         return cls(pupil, prof, r0_m(float(cond.seeing_arcsec)), wavelengths_m, float(duration_s), **kwargs)
 

@@ -1,0 +1,288 @@
+"""Error budget of one configuration from its ablation set (``ristretto-grid budget``).
+
+The ablation set is ``conf/grid/budget.yaml``: the configuration itself (``full``) and one
+variant per switch of the end-to-end model (README "Error budget"), each over the same seeds.
+A term's contribution is attributed **by removal**: ``full - variant`` with only that term
+switched off, paired seed by seed (same phase screens and noise streams), as mean and standard
+error over the seeds. For rho_star the differences are linear (coupled powers add, to first
+order); for the residual WFE they are in quadrature, ``sign(d) sqrt(|full^2 - variant^2|)``.
+
+Terms interact (the servo lag and the noise share the loop gain; an ideal sensor also removes
+the optical-gain loss that amplifies noise; the B-WFS noise enters modes the R-WFS would
+otherwise sense), so the parts need not sum to ``full - floor``: the budget prints the sum of
+the parts and the total beside each other, and the ``floor`` variant (all switches off: ideal
+noiseless sensor, no lag, no DAR, no chromatism) is what the DM and the modal basis leave
+(fitting and the PIAAN's own leak).
+
+Beside it, the Fourier model's terms of the same configuration (``fourier/``, its
+``wfe_term_nm``): fitting, aliasing, servo_lag, noise, dar, chromatism.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+
+#: The switches of the ablation set and the value of each in every variant (conf/grid/budget.yaml).
+KEYS = ("noise.rwfs", "noise.bwfs", "atmosphere.chromatic_shift", "atmosphere.index_chromatism",
+        "ablation.ideal_sensor", "ablation.ideal_sensor_noise", "ablation.lag_free")
+_FULL = dict(zip(KEYS, (True, True, True, True, False, False, False)))
+VARIANTS: Dict[str, Dict[str, bool]] = {
+    "full": dict(_FULL),
+    "no_noise_rwfs": {**_FULL, "noise.rwfs": False},
+    "no_noise_bwfs": {**_FULL, "noise.bwfs": False},
+    "no_noise": {**_FULL, "noise.rwfs": False, "noise.bwfs": False},
+    "no_dar": {**_FULL, "atmosphere.chromatic_shift": False},
+    "no_chromatism": {**_FULL, "atmosphere.index_chromatism": False},
+    "ideal_sensor": {**_FULL, "ablation.ideal_sensor": True, "ablation.ideal_sensor_noise": True},
+    "ideal_sensor_no_noise": {**_FULL, "noise.rwfs": False, "noise.bwfs": False, "ablation.ideal_sensor": True},
+    "lag_free": {**_FULL, "ablation.lag_free": True},
+    "floor": {"noise.rwfs": False, "noise.bwfs": False, "atmosphere.chromatic_shift": False,
+              "atmosphere.index_chromatism": False, "ablation.ideal_sensor": True,
+              "ablation.ideal_sensor_noise": False, "ablation.lag_free": True},
+}
+#: (term, the variant that removes it, what it is)
+TERMS = (
+    ("noise_rwfs", "no_noise_rwfs", "photon + excess + read noise of the R-WFS"),
+    ("noise_bwfs", "no_noise_bwfs", "photon + excess + read noise of the B-WFS"),
+    ("noise", "no_noise", "noise of both sensors"),
+    ("dar", "no_dar", "chromatic pupil shift between sensing and science (DAR footprints)"),
+    ("chromatism", "no_chromatism", "science-band chromatism of the air index"),
+    ("sensor", "ideal_sensor", "WFS non-linearity, optical gain, aliasing (ideal sensor with the same noise)"),
+    ("servo_lag", "lag_free", "loop delay (lag-free loop)"),
+)
+#: The Fourier model's term closest to each e2e term.
+FOURIER_TERM = {"noise": "noise", "dar": "dar", "chromatism": "chromatism", "sensor": "aliasing",
+                "servo_lag": "servo_lag", "floor": "fitting"}
+
+
+def _truth(v: Any) -> Optional[bool]:
+    s = str(v).strip().lower()
+    return True if s in ("true", "1", "1.0") else False if s in ("false", "0", "0.0") else None
+
+
+def variant_names(ds: Any) -> List[Optional[str]]:
+    """The budget variant of every run of ``ds`` (None: not one of VARIANTS)."""
+    from ..grid.expand import coord_name
+
+    n = ds.sizes["run"]
+    cols = {}
+    for k in KEYS:
+        c = coord_name(k)
+        cols[k] = [_truth(v) for v in np.asarray(ds[c].values).tolist()] if c in ds.coords else [_FULL[k]] * n
+    out: List[Optional[str]] = []
+    for i in range(n):
+        got = {k: cols[k][i] for k in KEYS}
+        out.append(next((name for name, v in VARIANTS.items() if v == got), None))
+    return out
+
+
+def variant_names_of_config(config: Dict[str, Any]) -> Optional[str]:
+    """The budget variant of a plain run config (None: not one of VARIANTS)."""
+    from ..config import flatten
+
+    flat = flatten(config)
+    got = {k: bool(flat[k]) for k in KEYS}
+    return next((name for name, v in VARIANTS.items() if v == got), None)
+
+
+@dataclass
+class Stat:
+    mean: Any
+    se: Any
+    n: int
+
+
+def _stat(a: np.ndarray) -> Stat:
+    a = np.asarray(a, dtype=float)
+    n = a.shape[0]
+    m = a.mean(axis=0) if n else np.nan
+    se = a.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full_like(np.asarray(m, dtype=float), np.nan)
+    return Stat(m, se, n)
+
+
+@dataclass
+class Budget:
+    """Per variant and per term: rho_star per wavelength (outer fibers), per outer fiber (mean
+    over wavelengths), rho_star_mean, wfe_nm, wfe_low_order_nm; mean and standard error."""
+
+    wavelengths_m: np.ndarray
+    seeds: List[int]
+    variants: Dict[str, Dict[str, Stat]] = field(default_factory=dict)
+    terms: Dict[str, Dict[str, Stat]] = field(default_factory=dict)
+    missing: List[str] = field(default_factory=list)
+    fourier: Optional[Dict[str, Any]] = None
+
+    def sum_of_parts(self, metric: str = "rho_star_mean") -> float:
+        return float(sum(self.terms[t][metric].mean for t in ("noise", "dar", "chromatism", "sensor", "servo_lag")
+                         if t in self.terms))
+
+
+_METRICS = ("rho_star_wl", "rho_star_fiber", "rho_star_mean", "wfe_nm", "wfe_low_order_nm")
+
+
+def _per_run(ds: Any, i: int) -> Dict[str, np.ndarray]:
+    rs = np.asarray(ds["rho_star"].isel(run=i).values, dtype=float)          # (fiber, wavelength)
+    return {"rho_star_wl": rs[1:].mean(axis=0), "rho_star_fiber": rs[1:].mean(axis=1),
+            "rho_star_mean": np.array(float(ds["rho_star_mean"].isel(run=i))),
+            "wfe_nm": np.array(float(ds["wfe_nm"].isel(run=i))),
+            "wfe_low_order_nm": np.array(float(ds["wfe_low_order_nm"].isel(run=i)))}
+
+
+def budget(ds: Any) -> Budget:
+    """The budget of a store holding one configuration's ablation set (ok runs only)."""
+    names = variant_names(ds)
+    status = [str(s) for s in np.asarray(ds["status"].values).tolist()]
+    seeds_all = [int(s) for s in np.asarray(ds["seed"].values).tolist()] if "seed" in ds.coords else [0] * len(names)
+    per: Dict[str, Dict[int, Dict[str, np.ndarray]]] = {}
+    for i, (v, st, sd) in enumerate(zip(names, status, seeds_all)):
+        if v is not None and st == "ok":
+            per.setdefault(v, {})[sd] = _per_run(ds, i)
+    b = Budget(wavelengths_m=np.asarray(ds["wavelength"].values, dtype=float),
+               seeds=sorted(per.get("full", {})), missing=[v for v in VARIANTS if v not in per])
+    for v, runs in per.items():
+        b.variants[v] = {m: _stat(np.stack([r[m] for r in runs.values()])) for m in _METRICS}
+    full = per.get("full", {})
+    for term, v, _ in TERMS:
+        if v not in per:
+            continue
+        seeds = sorted(set(full) & set(per[v]))             # paired by seed
+        if not seeds:
+            continue
+        d: Dict[str, Stat] = {}
+        for m in _METRICS:
+            a = np.stack([full[s][m] for s in seeds])
+            c = np.stack([per[v][s][m] for s in seeds])
+            if m.startswith("wfe"):
+                diff = a ** 2 - c ** 2
+                d[m] = _stat(np.sign(diff) * np.sqrt(np.abs(diff)))
+            else:
+                d[m] = _stat(a - c)
+        b.terms[term] = d
+    return b
+
+
+def fourier_terms(config: Any) -> Dict[str, Any]:
+    """The Fourier model's terms of ``config``: ``wfe_term_nm`` {term: per-wavelength nm} and
+    its rho_star per wavelength (outer fibers)."""
+    from ..config import to_plain
+    from ..simulate import simulate
+
+    plain = to_plain(config)
+    plain["model"] = "fourier"
+    ds = simulate(plain)
+    terms = [str(t) for t in ds["term"].values]
+    out = {"wfe_term_nm": {t: np.asarray(ds["wfe_term_nm"].sel(term=t).values, dtype=float) for t in terms},
+           "wfe_nm": float(ds["wfe_nm"]), "wfe_low_order_nm": float(ds["wfe_low_order_nm"]),
+           "rho_star_wl": np.asarray(ds["rho_star"].values, dtype=float)[1:].mean(axis=0),
+           "rho_star_mean": float(ds["rho_star_mean"])}
+    return out
+
+
+def _pm(s: Stat, fmt: str, i: Optional[int] = None) -> str:
+    m = s.mean if i is None else s.mean[i]
+    e = s.se if i is None else s.se[i]
+    if not np.isfinite(m):
+        return "-"
+    return f"{format(float(m), fmt)} ± {format(float(e), fmt)}" if np.isfinite(e) else format(float(m), fmt)
+
+
+def budget_text(b: Budget) -> str:
+    """The budget as a table (Markdown-friendly)."""
+    wl = [f"{w * 1e9:.0f} nm" for w in b.wavelengths_m]
+    lines = [f"Error budget by removal, {len(b.seeds)} seed(s) {b.seeds} (mean ± standard error of the paired "
+             f"differences full - variant; the parts need not sum)", ""]
+    if b.missing:
+        lines.append(f"variants without an ok run: {', '.join(b.missing)}")
+    lines.append("| term | rho_star_mean | " + " | ".join(f"rho_star {w}" for w in wl)
+                 + " | WFE [nm] | low-order WFE [nm] | Fourier term [nm, 730 nm] |")
+    lines.append("|" + "---|" * (5 + len(wl)))
+    i730 = int(np.argmin(np.abs(b.wavelengths_m - 730e-9)))
+
+    def fourier(term: str) -> str:
+        if not b.fourier or FOURIER_TERM.get(term) not in b.fourier["wfe_term_nm"]:
+            return "-"
+        return f"{b.fourier['wfe_term_nm'][FOURIER_TERM[term]][i730]:.1f}"
+
+    if "full" in b.variants:
+        f = b.variants["full"]
+        lines.append("| **full** | " + _pm(f["rho_star_mean"], ".2e") + " | "
+                     + " | ".join(_pm(f["rho_star_wl"], ".2e", i) for i in range(len(wl)))
+                     + f" | {_pm(f['wfe_nm'], '.1f')} | {_pm(f['wfe_low_order_nm'], '.1f')} | "
+                     + (f"{b.fourier['wfe_nm']:.1f} (total)" if b.fourier else "-") + " |")
+    for term, v, what in TERMS:
+        if term not in b.terms:
+            continue
+        d = b.terms[term]
+        lines.append(f"| {term} | " + _pm(d["rho_star_mean"], ".2e") + " | "
+                     + " | ".join(_pm(d["rho_star_wl"], ".2e", i) for i in range(len(wl)))
+                     + f" | {_pm(d['wfe_nm'], '.1f')} | {_pm(d['wfe_low_order_nm'], '.1f')} | {fourier(term)} |")
+    if "floor" in b.variants:
+        f = b.variants["floor"]
+        lines.append("| floor (fitting + PIAAN) | " + _pm(f["rho_star_mean"], ".2e") + " | "
+                     + " | ".join(_pm(f["rho_star_wl"], ".2e", i) for i in range(len(wl)))
+                     + f" | {_pm(f['wfe_nm'], '.1f')} | {_pm(f['wfe_low_order_nm'], '.1f')} | {fourier('floor')} |")
+    if "full" in b.variants and "floor" in b.variants:
+        tot = float(b.variants["full"]["rho_star_mean"].mean - b.variants["floor"]["rho_star_mean"].mean)
+        lines += ["", f"rho_star_mean: full - floor = {tot:.2e}; sum of the parts (noise, dar, chromatism, sensor, "
+                      f"servo_lag) = {b.sum_of_parts():.2e} (the difference is the interaction of the terms)"]
+    if b.fourier:
+        lines.append(f"Fourier model: rho_star_mean {b.fourier['rho_star_mean']:.2e}, WFE {b.fourier['wfe_nm']:.1f} nm, "
+                     f"low order {b.fourier['wfe_low_order_nm']:.1f} nm")
+    lines += ["", "Terms: " + "; ".join(f"{t}: {w}" for t, _, w in TERMS)]
+    return "\n".join(lines)
+
+
+def budget_figure(b: Budget):
+    """Bars of each term's rho_star contribution per science wavelength (error bars: standard
+    error over the seeds), and the WFE terms beside the Fourier model's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
+    terms = [t for t, _, _ in TERMS if t in b.terms]
+    nw = len(b.wavelengths_m)
+    width = 0.8 / max(nw, 1)
+    x = np.arange(len(terms) + 2)
+    labels = ["full"] + terms + ["floor"]
+    for j in range(nw):
+        vals, errs = [], []
+        for name in labels:
+            src = b.variants.get(name) if name in ("full", "floor") else b.terms.get(name)
+            s = src["rho_star_wl"] if src else None
+            vals.append(float(s.mean[j]) if s is not None else np.nan)
+            errs.append(float(s.se[j]) if s is not None and np.isfinite(s.se[j]) else 0.0)
+        ax.bar(x + (j - (nw - 1) / 2) * width, vals, width, yerr=errs, capsize=2,
+               label=f"{b.wavelengths_m[j] * 1e9:.0f} nm")
+    ax.axhline(1e-4, color="k", ls=":", lw=1, label="requirement 1e-4")
+    ax.set_xticks(x, labels, rotation=35, ha="right")
+    ax.set_ylabel("rho_star (outer fibers) / contribution by removal")
+    ax.set_title("e2e: rho_star and each term's part")
+    ax.legend(fontsize=7, ncol=2)
+    e2e = [float(b.terms[t]["wfe_nm"].mean) for t in terms]
+    e2e_err = [float(b.terms[t]["wfe_nm"].se) if np.isfinite(b.terms[t]["wfe_nm"].se) else 0.0 for t in terms]
+    xx = np.arange(len(terms))
+    bx.bar(xx - 0.2, e2e, 0.4, yerr=e2e_err, capsize=2, label="e2e (quadrature, by removal)")
+    if b.fourier:
+        i730 = int(np.argmin(np.abs(b.wavelengths_m - 730e-9)))
+        fv = [float(b.fourier["wfe_term_nm"].get(FOURIER_TERM.get(t, ""), np.full(nw, np.nan))[i730]) for t in terms]
+        bx.bar(xx + 0.2, fv, 0.4, label="Fourier model (730 nm)")
+    bx.set_xticks(xx, terms, rotation=35, ha="right")
+    bx.set_ylabel("residual WFE [nm RMS]")
+    bx.set_title("WFE per term")
+    bx.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def variants_table(names: Sequence[str] = tuple(VARIANTS)) -> str:
+    """The ablation set as a Markdown table (README)."""
+    head = "| variant | " + " | ".join(KEYS) + " |"
+    rows = [head, "|" + "---|" * (len(KEYS) + 1)]
+    for n in names:
+        rows.append(f"| {n} | " + " | ".join(str(VARIANTS[n][k]).lower() for k in KEYS) + " |")
+    return "\n".join(rows)
