@@ -180,6 +180,11 @@ class DMConfig:
     lodm_coupling: float = 0.3
     lodm_stroke_m: float = 40e-6
     lodm_rise_time_s: float = 1e-3
+    # dead HODM actuators besides dead_actuators: n_dead_random drawn (seeded by dead_seed) among the
+    # active actuators centred on the illuminated pupil; all dead ones stuck at dead_value_m (surface)
+    n_dead_random: int = 0
+    dead_seed: int = 0
+    dead_value_m: float = 0.0
 
 
 @dataclass
@@ -196,16 +201,60 @@ class PiaanConfig:
 
 
 @dataclass
-class LowWindConfig:
-    enabled: bool = False
-    kind: str = "petal"                  # petal | smooth | cooling
-    amplitude_m: float = 0.0
-    frequency_hz: float = 1.0
+class NoiseConfig:
+    enabled: bool = True
 
 
 @dataclass
-class NoiseConfig:
-    enabled: bool = True
+class LweModeConfig:
+    """One low-wind-effect mode (SPEC section 5; model and units in optics/lwe.py).
+
+    ``kind``: petal (piston / tip / tilt of the selected quadrants), smooth (the HODM's
+    least-squares fit of that petal pattern) or cooling (a step across each selected spider
+    decaying over ``lwe.cooling_width_m``). Each selected coefficient (quadrant x term, or
+    spider) is an independent first-order Gauss-Markov process of stationary RMS
+    ``amplitude_m`` [m OPD] and corner frequency ``correlation_hz`` [Hz] (autocorrelation
+    exp(-2 pi f_c |tau|)), drawn from its stationary distribution at t = 0; ``static``: the
+    coefficients are fixed at ``amplitude_m`` x ``weights`` (default weight 1 each).
+    """
+    kind: str = "petal"                  # petal | smooth | cooling
+    amplitude_m: float = 100e-9          # coefficient RMS (static: value) [m OPD], <= 1 um
+    correlation_hz: float = 2.0          # f_c [Hz] (SPEC: 1-10 Hz)
+    quadrants: List[int] = field(default_factory=lambda: [0, 1, 2, 3])   # petal / smooth: pupil.segments index
+    terms: List[str] = field(default_factory=lambda: ["piston"])         # petal / smooth: piston | tip | tilt
+    spiders: List[int] = field(default_factory=lambda: [0, 1, 2, 3])     # cooling: optics.lwe.vlt_spiders index
+    static: bool = False
+    weights: Optional[List[float]] = None   # static: one per coefficient (quadrant-major, then term; or spider)
+
+
+@dataclass
+class LweConfig:
+    """Low-wind effect (SPEC section 5): up to 3 modes at once (optics/lwe.py)."""
+    name: str = "disabled"
+    enabled: bool = False
+    modes: List[LweModeConfig] = field(default_factory=list)
+    cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (.inf = petal piston)
+
+
+@dataclass
+class VibrationPeakConfig:
+    """A resonance of the vibration PSD (optics/vibration.py): damped oscillator, Lorentzian near f0."""
+    frequency_hz: float = 20.0           # f0 [Hz]
+    damping: float = 0.05                # zeta (FWHM ~ 2 zeta f0)
+    rms_m: float = 10e-9                 # RMS of each mode's coefficient [m OPD RMS over the pupil]
+    modes: List[int] = field(default_factory=lambda: [2, 3])   # Noll indices (2 tip x, 3 tilt y)
+
+
+@dataclass
+class VibrationConfig:
+    """Vibrations (SPEC section 5): modal time series drawn from a PSD (optics/vibration.py)."""
+    enabled: bool = False
+    peaks: List[VibrationPeakConfig] = field(default_factory=list)
+    # optional tabulated one-sided PSD: text file, columns frequency [Hz] and PSD [m^2/Hz]
+    # (coefficient OPD RMS^2 per Hz), applied to each of psd_file_modes; its content is NOT in the run
+    # identity (name files by content)
+    psd_file: Optional[str] = None
+    psd_file_modes: List[int] = field(default_factory=lambda: [2, 3])
 
 
 @dataclass
@@ -263,7 +312,8 @@ class RunConfig:
     dm: DMConfig = field(default_factory=DMConfig)
     piaan: PiaanConfig = field(default_factory=PiaanConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    low_wind: LowWindConfig = field(default_factory=LowWindConfig)
+    lwe: LweConfig = field(default_factory=LweConfig)
+    vibration: VibrationConfig = field(default_factory=VibrationConfig)
     airmass: float = 1.0
     duration_s: Optional[float] = None   # null: the fidelity's default
     seed: int = 1
@@ -441,6 +491,7 @@ def validate(cfg: Any) -> None:
     if c.get("duration_s") is not None:
         check("duration_s", c["duration_s"] > 0, "must be > 0 s")
     check("model", c["model"] in ("e2e", "fourier"), "one of e2e, fourier")
+    validate_disturbances(c, check)
     if errs:
         raise ConfigError("bad configuration: " + "; ".join(errs))
 
@@ -463,7 +514,7 @@ def flatten(d: Any, prefix: str = "") -> Dict[str, Any]:
 
 def physics_dict(cfg: Any) -> dict:
     """The physics of a run: the resolved config without execution settings."""
-    c = to_plain(cfg)
+    c = _identity_compat(to_plain(cfg))
     for k in EXECUTION_KEYS:
         c.pop(k, None)
     if c.get("duration_s") is None:
@@ -477,7 +528,7 @@ def run_id(cfg: Any) -> str:
 
 
 def instrument_dict(cfg: Any) -> dict:
-    c = to_plain(cfg)
+    c = _identity_compat(to_plain(cfg))
     d = {k: c[k] for k in INSTRUMENT_KEYS}
     d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS}
     d["outer_scale_m"] = c["atmosphere"]["outer_scale_m"]   # KL statistics
@@ -492,3 +543,89 @@ def instrument_id(cfg: Any) -> str:
 def duration_s(cfg: Any) -> float:
     c = to_plain(cfg)
     return float(c["duration_s"] if c.get("duration_s") is not None else c["fidelity"]["duration_s"])
+
+
+# --------------------------------------------------------------------------- disturbances (SPEC section 5)
+#: Blocks that enter the run identity only when enabled (a disabled one changes no run id).
+OPTIONAL_BLOCKS = ("lwe", "vibration")
+
+#: Keys added after runs were stored: at these defaults they stay out of the run / instrument identity,
+#: so the ids of earlier runs are unchanged.
+IDENTITY_DEFAULTS = {("dm", "n_dead_random"): 0, ("dm", "dead_seed"): 0, ("dm", "dead_value_m"): 0.0}
+
+#: The retired ``low_wind`` block (never read by the simulator, replaced by ``lwe``): its disabled default
+#: was in every stored run's identity; it is put back so those run ids are unchanged.
+RETIRED_IDENTITY = {"low_wind": {"enabled": False, "kind": "petal", "amplitude_m": 0.0, "frequency_hz": 1.0}}
+
+
+def _identity_compat(c: dict) -> dict:
+    """The plain config ``c`` as hashed: disabled optional blocks dropped, new keys at their defaults
+    dropped, the retired blocks at their old defaults (modifies and returns ``c``)."""
+    for k in OPTIONAL_BLOCKS:
+        if isinstance(c.get(k), dict) and not c[k].get("enabled", False):
+            del c[k]
+    for (block, key), default in IDENTITY_DEFAULTS.items():
+        if isinstance(c.get(block), dict) and key in c[block] and c[block][key] == default:
+            del c[block][key]
+    for k, v in RETIRED_IDENTITY.items():
+        c.setdefault(k, copy.deepcopy(v))
+    return c
+
+
+LWE_KINDS = ("petal", "smooth", "cooling")
+LWE_TERMS = ("piston", "tip", "tilt")
+LWE_MAX_MODES = 3
+LWE_MAX_AMPLITUDE_M = 1e-6
+
+
+def _n_lwe_coefficients(m: dict) -> int:
+    if m["kind"] == "cooling":
+        return len(m["spiders"])
+    return len(m["quadrants"]) * len(m["terms"])
+
+
+def validate_disturbances(c: dict, check: Any) -> None:
+    """Checks of the ``lwe``, ``vibration`` and dead-actuator keys (``check(key, ok, why)`` of validate)."""
+    lw = c.get("lwe")
+    if isinstance(lw, dict):
+        modes = lw.get("modes") or []
+        check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
+        check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
+        w = lw["cooling_width_m"]
+        check("lwe.cooling_width_m", w > 0, "the cooling-zone width must be > 0 m (.inf: petal piston)")
+        for i, m in enumerate(modes):
+            where = f"modes[{i}]"
+            check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")
+            check("lwe.modes", 0 <= m["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
+                  f"{where}.amplitude_m={m['amplitude_m']!r}: OPD in metres, 0 to 1e-6 (SPEC: up to 1 um)")
+            check("lwe.modes", m["correlation_hz"] > 0, f"{where}.correlation_hz={m['correlation_hz']!r}: must be > 0 Hz")
+            for key, allowed in (("quadrants", range(4)), ("spiders", range(4)), ("terms", LWE_TERMS)):
+                v = list(m[key])
+                check("lwe.modes", len(v) >= 1 and len(set(v)) == len(v) and all(x in allowed for x in v),
+                      f"{where}.{key}={v!r}: distinct values among {list(allowed)}, at least one")
+            if m.get("weights") is not None:
+                n = _n_lwe_coefficients(m)
+                check("lwe.modes", len(m["weights"]) == n,
+                      f"{where}.weights: {n} values needed (one per coefficient), got {len(m['weights'])}")
+    v = c.get("vibration")
+    if isinstance(v, dict):
+        check("vibration.peaks", not v["enabled"] or len(v["peaks"]) > 0 or v.get("psd_file"),
+              "vibration.enabled needs peaks or a psd_file")
+        for i, p in enumerate(v["peaks"]):
+            where = f"peaks[{i}]"
+            check("vibration.peaks", p["frequency_hz"] > 0, f"{where}.frequency_hz: must be > 0 Hz")
+            check("vibration.peaks", 0 < p["damping"] < 1, f"{where}.damping: zeta in (0, 1)")
+            check("vibration.peaks", p["rms_m"] >= 0, f"{where}.rms_m: must be >= 0 m")
+            check("vibration.peaks", len(p["modes"]) >= 1 and all(j >= 2 for j in p["modes"]),
+                  f"{where}.modes: Noll indices >= 2 (2 tip, 3 tilt; no piston)")
+        check("vibration.psd_file_modes", all(j >= 2 for j in v["psd_file_modes"]), "Noll indices >= 2")
+        if v["enabled"] and v.get("psd_file"):
+            check("vibration.psd_file", Path(v["psd_file"]).is_file(), "no such file")
+    d = c.get("dm")
+    if isinstance(d, dict) and "n_dead_random" in d:
+        n_dev = int(c["fidelity"]["hodm_actuators"]) ** 2
+        check("dm.n_dead_random", d["n_dead_random"] >= 0, "must be >= 0")
+        check("dm.dead_actuators", all(0 <= int(a) < n_dev for a in d["dead_actuators"]),
+              f"device indices iy * n_across + ix in [0, {n_dev})")
+        check("dm.dead_value_m", abs(d["dead_value_m"]) <= 0.5 * d["hodm_stroke_m"],
+              "surface stroke [m] within +-dm.hodm_stroke_m / 2")
