@@ -29,7 +29,16 @@ Physical conventions
 * Stroke: positions are limited to ``+-stroke_m / 2`` around the bias; every
   :meth:`HODM.step` / :meth:`LODM.step` clips the command and records the number of clipped
   (live) actuators in ``n_clipped``. Dead actuators (device indices; those outside the active
-  set are ignored) are held at 0 whatever the command.
+  set are ignored) are held at ``dead_value_m`` (surface, default 0) whatever the command, from
+  construction and after :meth:`reset`.
+* Dead actuators: the configured list (``dm.dead_actuators``) plus ``n_dead_random`` drawn without
+  replacement (``numpy.random.default_rng(dead_seed)``) among the active actuators whose centre lies
+  on an illuminated pupil pixel (transmission > 0.5 at the nearest pixel centre) and not already
+  listed. ``dead_device`` holds the device indices in effect (sorted), ``dead`` their command-vector
+  indices. They are excluded from every fit (:meth:`GaussianDM.fit_commands`,
+  :meth:`GaussianDM.projection_from`: their columns are removed and their commands returned as 0)
+  and from the KL basis (``optics/modes.py``); :meth:`GaussianDM.identity` then includes the dead
+  set, so the artefacts built on the IFs are cached under their own key.
 * HODM dynamics (optional): each actuator is a 2nd-order system
   ``x'' + 2 zeta w x' + w^2 x = w^2 u`` (w = 2 pi f_res) driven by a command held constant
   over the step (zero-order hold), discretised exactly with the matrix exponential of the
@@ -91,14 +100,21 @@ class GaussianDM:
     cutoff_pitch : float
         IF truncation distance in pitches (along x and along y).
     dead_actuators : iterable of int
-        Device indices of dead actuators (held at 0).
+        Device indices of dead actuators (held at ``dead_value_m``).
+    n_dead_random : int
+        Number of further dead actuators drawn at random (seeded by ``dead_seed``).
+    dead_seed : int
+        Seed of that draw.
+    dead_value_m : float
+        Surface position [m] at which dead actuators are stuck (within +-stroke_m / 2).
     """
 
     kind = "dm"
 
     def __init__(self, pupil: Pupil, n_across: int, coupling: float, stroke_m: float,
                  active: Optional[Sequence[int]] = None, min_illumination: float = 0.02,
-                 cutoff_pitch: float = 3.0, dead_actuators: Iterable[int] = ()):
+                 cutoff_pitch: float = 3.0, dead_actuators: Iterable[int] = (), n_dead_random: int = 0,
+                 dead_seed: int = 0, dead_value_m: float = 0.0):
         if n_across < 2:
             raise ValueError(f"n_across={n_across}: at least 2 actuators across")
         if stroke_m <= 0:
@@ -155,13 +171,42 @@ class GaussianDM:
         self.dead_actuators = tuple(int(d) for d in dead_actuators)
         dead = dev2act[[d for d in self.dead_actuators if 0 <= d < self.n_across ** 2]] \
             if self.dead_actuators else np.zeros(0, dtype=np.int64)
-        self.dead = np.asarray(dead[dead >= 0], dtype=np.int64)   # indices in the command vector
+        dead = dead[dead >= 0]
+        self.dead_random = self._draw_dead(int(n_dead_random), int(dead_seed), dead)
+        if self.dead_random:
+            dead = np.concatenate([dead, dev2act[list(self.dead_random)]])
+        self.dead = np.unique(np.asarray(dead, dtype=np.int64))   # indices in the command vector
+        self.dead_device = self.active[self.dead]                 # their device indices
+        if abs(dead_value_m) > 0.5 * self.stroke_m:
+            raise ValueError(f"dead_value_m={dead_value_m}: within +-stroke_m / 2 = {0.5 * self.stroke_m:g} m")
+        self.dead_value_m = float(dead_value_m)
         self._live = np.ones(self.n_act, dtype=bool)
         self._live[self.dead] = False
 
         self.position_m = np.zeros(self.n_act)
+        self.position_m[self.dead] = self.dead_value_m
         self.n_clipped = 0
         self._clip_buf = np.empty(self.n_act)
+
+    def _draw_dead(self, n: int, seed: int, listed: np.ndarray) -> tuple:
+        """Device indices of ``n`` random dead actuators (see the module docstring)."""
+        if n < 0:
+            raise ValueError(f"n_dead_random={n}: must be >= 0")
+        if n == 0:
+            return ()
+        p = self.pupil
+        ix = np.clip(np.rint((self.positions_m[:, 0] + 0.5 * p.diameter_m) / p.pixel_m - 0.5), 0, p.n_px - 1)
+        iy = np.clip(np.rint((self.positions_m[:, 1] + 0.5 * p.diameter_m) / p.pixel_m - 0.5), 0, p.n_px - 1)
+        on = np.asarray(p.transmission)[(iy * p.n_px + ix).astype(np.int64)] > 0.5
+        on[listed] = False
+        cand = self.active[on]
+        if n > cand.size:
+            raise ValueError(f"n_dead_random={n}: only {cand.size} candidate actuators on the pupil")
+        return tuple(int(d) for d in np.sort(np.random.default_rng(seed).choice(cand, size=n, replace=False)))
+
+    def dead_record(self) -> Dict[str, Any]:
+        """The dead actuators in effect, for the run record: device indices and stuck surface [m]."""
+        return {"dead_actuators": [int(d) for d in self.dead_device], "dead_value_m": self.dead_value_m}
 
     # ------------------------------------------------------------------ geometry
     def _g1d(self, xp: np.ndarray, xa: np.ndarray) -> np.ndarray:
@@ -186,10 +231,13 @@ class GaussianDM:
 
     def identity(self) -> Dict[str, Any]:
         """What defines the IFs (for cache keys of artefacts built on them)."""
-        return {"dm_kind": self.kind, "dm_version": DM_MODEL_VERSION, "n_across": self.n_across,
-                "coupling": self.coupling, "cutoff_pitch": self.cutoff_pitch,
-                "n_px": self.pupil.n_px, "n_act": self.n_act,
-                "active": hashlib.sha256(self.active.astype("<i8").tobytes()).hexdigest()[:16]}
+        d = {"dm_kind": self.kind, "dm_version": DM_MODEL_VERSION, "n_across": self.n_across,
+             "coupling": self.coupling, "cutoff_pitch": self.cutoff_pitch,
+             "n_px": self.pupil.n_px, "n_act": self.n_act,
+             "active": hashlib.sha256(self.active.astype("<i8").tobytes()).hexdigest()[:16]}
+        if self.dead.size:   # only then: the keys of DMs without dead actuators are unchanged
+            d["dead"] = [int(i) for i in self.dead_device]
+        return d
 
     # ------------------------------------------------------------------ optics
     def opd_m(self, commands_m: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
@@ -237,11 +285,22 @@ class GaussianDM:
         return self._G
 
     def _cho(self, regularisation: float):
+        """Cholesky factor of ``G + lam`` on the live actuators (all of them when none is dead)."""
         if regularisation not in self._chol:
             G = self.geometric_covariance
+            if self.dead.size:
+                G = G[np.ix_(self._live, self._live)]
             lam = regularisation * float(np.mean(np.diag(G)))
-            self._chol[regularisation] = scipy.linalg.cho_factor(G + lam * np.eye(self.n_act), lower=True)
+            self._chol[regularisation] = scipy.linalg.cho_factor(G + lam * np.eye(G.shape[0]), lower=True)
         return self._chol[regularisation]
+
+    def _solve(self, regularisation: float, rhs: np.ndarray) -> np.ndarray:
+        """``(G + lam)^-1 rhs`` over the live actuators; dead rows of the result are 0."""
+        if not self.dead.size:
+            return scipy.linalg.cho_solve(self._cho(regularisation), rhs)
+        out = np.zeros(rhs.shape)
+        out[self._live] = scipy.linalg.cho_solve(self._cho(regularisation), rhs[self._live])
+        return out
 
     def fit_commands(self, opd_m: np.ndarray, regularisation: float = 1e-3) -> np.ndarray:
         """Regularised least-squares surface commands [m] whose OPD best fits ``opd_m`` [m].
@@ -255,7 +314,7 @@ class GaussianDM:
         # IF^T W opd, separably: Gy^T (W opd) Gx -> (k, na, na) restricted to active
         rhs = np.matmul(np.matmul(self._gy64.T, wmap), self._gx64).reshape(wmap.shape[0], -1)
         rhs = rhs[:, self.active].T                                  # (n_act, k)
-        c = scipy.linalg.cho_solve(self._cho(regularisation), rhs) / 2.0
+        c = self._solve(regularisation, rhs) / 2.0
         return c[:, 0] if opd.ndim == 1 else c.T
 
     def projection_from(self, other: "GaussianDM", regularisation: float = 1e-3) -> np.ndarray:
@@ -269,7 +328,7 @@ class GaussianDM:
         Fs = self.influence.astype(np.float64)
         rhs = (Fs.T @ Fo.multiply(self._weights[:, None]).tocsc()).toarray()   # (n_act, n_other)
         # surface-to-surface: (G + lam) c = F_s^T W F_o c_o (the factors of 2 cancel)
-        return scipy.linalg.cho_solve(self._cho(regularisation), rhs)
+        return self._solve(regularisation, rhs)
 
     # ------------------------------------------------------------------ actuators
     def _clip(self, commands_m: np.ndarray) -> np.ndarray:
@@ -283,13 +342,14 @@ class GaussianDM:
         over = np.abs(c) > half
         if self.dead.size:
             over[self.dead] = False
-            out[self.dead] = 0.0
+            out[self.dead] = self.dead_value_m
         self.n_clipped = int(np.count_nonzero(over))
         return out
 
     def reset(self) -> None:
-        """Back to the bias (flat) position."""
+        """Back to the bias (flat) position (dead actuators at their stuck value)."""
         self.position_m[:] = 0.0
+        self.position_m[self.dead] = self.dead_value_m
         self.n_clipped = 0
 
     def __repr__(self) -> str:
@@ -337,6 +397,8 @@ class HODM(GaussianDM):
                    resonance_hz=float(d["hodm_resonance_hz"]), damping=float(d["hodm_damping"]),
                    frame_dt_s=1.0 / float(c["xao"]["rate_hz"]),
                    dead_actuators=list(d.get("dead_actuators") or []),
+                   n_dead_random=int(d.get("n_dead_random", 0)), dead_seed=int(d.get("dead_seed", 0)),
+                   dead_value_m=float(d.get("dead_value_m", 0.0)),
                    min_illumination=float(d.get("hodm_min_illumination", 0.02)))
 
     def discretisation(self, dt_s: float) -> np.ndarray:
@@ -360,7 +422,7 @@ class HODM(GaussianDM):
     def step(self, commands_m: np.ndarray, dt_s: Optional[float] = None) -> int:
         """Apply a command for one step of ``dt_s`` [s]; returns the number of clipped actuators.
 
-        Clipping to +-stroke/2 and dead actuators (held at 0) come first; with dynamics the
+        Clipping to +-stroke/2 and dead actuators (held at ``dead_value_m``) come first; with dynamics the
         position then follows the 2nd-order response over ``dt_s`` (default ``frame_dt_s``),
         otherwise it equals the clipped command. ``position_m`` holds the result.
         """
@@ -382,7 +444,7 @@ class HODM(GaussianDM):
         v += b1 * u
         x[:] = t
         if self.dead.size:
-            x[self.dead] = 0.0
+            x[self.dead] = self.dead_value_m
             v[self.dead] = 0.0
         return self.n_clipped
 

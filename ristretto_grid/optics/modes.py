@@ -32,8 +32,13 @@ KL construction (double diagonalisation, ``kl_basis``)
    are appended after the ``n_modes`` KL modes (``n_petal = 3``; the basis then has
    ``n_modes + 3`` orthonormal modes and the KL modes are orthogonal to the petal ones).
 
+Dead HODM actuators (``hodm.dead``) are excluded: the construction runs on the live actuators'
+columns only, so every mode has an exactly zero command (``m2c`` row) on a dead actuator and the
+basis spans what the live actuators can do (the reconstructors built on it then never use them).
+
 The basis is cached on disk (``ristretto_grid.cache``) under a hash of everything it
-depends on (pupil transmission, DM identity, n_modes, L0, petal, rcond, method version).
+depends on (pupil transmission, DM identity - with the dead set when there is one -, n_modes, L0,
+petal, rcond, method version).
 """
 from __future__ import annotations
 
@@ -165,10 +170,16 @@ def _build_kl(pupil: Pupil, hodm: Any, n_modes: int, outer_scale_m: float, petal
     N = float(w.sum())
     n = pupil.n_px
     F = hodm.influence.astype(np.float64).tocsc()              # (n_px^2, n_act), surface IFs
+    G = hodm.geometric_covariance
+    dead = np.asarray(getattr(hodm, "dead", ()), dtype=np.int64)
+    if dead.size:                                              # live actuators' columns only
+        live = np.ones(F.shape[1], dtype=bool)
+        live[dead] = False
+        F = F[:, np.nonzero(live)[0]].tocsc()
+        G = G[np.ix_(live, live)]
     WF = F.multiply(w[:, None]).tocsc()
 
     # (1) geometric covariance and whitening
-    G = hodm.geometric_covariance
     s, U = scipy.linalg.eigh(G)
     keep = s > rcond * s.max()
     B = U[:, keep] * (np.sqrt(N) / np.sqrt(s[keep]))           # (n_act, k)
@@ -199,7 +210,7 @@ def _build_kl(pupil: Pupil, hodm: Any, n_modes: int, outer_scale_m: float, petal
     n_avail = P.shape[1]
     if n_modes > n_avail:
         raise ValueError(f"n_modes={n_modes}: the DM has only {n_avail} piston-free "
-                         f"well-conditioned directions ({hodm.n_act} actuators)")
+                         f"well-conditioned directions ({F.shape[1]} live actuators)")
 
     # (4) diagonalise, sort by decreasing variance, keep n_modes
     lam, V = scipy.linalg.eigh(P.T @ Cz @ P)
@@ -217,6 +228,10 @@ def _build_kl(pupil: Pupil, hodm: Any, n_modes: int, outer_scale_m: float, petal
     modes = np.empty((C.shape[1], n * n))                      # OPD shapes = 2 IF (C / 2)
     for j0 in range(0, C.shape[1], chunk):                     # chunked: cache-friendly transpose
         modes[j0:j0 + chunk] = (Fr @ C[:, j0:j0 + chunk]).T
+    if dead.size:                                              # zero commands on the dead actuators
+        Cf = np.zeros((hodm.n_act, C.shape[1]))
+        Cf[live] = C
+        C = Cf
     return {"modes": modes, "m2c": C / 2.0, "variances": variances,
             "n_petal": np.array(3 if petal else 0)}
 

@@ -1,0 +1,274 @@
+"""Low-wind effect (LWE, SPEC section 5): petal, smooth and local-cooling OPD patterns.
+
+All OPDs are achromatic, in metres, on the pupil grid (``optics/pupil.py``), applied at every
+wavelength. Up to 3 modes at once (``lwe.modes``); the total is the sum of the modes.
+
+Quadrants and spiders
+---------------------
+The 4 quadrants ``q = 0..3`` are hcipy's VLT segments (``pupil.segments``; UT3: 0 upper-left
+(x < 0, y > 0, 27.7 % of the area), 1 upper-right (22.3 %), 2 lower-right, 3 lower-left). A pixel's
+quadrant fractions are ``f_q = s_q / sum_q' s_q'`` (``s_q`` the supersampled segment transmission;
+0 where no segment): 1 inside a quadrant, fractional only on the pixels a spider crosses, so every
+pattern is sharp at the pupil sampling (one-pixel transition, no smoothing). The 4 spiders
+``j = 0..3`` (:func:`vlt_spiders`, hcipy's UT3 geometry: 40 mm wide) run from near the central
+obstruction to the edge towards 180, -90, 0 and 90 deg (left, bottom, right, top); spider ``j``
+separates the two quadrants ``(qa, qb)``, ``qa < qb`` (:func:`spider_quadrants`: 0 -> (0, 3),
+1 -> (2, 3), 2 -> (1, 2), 3 -> (0, 1)).
+
+Petal mode (``kind: petal``)
+----------------------------
+``OPD(x) = sum_q f_q(x) [p_q + t_q (x - xbar_q) / sx_q + u_q (y - ybar_q) / sy_q]``, with
+``xbar_q``, ``sx_q`` (``ybar_q``, ``sy_q``) the mean and standard deviation of x (y) over quadrant q
+(weights ``s_q``). Coefficients [m]: ``p_q`` the quadrant's piston (OPD), ``t_q`` / ``u_q`` its tip /
+tilt as OPD RMS over the quadrant (the ramps have zero mean and unit RMS on it). A piston ``p`` on one
+quadrant is a step of exactly ``p`` across each of its two spiders and 0 on the other quadrants.
+
+Smooth mode (``kind: smooth``)
+------------------------------
+The HODM's regularised least-squares fit of the same petal pattern (``GaussianDM.fit_commands``,
+regularisation 1e-3, live actuators only): ``OPD = 2 IF c*``, ``c* = argmin |2 IF c - OPD_petal|_W^2 +
+...``: what a loop that cannot see the discontinuities leaves on the mirror (in the HODM's range by
+construction).
+
+Local cooling (``kind: cooling``)
+---------------------------------
+Air cooled by a spider below ambient makes a phase step along it, decaying away from it. Model, for
+a step ``s_j`` [m] across spider ``j`` (side ``qa`` minus side ``qb``):
+
+    OPD_j(x) = (s_j / 2) [f_qa(x) - f_qb(x)] exp(-d_j(x) / w),
+
+``d_j(x) = max(0, dist(x, spider j's centre line segment) - width_j / 2)`` the distance [m] from the
+spider's edge, ``w = lwe.cooling_width_m`` the e-folding width [m]. At the spider's edge the two sides
+are at +-s_j/2 (the configured discontinuity ``s_j``); at ``d = w`` the OPD is exp(-1) of its edge value.
+``w = inf`` gives ``+-s_j/2`` on the whole of both quadrants: a petal piston pattern. Only the two
+quadrants adjacent to a spider carry its pattern (the decay does not cross another spider). The default
+width 0.2 m is a placeholder, not a measured value.
+
+Time evolution
+--------------
+Each selected coefficient (quadrant x term in that order, quadrant-major; or spider) is an independent
+first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` and
+corner frequency ``f_c = correlation_hz``: autocorrelation ``R(tau) = sigma^2 exp(-|tau| / T)``,
+``T = 1 / (2 pi f_c)``, one-sided PSD ``S(f) = (2 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)`` [m^2/Hz]
+(:func:`gauss_markov_psd`). Sampled exactly at the frame step ``dt``:
+``a_{k+1} = rho a_k + sigma sqrt(1 - rho^2) n_k``, ``rho = exp(-dt / T)``, ``n_k ~ N(0, 1)``, and
+``a_0 ~ N(0, sigma^2)`` (stationary from t = 0: the LWE is at full amplitude from the first frame).
+``static: true``: the coefficients are fixed at ``amplitude_m x weights`` (weights default 1),
+deterministic (for tests: e.g. 100 nm of piston on one quadrant).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import scipy.signal
+
+from .disturbances import ModalSeries, n_samples
+from .pupil import Pupil
+
+#: Petal terms, in the order of each quadrant's coefficients.
+TERMS = ("piston", "tip", "tilt")
+
+# hcipy make_vlt_aperture (UT1-3) spider geometry [m]
+_SPIDER_WIDTH_M = 0.040
+_SPIDER_OFFSET_M = 0.4045
+_SPIDER_OUTER_RADIUS_M = 4.2197
+_ANGLE_BETWEEN_SPIDERS_DEG = 101.0
+
+#: Regularisation of the smooth mode's HODM fit (relative Tikhonov, ``GaussianDM.fit_commands``).
+SMOOTH_REGULARISATION = 1e-3
+
+
+@dataclass(frozen=True)
+class Spider:
+    """A spider: centre line from ``start_m`` to ``end_m`` (x, y) [m], ``width_m`` wide."""
+
+    start_m: Tuple[float, float]
+    end_m: Tuple[float, float]
+    width_m: float
+
+    def distance_m(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Distance [m] of points (x, y) to the centre line segment."""
+        a = np.asarray(self.start_m, dtype=np.float64)
+        b = np.asarray(self.end_m, dtype=np.float64)
+        d = b - a
+        t = np.clip(((x - a[0]) * d[0] + (y - a[1]) * d[1]) / float(d @ d), 0.0, 1.0)
+        return np.hypot(x - (a[0] + t * d[0]), y - (a[1] + t * d[1]))
+
+
+def vlt_spiders() -> List[Spider]:
+    """The 4 spiders of the VLT UT1-3 pupil (hcipy ``make_vlt_aperture`` geometry), order left, bottom,
+    right, top (towards 180, -90, 0, 90 deg)."""
+    r_in = _SPIDER_OFFSET_M / math.cos(math.radians(45.0 - (_ANGLE_BETWEEN_SPIDERS_DEG - 90.0) / 2.0))
+    c = r_in * math.cos(math.pi / 4)
+    R = _SPIDER_OUTER_RADIUS_M
+    return [Spider((-c, -c), (-R, 0.0), _SPIDER_WIDTH_M), Spider((-c, -c), (0.0, -R), _SPIDER_WIDTH_M),
+            Spider((c, c), (R, 0.0), _SPIDER_WIDTH_M), Spider((c, c), (0.0, R), _SPIDER_WIDTH_M)]
+
+
+def quadrant_fractions(pupil: Pupil) -> np.ndarray:
+    """``f_q`` (4, n_px**2): each pixel's share of each quadrant (sum 1 on the pupil, 0 off it)."""
+    seg = np.asarray(pupil.segments, dtype=np.float64)
+    if seg.shape[0] != 4 or not np.any(seg):
+        raise ValueError("the pupil has no quadrant segments (use the VLT pupil of optics.pupil.make_pupil)")
+    tot = seg.sum(axis=0)
+    return np.divide(seg, tot, out=np.zeros_like(seg), where=tot > 0)
+
+
+def spider_quadrants(pupil: Pupil, spiders: Optional[Sequence[Spider]] = None) -> List[Tuple[int, int]]:
+    """The two quadrants ``(qa, qb)``, ``qa < qb``, each spider separates (from the pupil's segments)."""
+    spiders = vlt_spiders() if spiders is None else spiders
+    seg = np.asarray(pupil.segments)
+    x, y = np.asarray(pupil.grid.x), np.asarray(pupil.grid.y)
+    out = []
+    for j, sp in enumerate(spiders):
+        near = sp.distance_m(x, y) < 0.5 * sp.width_m + 1.5 * pupil.pixel_m
+        counts = [int(np.count_nonzero(near & (seg[q] > 0))) for q in range(4)]
+        qs = [q for q in range(4) if counts[q] >= 3]
+        if len(qs) != 2:
+            raise ValueError(f"spider {j}: borders quadrants {qs} (pixel counts {counts}), expected 2")
+        out.append((qs[0], qs[1]))
+    return out
+
+
+def petal_basis(pupil: Pupil, quadrants: Sequence[int] = (0, 1, 2, 3),
+                terms: Sequence[str] = ("piston",)) -> np.ndarray:
+    """Petal maps (len(quadrants) x len(terms), n_px**2), quadrant-major: OPD per metre of coefficient."""
+    frac = quadrant_fractions(pupil)
+    seg = np.asarray(pupil.segments, dtype=np.float64)
+    x, y = np.asarray(pupil.grid.x, dtype=np.float64), np.asarray(pupil.grid.y, dtype=np.float64)
+    maps = []
+    for q in quadrants:
+        if q not in range(4):
+            raise ValueError(f"quadrant {q}: one of 0..3")
+        w = seg[q] / seg[q].sum()
+        for t in terms:
+            if t == "piston":
+                maps.append(frac[q].copy())
+            elif t in ("tip", "tilt"):
+                u = x if t == "tip" else y
+                m = float(w @ u)
+                s = math.sqrt(float(w @ (u - m) ** 2))
+                maps.append(frac[q] * (u - m) / s)
+            else:
+                raise ValueError(f"petal term {t!r}: one of {', '.join(TERMS)}")
+    return np.array(maps)
+
+
+def cooling_basis(pupil: Pupil, spiders: Sequence[int] = (0, 1, 2, 3), width_m: float = 0.2) -> np.ndarray:
+    """Local-cooling maps (len(spiders), n_px**2): OPD per metre of step across each spider."""
+    if not width_m > 0:
+        raise ValueError(f"width_m={width_m}: the cooling-zone width must be > 0 m (inf: petal piston)")
+    frac = quadrant_fractions(pupil)
+    geo = vlt_spiders()
+    sides = spider_quadrants(pupil, geo)
+    x, y = np.asarray(pupil.grid.x, dtype=np.float64), np.asarray(pupil.grid.y, dtype=np.float64)
+    maps = []
+    for j in spiders:
+        if j not in range(4):
+            raise ValueError(f"spider {j}: one of 0..3")
+        qa, qb = sides[j]
+        d = np.maximum(geo[j].distance_m(x, y) - 0.5 * geo[j].width_m, 0.0)
+        decay = np.ones_like(d) if math.isinf(width_m) else np.exp(-d / width_m)
+        maps.append(0.5 * (frac[qa] - frac[qb]) * decay)
+    return np.array(maps)
+
+
+def smooth_basis(pupil: Pupil, hodm: Any, quadrants: Sequence[int] = (0, 1, 2, 3),
+                 terms: Sequence[str] = ("piston",), regularisation: float = SMOOTH_REGULARISATION) -> np.ndarray:
+    """The HODM's least-squares fits of the petal maps (same shape as :func:`petal_basis`)."""
+    petal = petal_basis(pupil, quadrants, terms)
+    cmd = hodm.fit_commands(petal, regularisation=regularisation)          # (k, n_act) surface per metre
+    return np.asarray(hodm.opd_m(cmd), dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- random process
+def gauss_markov(n: int, k: int, dt_s: float, rms_m: float, correlation_hz: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """``k`` independent stationary Gauss-Markov series of ``n`` samples at step ``dt_s`` (n, k) [m]."""
+    if not correlation_hz > 0 or not dt_s > 0:
+        raise ValueError(f"correlation_hz={correlation_hz}, dt_s={dt_s}: both must be > 0")
+    rho = math.exp(-2.0 * math.pi * correlation_hz * dt_s)
+    x0 = rms_m * rng.standard_normal(k)
+    out = np.empty((n, k))
+    out[0] = x0
+    if n > 1:
+        noise = rng.standard_normal((n - 1, k))
+        out[1:] = scipy.signal.lfilter([rms_m * math.sqrt(1.0 - rho * rho)], [1.0, -rho], noise, axis=0,
+                                       zi=(rho * x0)[None, :])[0]
+    return out
+
+
+def gauss_markov_psd(f_hz: np.ndarray, rms_m: float, correlation_hz: float) -> np.ndarray:
+    """One-sided PSD [m^2/Hz] of the Gauss-Markov coefficient (integral over f >= 0: rms_m^2)."""
+    f = np.asarray(f_hz, dtype=np.float64)
+    return 2.0 * rms_m ** 2 / (math.pi * correlation_hz) / (1.0 + (f / correlation_hz) ** 2)
+
+
+# --------------------------------------------------------------------------- the disturbance
+def mode_basis(mode: Dict[str, Any], pupil: Pupil, hodm: Any, cooling_width_m: float) -> np.ndarray:
+    """Basis maps (k, n_px**2) of one ``lwe.modes`` entry (plain dict)."""
+    kind = mode["kind"]
+    if kind == "petal":
+        return petal_basis(pupil, mode["quadrants"], mode["terms"])
+    if kind == "smooth":
+        if hodm is None:
+            raise ValueError("the smooth LWE mode needs the HODM (its least-squares fit)")
+        return smooth_basis(pupil, hodm, mode["quadrants"], mode["terms"])
+    if kind == "cooling":
+        return cooling_basis(pupil, mode["spiders"], cooling_width_m)
+    raise ValueError(f"lwe mode kind {kind!r}: one of petal, smooth, cooling")
+
+
+class LowWindEffect:
+    """The sum of the LWE modes (a :class:`~ristretto_grid.optics.disturbances.Disturbance`)."""
+
+    def __init__(self, modes: List[ModalSeries], kinds: List[str]):
+        if not modes:
+            raise ValueError("LowWindEffect needs at least one mode")
+        self.modes = modes
+        self.kinds = list(kinds)
+        self._buf = np.empty(modes[0].basis.shape[1], dtype=np.float32)
+
+    @classmethod
+    def from_config(cls, lwe: Any, pupil: Pupil, hodm: Any, duration_s: float, dt_s: float,
+                    rng: np.random.Generator) -> "LowWindEffect":
+        """From the ``lwe`` block (plain dict or LweConfig); series over ``duration_s`` at step ``dt_s``.
+
+        Mode ``i`` draws from its own child generator (seed ``i`` of 3 drawn from ``rng``), so a mode's
+        realisation does not depend on the others.
+        """
+        from ..config import LWE_MAX_MODES, to_plain
+
+        c = to_plain(lwe) if not isinstance(lwe, dict) else lwe
+        modes = list(c["modes"])
+        if not 1 <= len(modes) <= LWE_MAX_MODES:
+            raise ValueError(f"lwe.modes: 1 to {LWE_MAX_MODES} modes, got {len(modes)}")
+        seeds = rng.integers(0, 2 ** 63 - 1, size=LWE_MAX_MODES)
+        n = n_samples(duration_s, dt_s)
+        out = []
+        for i, m in enumerate(modes):
+            B = mode_basis(m, pupil, hodm, float(c["cooling_width_m"]))
+            k = B.shape[0]
+            name = f"lwe[{i}]:{m['kind']}"
+            if m.get("static"):
+                w = np.ones(k) if m.get("weights") is None else np.asarray(m["weights"], dtype=np.float64)
+                if w.shape != (k,):
+                    raise ValueError(f"{name}: {k} weights needed, got {w.size}")
+                out.append(ModalSeries(B, float(m["amplitude_m"]) * w, name=name))
+            else:
+                a = gauss_markov(n, k, dt_s, float(m["amplitude_m"]), float(m["correlation_hz"]),
+                                 np.random.default_rng(seeds[i]))
+                out.append(ModalSeries(B, a, dt_s, name=name))
+        return cls(out, [m["kind"] for m in modes])
+
+    def opd_m(self, t_s: float) -> Optional[np.ndarray]:
+        """Total LWE OPD [m] at ``t_s`` [s] (float32, n_px**2; a buffer reused by the next call)."""
+        if len(self.modes) == 1:
+            return self.modes[0].opd_m(t_s)
+        np.copyto(self._buf, self.modes[0].opd_m(t_s))
+        for m in self.modes[1:]:
+            self._buf += m.opd_m(t_s)
+        return self._buf
