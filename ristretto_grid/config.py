@@ -233,7 +233,7 @@ class LweConfig:
     name: str = "disabled"
     enabled: bool = False
     modes: List[LweModeConfig] = field(default_factory=list)
-    cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (.inf = petal piston)
+    cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (inf: petal piston; YAML .inf)
 
 
 @dataclass
@@ -592,7 +592,7 @@ def validate_disturbances(c: dict, check: Any) -> None:
         check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
         check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
         w = lw["cooling_width_m"]
-        check("lwe.cooling_width_m", w > 0, "the cooling-zone width must be > 0 m (.inf: petal piston)")
+        check("lwe.cooling_width_m", w > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
         for i, m in enumerate(modes):
             where = f"modes[{i}]"
             check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")
