@@ -6,6 +6,7 @@ defaults:
   - atmosphere: paranal10
   - fidelity: quick
   - xao: goal
+  - lwe: disabled
   - grid: paper60
   - cluster: local
   - _self_

@@ -357,3 +357,27 @@ def test_lwe_config_plain_roundtrip():
     c = to_plain(_cfg(PETAL_100NM_Q0))
     assert c["lwe"]["modes"][0] == {"kind": "petal", "amplitude_m": 1e-7, "correlation_hz": 2.0, "quadrants": [0],
                                      "terms": ["piston"], "spiders": [0, 1, 2, 3], "static": True, "weights": None}
+
+
+def test_lwe_group_options_build(pupil64):
+    h = HODM(pupil64, n_across=21)
+    for name in ("petal", "smooth", "cooling"):
+        cfg = compose([f"lwe={name}"])
+        assert cfg.lwe.name == name and cfg.lwe.enabled
+        (d,) = build_disturbances(cfg, pupil64, h, 0.02, np.random.default_rng(0))
+        assert np.all(np.isfinite(d.opd_m(0.01))) and np.std(d.opd_m(0.01)) > 1e-9
+    assert compose(["lwe=disabled"]).lwe.enabled is False
+
+
+def test_lwe_grid_expands_and_off_points_keep_their_run_ids():
+    from ristretto_grid.grid.expand import expand
+
+    plan = expand(["grid=lwe"])
+    assert len(plan.points) == 36 and len({p.run_id for p in plan.points}) == 36
+    off = [p for p in plan.points if "lwe=disabled" in p.label]
+    assert len(off) == 12
+    p = next(q for q in off if "condition=p10" in q.label and "rate_hz=2000.0" in q.label
+             and "type=zernike" in q.label and "phase_shift_rad=1.57" in q.label)
+    plain = compose(["condition=p10", "xao.rate_hz=2000.0", "xao.bwfs.phase_shift_rad=1.5707963267948966",
+                     "airmass=1.25"])
+    assert p.run_id == run_id(plain)
