@@ -199,7 +199,8 @@ def test_random_lwe_modes_reproducible_and_interpolated(pupil64):
     dt = 1 / 4000.0
     np.testing.assert_array_equal(a.opd_m(0.0), b.opd_m(0.0))
     assert not np.array_equal(a.opd_m(0.0).copy(), c.opd_m(0.0))
-    assert a.modes[0].coefficients_m.shape == (201 + 8, 8) and a.modes[1].coefficients_m.shape[1] == 4
+    assert a.coefficients_m.shape == (201 + 8, 12) and a.kinds == ["petal", "cooling"]
+    assert a.mode_slices == [slice(0, 8), slice(8, 12)]
     o1, o2 = a.opd_m(10 * dt).copy(), a.opd_m(11 * dt).copy()
     np.testing.assert_allclose(a.opd_m(10.5 * dt), 0.5 * (o1 + o2), rtol=1e-5, atol=1e-13)
     assert np.std(a.opd_m(0.0)) > 1e-8                                   # present from t = 0

@@ -222,15 +222,26 @@ def mode_basis(mode: Dict[str, Any], pupil: Pupil, hodm: Any, cooling_width_m: f
     raise ValueError(f"lwe mode kind {kind!r}: one of petal, smooth, cooling")
 
 
-class LowWindEffect:
-    """The sum of the LWE modes (a :class:`~ristretto_grid.optics.disturbances.Disturbance`)."""
+class LowWindEffect(ModalSeries):
+    """The sum of the LWE modes (a :class:`~ristretto_grid.optics.disturbances.Disturbance`).
 
-    def __init__(self, modes: List[ModalSeries], kinds: List[str]):
-        if not modes:
+    All modes in one :class:`ModalSeries` (their bases stacked, one product per frame): mode ``i``'s
+    maps and coefficients are ``basis[mode_slices[i]]`` and ``coefficients_m[..., mode_slices[i]]``
+    (a static mode's columns are constant in time; all static: a fixed pattern).
+    """
+
+    def __init__(self, bases: List[np.ndarray], coefficients: List[np.ndarray], dt_s: float, kinds: List[str]):
+        if not bases:
             raise ValueError("LowWindEffect needs at least one mode")
-        self.modes = modes
         self.kinds = list(kinds)
-        self._buf = np.empty(modes[0].basis.shape[1], dtype=np.float32)
+        edges = np.cumsum([0] + [b.shape[0] for b in bases])
+        self.mode_slices = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        if all(c.ndim == 1 for c in coefficients):
+            coef = np.concatenate(coefficients)
+        else:
+            n = max(c.shape[0] for c in coefficients if c.ndim == 2)
+            coef = np.concatenate([np.broadcast_to(c, (n, c.size)) if c.ndim == 1 else c for c in coefficients], axis=1)
+        super().__init__(np.concatenate(bases, axis=0), coef, dt_s, name="lwe")
 
     @classmethod
     def from_config(cls, lwe: Any, pupil: Pupil, hodm: Any, duration_s: float, dt_s: float,
@@ -248,27 +259,17 @@ class LowWindEffect:
             raise ValueError(f"lwe.modes: 1 to {LWE_MAX_MODES} modes, got {len(modes)}")
         seeds = rng.integers(0, 2 ** 63 - 1, size=LWE_MAX_MODES)
         n = n_samples(duration_s, dt_s)
-        out = []
+        bases, coefs = [], []
         for i, m in enumerate(modes):
             B = mode_basis(m, pupil, hodm, float(c["cooling_width_m"]))
             k = B.shape[0]
-            name = f"lwe[{i}]:{m['kind']}"
             if m.get("static"):
                 w = np.ones(k) if m.get("weights") is None else np.asarray(m["weights"], dtype=np.float64)
                 if w.shape != (k,):
-                    raise ValueError(f"{name}: {k} weights needed, got {w.size}")
-                out.append(ModalSeries(B, float(m["amplitude_m"]) * w, name=name))
+                    raise ValueError(f"lwe.modes[{i}]: {k} weights needed, got {w.size}")
+                coefs.append(float(m["amplitude_m"]) * w)
             else:
-                a = gauss_markov(n, k, dt_s, float(m["amplitude_m"]), float(m["correlation_hz"]),
-                                 np.random.default_rng(seeds[i]))
-                out.append(ModalSeries(B, a, dt_s, name=name))
-        return cls(out, [m["kind"] for m in modes])
-
-    def opd_m(self, t_s: float) -> Optional[np.ndarray]:
-        """Total LWE OPD [m] at ``t_s`` [s] (float32, n_px**2; a buffer reused by the next call)."""
-        if len(self.modes) == 1:
-            return self.modes[0].opd_m(t_s)
-        np.copyto(self._buf, self.modes[0].opd_m(t_s))
-        for m in self.modes[1:]:
-            self._buf += m.opd_m(t_s)
-        return self._buf
+                coefs.append(gauss_markov(n, k, dt_s, float(m["amplitude_m"]), float(m["correlation_hz"]),
+                                          np.random.default_rng(seeds[i])))
+            bases.append(B)
+        return cls(bases, coefs, dt_s, [m["kind"] for m in modes])
