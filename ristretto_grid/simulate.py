@@ -101,6 +101,9 @@ def _simulate_e2e(config: Any, cfg: Any, dur: float, wl_sci: list, attrs: Dict[s
             if bar is not None:
                 bar.close()
     t_axis = out.pop("_time")
+    dead = inst.hodm.dead_record()
+    out["n_dead_actuators"] = len(dead["dead_actuators"])
+    attrs["dead_actuators"] = str(dead["dead_actuators"])
     out["status"] = record.STATUS_OK
     out["reason"] = ""
     out["calibration_s"] = calib_s

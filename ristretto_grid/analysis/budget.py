@@ -168,13 +168,14 @@ def fourier_terms(config: Any) -> Dict[str, Any]:
     """The Fourier model's terms of ``config``: ``wfe_term_nm`` {term: per-wavelength nm} and
     its rho_star per wavelength (outer fibers)."""
     from ..config import to_plain
+    from ..fourier.model import TERMS as FOURIER_TERMS
     from ..simulate import simulate
 
     plain = to_plain(config)
     plain["model"] = "fourier"
     ds = simulate(plain)
-    terms = [str(t) for t in ds["term"].values]
-    out = {"wfe_term_nm": {t: np.asarray(ds["wfe_term_nm"].sel(term=t).values, dtype=float) for t in terms},
+    wt = np.asarray(ds["wfe_term_nm"].values, dtype=float)           # (term, wavelength), term order TERMS
+    out = {"wfe_term_nm": {t: wt[i] for i, t in enumerate(FOURIER_TERMS)},
            "wfe_nm": float(ds["wfe_nm"]), "wfe_low_order_nm": float(ds["wfe_low_order_nm"]),
            "rho_star_wl": np.asarray(ds["rho_star"].values, dtype=float)[1:].mean(axis=0),
            "rho_star_mean": float(ds["rho_star_mean"])}

@@ -250,9 +250,14 @@ class Loop:
     @classmethod
     def from_config(cls, inst: Any, cfg: Any, duration_s: float, *, atmosphere: Any = None,
                     detectors: Optional[Detectors] = None, controller: Optional[Controller] = None,
-                    disturbances: Sequence[Any] = (), timer: Optional[FrameTimer] = None) -> "Loop":
-        """The loop of run config ``cfg`` (structured) on ``inst``; any part given replaces the default."""
+                    disturbances: Optional[Sequence[Any]] = None, timer: Optional[FrameTimer] = None) -> "Loop":
+        """The loop of run config ``cfg`` (structured) on ``inst``; any part given replaces the default.
+
+        Default disturbances: the low-wind effect and vibrations of ``cfg.lwe`` / ``cfg.vibration``
+        (optics/disturbances.py), from their own seeded stream (the turbulence and noise streams
+        do not depend on them)."""
         from ..optics.atmosphere import Atmosphere
+        from ..optics.disturbances import build_disturbances
 
         timing = SequenceTiming.from_config(cfg, duration_s, inst.n_modes, inst.bootstrap is not None,
                                             inst.bwfs is not None)
@@ -263,6 +268,9 @@ class Loop:
             detectors = Detectors.from_config(cfg, inst, 1.0 / settings.rate_hz)
         if controller is None:
             controller = make_controller(cfg, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
+        if disturbances is None:
+            rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(7921,)))
+            disturbances = build_disturbances(cfg, inst.pupil, inst.hodm, duration_s, rng)
         return cls(inst, settings, AcquisitionSequencer(timing), atmosphere, detectors, controller,
                    OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors))
 
