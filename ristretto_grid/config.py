@@ -72,7 +72,7 @@ class AtmosphereConfig:
     parallactic_angle_deg: float = 0.0   # direction of the DAR pupil shift in the pupil plane
     chromatic_shift: bool = True          # per-wavelength layer footprints (DAR)
     # the OPD of each wavelength scales with the air refractivity n(lambda) - 1 (Ciddor, site
-    # conditions) relative to 500 nm, where r0 is defined; false: the same OPD at every wavelength
+    # conditions) relative to the R-WFS wavelength; false: the same OPD at every wavelength
     index_chromatism: bool = True
     density_weighted_height: bool = True  # H_eff(h) = int_0^h rho/rho0, else h
     subpixel: str = "oversampled"         # sub-pixel translation: oversampled (x4 screens + bilinear) | bilinear

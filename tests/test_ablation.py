@@ -28,10 +28,10 @@ def test_index_chromatism_scales_each_row_by_the_refractivity():
     off = Atmosphere.from_config(compose(["seed=4", "atmosphere.index_chromatism=false"]), pup, wl, duration_s=0.01)
     a, b = on.opd_m(0.005), off.opd_m(0.005)
     site = Site(pressure_pa=744e2, temperature_k=283.15, relative_humidity=0.15, co2_ppm=450.0)
-    ratio = np.array([(site.index(w) - 1) / (site.index(500e-9) - 1) for w in wl])
+    ratio = np.array([(site.index(w) - 1) / (site.index(1600e-9) - 1) for w in wl])
     np.testing.assert_allclose(a, b * ratio[:, None], rtol=1e-6, atol=1e-6 * np.abs(b).max())
     # the science band sees ~1.2 % more OPD than the R-WFS (the Fourier model's chromatism term)
-    assert ratio[2] / ratio[0] - 1 == pytest.approx(0.0127, abs=0.001)
+    assert ratio[0] == 1.0 and ratio[2] - 1 == pytest.approx(0.0127, abs=0.001)
 
 
 def test_ideal_lag_free_loop_leaves_exactly_the_projection_residual():

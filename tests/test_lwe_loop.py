@@ -47,8 +47,8 @@ def test_dead_actuator_raises_the_residual_and_the_loop_stays_stable():
     turb = ["duration_s=0.06", "xao.t_switch_s=0.03", "noise.enabled=false", "piaan.decimation=4",
             "dm.lodm_enabled=false"]
     a = simulate(compose(turb))
-    b = simulate(compose(turb + ["dm.dead_actuators=[840]"]))      # near the centre of the 41 x 41 HODM
+    b = simulate(compose(turb + ["dm.dead_actuators=[850]"]))      # 2 m from the centre (41 x 41 HODM)
     assert str(b.status.values) == "ok", str(b.reason.values)
-    assert int(b.n_dead_actuators) == 1 and b.attrs["dead_actuators"] == "[840]"
+    assert int(b.n_dead_actuators) == 1 and b.attrs["dead_actuators"] == "[850]"
     assert float(b.wfe_nm) > float(a.wfe_nm)
     assert float(b.wfe_nm) < 1.5 * float(a.wfe_nm)                  # a local error, not a loss of lock

@@ -106,7 +106,8 @@ def _stat(a: np.ndarray) -> Stat:
 @dataclass
 class Budget:
     """Per variant and per term: rho_star per wavelength (outer fibers), per outer fiber (mean
-    over wavelengths), rho_star_mean, wfe_nm, wfe_low_order_nm; mean and standard error."""
+    over wavelengths), rho_star_mean, ``wfe_nm`` (at 730 nm, from the Strehl), wfe_low_order_nm;
+    mean and standard error."""
 
     wavelengths_m: np.ndarray
     seeds: List[int]
@@ -125,9 +126,15 @@ _METRICS = ("rho_star_wl", "rho_star_fiber", "rho_star_mean", "wfe_nm", "wfe_low
 
 def _per_run(ds: Any, i: int) -> Dict[str, np.ndarray]:
     rs = np.asarray(ds["rho_star"].isel(run=i).values, dtype=float)          # (fiber, wavelength)
+    wl = np.asarray(ds["wavelength"].values, dtype=float)
+    j = int(np.argmin(np.abs(wl - 730e-9)))
+    s730 = float(np.asarray(ds["strehl"].isel(run=i).values, dtype=float)[j])
+    # the science-band residual at 730 nm from its long-exposure Marechal Strehl (includes the DAR
+    # and chromatism terms, which the record's wfe_nm, taken at the R-WFS row, does not see)
+    wfe730 = math.sqrt(max(-math.log(s730), 0.0)) * wl[j] / (2 * math.pi) * 1e9 if s730 > 0 else np.nan
     return {"rho_star_wl": rs[1:].mean(axis=0), "rho_star_fiber": rs[1:].mean(axis=1),
             "rho_star_mean": np.array(float(ds["rho_star_mean"].isel(run=i))),
-            "wfe_nm": np.array(float(ds["wfe_nm"].isel(run=i))),
+            "wfe_nm": np.array(wfe730),
             "wfe_low_order_nm": np.array(float(ds["wfe_low_order_nm"].isel(run=i)))}
 
 
@@ -198,7 +205,7 @@ def budget_text(b: Budget) -> str:
     if b.missing:
         lines.append(f"variants without an ok run: {', '.join(b.missing)}")
     lines.append("| term | rho_star_mean | " + " | ".join(f"rho_star {w}" for w in wl)
-                 + " | WFE [nm] | low-order WFE [nm] | Fourier term [nm, 730 nm] |")
+                 + " | WFE at 730 nm [nm] | low-order WFE at 1600 nm [nm] | Fourier term [nm, 730 nm] |")
     lines.append("|" + "---|" * (5 + len(wl)))
     i730 = int(np.argmin(np.abs(b.wavelengths_m - 730e-9)))
 
@@ -232,7 +239,9 @@ def budget_text(b: Budget) -> str:
     if b.fourier:
         lines.append(f"Fourier model: rho_star_mean {b.fourier['rho_star_mean']:.2e}, WFE {b.fourier['wfe_nm']:.1f} nm, "
                      f"low order {b.fourier['wfe_low_order_nm']:.1f} nm")
-    lines += ["", "Terms: " + "; ".join(f"{t}: {w}" for t, _, w in TERMS)]
+    lines += ["", "WFE at 730 nm: from the long-exposure Strehl at 730 nm (Marechal), so it includes the DAR "
+                  "and chromatism terms; the low-order WFE (within 3 cycles per pupil) is the record's, at the "
+                  "R-WFS row.", "Terms: " + "; ".join(f"{t}: {w}" for t, _, w in TERMS)]
     return "\n".join(lines)
 
 

@@ -399,8 +399,11 @@ class Atmosphere:
     enabled : bool
         False: no screens, zero OPD.
     index_chromatism : bool
-        True: row w is the OPD times ``(n(lambda_w) - 1) / (n(500 nm) - 1)`` (Ciddor at ``site``;
-        r0 is defined at 500 nm); False: the same (achromatic) OPD at every wavelength.
+        True: row w is the OPD times ``(n(lambda_w) - 1) / (n(lambda_ref) - 1)`` (Ciddor at ``site``,
+        ``lambda_ref`` the reference wavelength, the R-WFS's): the sensor sees the achromatic model's
+        OPD and every other wavelength its refractivity ratio to it (the 2 % between 500 nm, where
+        the seeing is defined, and 1600 nm is left out, so the switch removes only the differential
+        chromatism between sensing and science); False: the same OPD at every wavelength.
     max_screen_bytes : float
         Refuse (MemoryError) to build screens larger than this (long runs at fine sampling).
     """
@@ -446,8 +449,8 @@ class Atmosphere:
         self.fine_pixel_m = self.pixel_m / self.oversampling
         self.index_chromatism = bool(index_chromatism)
         refr = np.array([float(site.index(w)) - 1.0 for w in self.wavelengths_m])
-        #: OPD scale of each wavelength row: (n - 1) / (n(500 nm) - 1), or 1
-        self.index_ratio = (refr / (float(site.index(R0_WAVELENGTH_M)) - 1.0) if self.index_chromatism
+        #: OPD scale of each wavelength row: (n - 1) / (n(reference) - 1), or 1
+        self.index_ratio = (refr / (float(site.index(self.reference_wavelength_m)) - 1.0) if self.index_chromatism
                             else np.ones_like(refr))
         self._index_ratio32 = self.index_ratio.astype(np.float32)[:, None]
 
