@@ -1,7 +1,7 @@
-# Issue 13 (DRAFT): the low-wind-effect grid. LWE off / petal / local cooling (conf/lwe/*.yaml) x
-# p10, p50 x 2 and 4 kHz x B-WFS (Zernike pi/8, Zernike pi/2, unmodulated pyramid) at airmass 1.25
-# = 36 runs. Same format as paper60.yaml. The pyramid B-WFS needs the B-WFS sides / modulation keys
-# (being added to the schema): until then its points compose but the instrument cannot be built.
+# The low-wind-effect grid (issue 13): LWE off / petal / local cooling (conf/lwe/*.yaml) x
+# p10, p50 x 2 and 4 kHz x B-WFS (Zernike pi/8, Zernike pi/2, unmodulated 3-sided pyramid: the
+# B-WFS schema has every pyramid field) at airmass 1.25 = 36 runs. Same format as paper60.yaml.
+# The LWE amplitudes of conf/lwe/*.yaml are placeholders within SPEC section 5's range.
 name: lwe
 axes:
   - lwe: [disabled, petal, cooling]
