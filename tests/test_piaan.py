@@ -293,3 +293,24 @@ def test_long_exposure_structure_function_equals_quadrature_of_frames(ifu64, vlt
     # a zero structure function is the flat wavefront
     z_s, z_p = ifu64.couple_long_exposure(np.zeros((5, 127, 127)))
     np.testing.assert_allclose(z_s, ifu64.flat_coupling()[0], rtol=1e-4, atol=1e-10)
+
+
+def test_per_frame_kernel_matches_complex128_overlaps(ifu64):
+    """The per-frame compact kernel (row 0 real, opposite fibers conjugate, float64 sums) gives
+    the couplings of the full 13-row float32 weights summed in complex128: measured 6e-7
+    relative at 120 px (the complex64 gemv it replaced: 7e-5), here bounded at 1e-5 on every
+    star (1e-6 .. 0.55) and planet coupling."""
+    rng = np.random.default_rng(11)
+    phase = (0.3 * rng.standard_normal((len(LAMBDAS), 64 * 64))).astype(np.float32)
+    s, p = ifu64.couple(phase)
+    z = np.exp(1j * phase[:, ifu64.illuminated_indices].astype(np.float64))
+    y = np.einsum("wmj,wj->wm", ifu64.overlap_weights().astype(np.complex128), z)
+    s_ref, p_ref = ifu64._to_rho(np.abs(y) ** 2 * ifu64.coupling_norm)
+    assert s.min() < 1e-4 < 0.1 < s.max()          # both nulled and bright fibers are checked
+    np.testing.assert_allclose(s, s_ref, rtol=1e-5, atol=0)
+    np.testing.assert_allclose(p[1:], p_ref[1:], rtol=1e-5, atol=0)
+    assert np.all(np.isnan(p[0]))
+    # the weights' structure the kernel relies on
+    c = ifu64.overlap_weights()
+    np.testing.assert_array_equal(c[:, [4, 5, 6, 10, 11, 12]], np.conj(c[:, [1, 2, 3, 7, 8, 9]]))
+    assert not np.any(c[:, 0].imag)

@@ -51,6 +51,7 @@ import time
 from typing import Any, Callable, Mapping, Optional, Sequence, Tuple
 
 import hcipy
+import numba
 import numpy as np
 import scipy.sparse
 
@@ -61,6 +62,49 @@ from .design import PiaanDesign, solve_design
 N_FIBERS = 7
 _N_OUTER = 6
 _BATCH_CHUNK = 32   # frames per chunk of the batch path
+#: rows of the 13 overlap rows held by the per-frame kernel: star into fibers 1-3 and planet at
+#: fibers 1-3; the rows of fibers 4-6 are their complex conjugates (opposite fibers), row 0 is real
+_HALF_ROWS = (1, 2, 3, 7, 8, 9)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _couple_half(c, s, a0, A, B, out):  # pragma: no cover - compiled
+    """Overlaps of one frame from the compact weights (float64 accumulation).
+
+    ``c, s`` (nw, n) float32: cos and sin of the phase on the illuminated pixels; ``a0`` (nw, n):
+    the real weights of row 0; ``A + iB`` (nw, 6, n): the weights of rows ``_HALF_ROWS``.
+    With ``P = sum A c``, ``Q = sum B s``, ``R = sum A s``, ``S = sum B c``, row r is
+    ``(P - Q) + i (R + S)`` and its conjugate-weight row r + 3 is ``(P + Q) + i (R - S)``.
+    ``out`` (nw, 13, 2): real and imaginary parts.
+    """
+    nw, n = c.shape
+    for w in range(nw):
+        y0r = 0.0
+        y0i = 0.0
+        for j in range(n):
+            y0r += a0[w, j] * c[w, j]
+            y0i += a0[w, j] * s[w, j]
+        out[w, 0, 0] = y0r
+        out[w, 0, 1] = y0i
+        for r in range(6):
+            P = 0.0
+            Q = 0.0
+            R = 0.0
+            S = 0.0
+            for j in range(n):
+                a = A[w, r, j]
+                b = B[w, r, j]
+                cj = c[w, j]
+                sj = s[w, j]
+                P += a * cj
+                Q += b * sj
+                R += a * sj
+                S += b * cj
+            row = 1 + r if r < 3 else 4 + r
+            out[w, row, 0] = P - Q
+            out[w, row, 1] = R + S
+            out[w, row + 3, 0] = P + Q
+            out[w, row + 3, 1] = R - S
 
 
 class PiaanIFU:
@@ -185,9 +229,20 @@ class PiaanIFU:
         self._flat = self._to_rho(np.abs(y) ** 2 * self._norm)
         self._c64 = np.ascontiguousarray(cmat.astype(np.complex64))       # (nw, 13, n)
         self._c64.setflags(write=False)
-        self._z = np.empty((nw, n), dtype=np.complex64)
-        self._zr = self._z.view(np.float32).reshape(nw, n, 2)
+        # the per-frame kernel's compact copy of the same float32 weights (_couple_half): row 0 is
+        # real and rows 4-6, 10-12 are the conjugates of rows 1-3, 7-9 (opposite fibers), so 13
+        # floats per pixel and wavelength instead of 26 (half the bytes read per frame)
+        half = self._c64[:, list(_HALF_ROWS), :]
+        if not (np.array_equal(self._c64[:, [4, 5, 6, 10, 11, 12], :], np.conj(half))
+                and not np.any(self._c64[:, 0, :].imag)):
+            raise AssertionError("PIAAN weights: the opposite-fiber rows are not conjugates")
+        self._a0 = np.ascontiguousarray(self._c64[:, 0, :].real)
+        self._A = np.ascontiguousarray(half.real)
+        self._B = np.ascontiguousarray(half.imag)
         self._g = np.empty((nw, n), dtype=np.float32)
+        self._cos = np.empty((nw, n), dtype=np.float32)
+        self._sin = np.empty((nw, n), dtype=np.float32)
+        self._y = np.empty((nw, 2 * N_FIBERS - 1, 2))
 
     def _input_weights_chunk(self, gx, gy, out):
         """Fill ``out`` (nw, 13, len(gx)) with the pixel integrals of the back-remapped modes
@@ -291,10 +346,11 @@ class PiaanIFU:
                 g = self._g
             else:
                 g = ph[:, self._idx]
-            np.cos(g, out=self._zr[..., 0], dtype=np.float32, casting="same_kind")
-            np.sin(g, out=self._zr[..., 1], dtype=np.float32, casting="same_kind")
-            y = np.matmul(self._c64, self._z[:, :, None])[..., 0]          # (nw, 13)
-            p = (y.real.astype(np.float64) ** 2 + y.imag.astype(np.float64) ** 2) * self._norm
+            np.cos(g, out=self._cos, dtype=np.float32, casting="same_kind")
+            np.sin(g, out=self._sin, dtype=np.float32, casting="same_kind")
+            y = self._y                                                     # (nw, 13, re/im)
+            _couple_half(self._cos, self._sin, self._a0, self._A, self._B, y)
+            p = (y[..., 0] ** 2 + y[..., 1] ** 2) * self._norm
             return self._to_rho(p)
         y = np.empty((ph.shape[0], nw, 2 * N_FIBERS - 1), dtype=np.complex64)
         for b0 in range(0, ph.shape[0], _BATCH_CHUNK):          # bounded temporaries
