@@ -440,3 +440,27 @@ def test_pyramid_linear_response_is_the_push_pull_limit(vlt32, kw):
     assert J.shape == D.shape and J.dtype == np.float32
     rel = np.linalg.norm(D - J, axis=0) / np.linalg.norm(D, axis=0)
     assert np.all(rel < 2e-3), rel
+
+
+@pytest.mark.parametrize("F, rn, flux", [(1.3, 0.3, 4.1e5), (1.0, 0.0, 4.1e5), (1.0, 0.5, 3e7), (1.3, 0.0, 1e3)])
+def test_detector_fused_read_is_bit_identical_to_numpy_path(F, rn, flux):
+    """The compiled read of a windowed float32 frame (Detector._read_fused) draws the same
+    random numbers in the same order and rounds as the numpy path does: the same frame to the
+    bit and the same generator state after it (means below and above the inversion limit 25;
+    flux 3e7 ph/ms puts most pixels above)."""
+    from ristretto_grid.wfs.detector import Detector
+
+    rng = np.random.default_rng(5)
+    img = (rng.random((90, 90)) ** 3 / 3000).astype(np.float32)
+    img[0, 0] = 0.0
+    pix = np.sort(rng.choice(img.size, 4000, replace=False)).astype(np.intp)
+    pix[0] = 0
+    a = Detector(flux, 1 / 4000, excess_noise_factor=F, read_noise_e=rn,
+                 rng=np.random.default_rng(9), pixels=pix)
+    b = Detector(flux, 1 / 4000, excess_noise_factor=F, read_noise_e=rn,
+                 rng=np.random.default_rng(9), pixels=pix)
+    for _ in range(3):
+        fa = a.read(img)                                   # fused
+        fb = b.read(img.astype(np.float64)).astype(np.float32)   # numpy path (float64 input)
+        np.testing.assert_array_equal(fa, fb)
+    assert a.rng.random() == b.rng.random()

@@ -74,6 +74,35 @@ def _poisson_small(lam, emlam, u, recip, k_out):  # pragma: no cover - compiled
         k_out[i] = k
 
 
+@numba.njit(cache=True)
+def _scaled_means(img, pixels, n_photons, f_div, lam_out):  # pragma: no cover - compiled
+    """lam_out[i] = max(float64(img[pixels[i]]) * n_photons, 0) / f_div as numpy computes it
+    (the product, the clip at 0 with NaN kept, then the division; ``f_div = 0``: none)."""
+    for i in range(pixels.size):
+        v = np.float64(img[pixels[i]]) * n_photons
+        if v < 0.0:
+            v = 0.0
+        if f_div != 0.0:
+            v = v / f_div
+        lam_out[i] = v
+
+
+@numba.njit(cache=True)
+def _finish_read(k, f, noise, read_noise, inv_n, pixels, out):  # pragma: no cover - compiled
+    """out[pixels[i]] = (float32(f * k[i]) + read_noise * noise[i]) * inv_n in float32, the
+    operations (and roundings) of the numpy path; ``f = 0``: no excess factor; ``noise`` empty:
+    no read noise."""
+    has_noise = noise.size > 0
+    for i in range(pixels.size):
+        kf = np.float64(k[i])
+        if f != 0.0:
+            kf = f * kf
+        e = np.float32(kf)
+        if has_noise:
+            e = e + read_noise * noise[i]
+        out[pixels[i]] = e * inv_n
+
+
 class Detector:
     """Noisy read-out of a WFS image normalised to the photon count.
 
@@ -157,6 +186,10 @@ class Detector:
         """Noisy frame normalised by the expected photon count (float32, shape of ``img``)."""
         if not self.enabled:
             return img
+        F = self.excess_noise_factor
+        if (self.pixels is not None and (F == 1.0 or self.excess_model == "scaled_poisson")
+                and isinstance(img, np.ndarray) and img.dtype == np.float32):
+            return self._read_fused(img, F)
         n = self.n_photons
         flat = np.ravel(img)
         lam = flat if self.pixels is None else flat[self.pixels]
@@ -180,3 +213,32 @@ class Detector:
         out = np.zeros(np.size(img), dtype=np.float32)
         out[self.pixels] = e
         return out.reshape(np.shape(img))
+
+    def _read_fused(self, img: np.ndarray, F: float) -> np.ndarray:
+        """:meth:`read` of a float32 image on ``pixels`` without excess noise or with the
+        ``scaled_poisson`` model, in two compiled passes around the same random draws (same
+        generator calls, in the same order, same float roundings: bit-identical to the numpy
+        path, ``tests/test_wfs.py``)."""
+        n = self.n_photons
+        flat = np.ravel(img)
+        m = self.pixels.size
+        lam = np.empty(m)
+        _scaled_means(flat, self.pixels, n, F if F > 1.0 else 0.0, lam)
+        k = self._poisson_counts(lam)
+        rng = self.rng
+        noise = (rng.standard_normal(m, dtype=np.float32) if self.read_noise_e > 0
+                 else np.empty(0, dtype=np.float32))
+        out = np.zeros(flat.size, dtype=np.float32)
+        _finish_read(k, F if F > 1.0 else 0.0, noise, np.float32(self.read_noise_e),
+                     np.float32(1.0 / n), self.pixels, out)
+        return out.reshape(img.shape)
+
+    def _poisson_counts(self, lam: np.ndarray) -> np.ndarray:
+        """:meth:`_poisson` as int64 counts (``lam`` float64, contiguous, 1-D)."""
+        u = self.rng.random(lam.size)
+        k = np.empty(lam.size, dtype=np.int64)
+        _poisson_small(lam, np.exp(-lam), u, _RECIP, k)
+        big = k < 0
+        if big.any():
+            k[big] = self.rng.poisson(lam[big])
+        return k
