@@ -81,6 +81,26 @@ def _accumulate_windows(field0, field, row0, oy, ox, n_sub, b, scale, out):  # p
                     out[oy[p] + i, ox[p] + j] += scale * acc
 
 
+@numba.njit(cache=True, fastmath=False)
+def _accumulate_windows_rows(field0, row0_0, field, row0_1, oy, ox, n_sub, b, scale, out):  # pragma: no cover - compiled
+    """:func:`_accumulate_windows` with the window rows of ``field0`` at ``row0_0[p]`` and those
+    of ``field`` at ``row0_1[p]`` (e.g. a compact reference field and a full ``N x N`` plane):
+    the same operations in the same order, hence the same numbers."""
+    for p in range(row0_0.size):
+        for i in range(n_sub):
+            for bi in range(b):
+                y0 = row0_0[p] + i * b + bi
+                y1 = row0_1[p] + i * b + bi
+                for j in range(n_sub):
+                    x0 = (ox[p] + j) * b
+                    acc = 0.0
+                    for bj in range(b):
+                        u = field0[y0, x0 + bj]
+                        v = field[y1, x0 + bj]
+                        acc += u.real * v.real + u.imag * v.imag
+                    out[oy[p] + i, ox[p] + j] += scale * acc
+
+
 def bin_sum(a: np.ndarray, b: int) -> np.ndarray:
     """Sum of ``b x b`` blocks of a 2D array whose sides are multiples of ``b``."""
     n0, n1 = a.shape

@@ -69,7 +69,8 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, pupil_field
+from .base import (IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, _accumulate_windows_rows,
+                   pupil_field)
 
 
 def _default_angle0(sides: int) -> float:
@@ -354,15 +355,30 @@ class PyramidWFS(IntensityWFS):
         S = Iv.sum()
         D = np.empty((self.n_signals, n_modes), dtype=np.float32)
         dimg = np.zeros(self.detector_shape, dtype=np.float64)
+        # the windowed propagation of _windowed_fields done in place in one N x N buffer: the
+        # row transforms on the (contiguous) blocks of window rows, no gathered copy; per row
+        # the same transforms of the same numbers, so the same D (tests/test_calibration.py)
+        rows = self._win_rows
+        cut = np.nonzero(np.diff(rows) != 1)[0] + 1
+        blocks = [(int(r[0]), int(r[-1]) + 1) for r in np.split(rows, cut)]
+        row_full = np.ascontiguousarray(rows[self._win_row0], dtype=np.intp)   # window starts in N x N
+        buf = np.empty((self.n_fft, self.n_fft), dtype=np.complex64)
         for i in range(n_modes):
             dimg[:] = 0.0
             m = modes[i].reshape(n, n)
             for (k, scale, e0, E0s), masks in zip(ref_fields, self._masks):
                 dF = self._spectrum((1j * k * m * e0).astype(np.complex64))
                 for mask, E0 in zip(masks, E0s):
-                    dE = self._windowed_fields(dF, mask)
-                    _accumulate_windows(E0, dE, self._win_row0, self._win_oy, self._win_ox,
-                                        self.n_subap, self.bin, 2.0 * scale, dimg)
+                    np.multiply(dF, mask, out=buf)
+                    g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
+                    if g is not buf and not np.shares_memory(g, buf):   # an FFT that did not work in place
+                        buf[...] = g
+                    for a, b in blocks:
+                        h = sfft.ifft(buf[a:b], axis=1, workers=1, overwrite_x=True)
+                        if not np.shares_memory(h, buf):
+                            buf[a:b] = h
+                    _accumulate_windows_rows(E0, self._win_row0, buf, row_full, self._win_oy, self._win_ox,
+                                             self.n_subap, self.bin, 2.0 * scale, dimg)
             dIv = np.take(dimg.ravel(), self.valid_index)
             D[:, i] = self._norm * (dIv / S - Iv * (dIv.sum() / (S * S)))
             if progress is not None:
