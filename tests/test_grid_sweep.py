@@ -79,6 +79,8 @@ def test_smoke_sweep_writes_a_store_that_reopens(client, fake_dir, tmp_path):
     # one call per run, one calibration pre-warm for the (single) instrument
     assert markers(fake_dir) == {p.run_id: 1 for p in sw.plan.points}
     assert markers(fake_dir, "prepare") == {sw.plan.points[0].instrument_id: 1}
+    # the pre-warm calibrates with the cluster's 2 slots (its runs wait for it)
+    assert [p.read_text() for p in fake_dir.glob("calibjobs-*")] == ["2"]
     # the same command again computes nothing
     res2 = Sweep(ov).run(client=client)
     assert res2.stored == 0 and res2.already_done == 4

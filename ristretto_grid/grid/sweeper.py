@@ -10,7 +10,10 @@
    ``extend`` (``--extend``) appends them; runs already done are skipped (resume);
 4. one calibration pre-warm per distinct instrument (``prepare_instrument`` of the runner's
    module, when it exists) runs before the runs that use it, so that two workers never
-   build the same calibration at once;
+   build the same calibration at once; the pre-warms share the cluster's slots: each gets
+   ``RISTRETTO_CALIB_JOBS = slots // instruments`` processes (the calibration builds its
+   matrices in that many mode batches, ``control.calibration``), the runs 1 (a run that must
+   calibrate itself shares its machine with the other runs); a value the user set is kept;
 5. runs are submitted one per worker (``slots``), and every finished run is written to the
    store by this client as soon as it arrives, its ``status`` last.  A run that raises or
    diverges is stored with its reason; a run whose process (or worker) died is retried up
@@ -37,6 +40,8 @@ from .provenance import code_version, provenance
 from .store import DONE_STATUSES, Store, load_config_yaml
 
 RESULTS_DIR = Path("results")
+#: processes of a calibration (read by ``control.calibration.calibration_jobs``)
+CALIB_JOBS_ENV = "RISTRETTO_CALIB_JOBS"
 
 
 class GridMismatch(ConfigError):
@@ -231,14 +236,19 @@ class Sweep:
         bar = _bar(len(todo), store.path.name, progress)
         with Executor(c, client=client, log=log) as ex:
             try:
+                run_env, prep_env = dict(env), dict(env)
                 if prepare:
                     first = {}
                     for p in todo:
                         first.setdefault(p.instrument_id, p)
+                    if CALIB_JOBS_ENV not in env:
+                        run_env[CALIB_JOBS_ENV] = "1"
+                        prep_env[CALIB_JOBS_ENV] = str(max(1, ex.slots() // len(first)))
                     for iid, p in first.items():
-                        f = ex.submit(self._task("prepare", prepare, p, 1, env), key=_key("prepare", iid, 1))
+                        f = ex.submit(self._task("prepare", prepare, p, 1, prep_env), key=_key("prepare", iid, 1))
                         prep_futs[f] = iid
-                    log(f"calibrating {len(first)} instrument(s) before their runs ({prepare})")
+                    log(f"calibrating {len(first)} instrument(s) before their runs ({prepare}, "
+                        f"{prep_env.get(CALIB_JOBS_ENV, 'all usable CPUs')} process(es) each)")
                 else:
                     ready = {p.instrument_id for p in todo}
                 while pending or inflight or prep_futs:
@@ -250,7 +260,7 @@ class Sweep:
                         pending.remove(p)
                         attempts[p.run_id] += 1
                         a = attempts[p.run_id]
-                        f = ex.submit(self._task("run", c["runner"], p, a, env), key=_key("run", p.run_id, a))
+                        f = ex.submit(self._task("run", c["runner"], p, a, run_env), key=_key("run", p.run_id, a))
                         inflight[f] = (p, a)
                     _postfix(bar, res, len(inflight), len(prep_futs))
                     futs = list(inflight) + list(prep_futs)

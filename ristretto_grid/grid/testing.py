@@ -99,8 +99,13 @@ def fake_simulate(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.
 
 
 def prepare_instrument(config: Dict[str, Any]) -> None:
-    """Fake calibration pre-warm: only leaves a ``prepare-<instrument_id>`` marker."""
+    """Fake calibration pre-warm: only leaves a ``prepare-<instrument_id>`` marker, and a
+    ``calibjobs-<instrument_id>`` one holding the ``RISTRETTO_CALIB_JOBS`` it was given."""
     _marker("prepare", instrument_id(config))
+    d = os.environ.get("RISTRETTO_FAKE_DIR")
+    if d:
+        (Path(d) / f"calibjobs-{instrument_id(config)}-{uuid.uuid4().hex[:8]}").write_text(
+            os.environ.get("RISTRETTO_CALIB_JOBS", ""))
 
 
 def raise_on_p90(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.Dataset:
