@@ -156,6 +156,19 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
     return result
 
 
+def cpu_s() -> float:
+    """CPU time [s] of this process and of its reaped children (the forked batches)."""
+    t = time.process_time()
+    try:
+        import resource
+
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t += ru.ru_utime + ru.ru_stime
+    except (ImportError, OSError):   # pragma: no cover - not Unix
+        pass
+    return t
+
+
 def interaction_matrix(wfs: Any, modes: np.ndarray, amplitude_m: float,
                        progress: Optional[Any] = None, jobs: Optional[int] = 1) -> np.ndarray:
     """Push-pull interaction matrix of ``wfs`` on ``modes`` (n_modes x n_px**2, OPD m).
@@ -240,7 +253,8 @@ def calibrate_wfs(name: str, wfs: Any, modes: np.ndarray, wavelength_m: float,
 
     ``jobs``: processes building ``D`` in mode batches (None: :func:`calibration_jobs`, i.e.
     ``$RISTRETTO_CALIB_JOBS`` or the usable CPUs); ``D`` does not depend on it (bit-identical).
-    ``calibration_s`` is the wall time of the build, ``calibration_jobs`` the processes used.
+    ``calibration_s`` is the wall time of the build, ``calibration_cpu_s`` its CPU time (all
+    processes), ``calibration_jobs`` the processes used (as recorded when it was built).
 
     ``method="push-pull"`` (the R-WFS and B-WFS): +-0.01 rad pokes of each mode.
     ``method="linear"``: the sensor's exact first-order response (``wfs.linear_response``; the
@@ -251,7 +265,7 @@ def calibrate_wfs(name: str, wfs: Any, modes: np.ndarray, wavelength_m: float,
         raise ValueError(f"method={method!r}: push-pull | linear")
 
     def build() -> Dict[str, np.ndarray]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         n_jobs = calibration_jobs(jobs)
         amp = push_pull_amplitude_m(wavelength_m)
         if method == "push-pull":
@@ -261,7 +275,7 @@ def calibrate_wfs(name: str, wfs: Any, modes: np.ndarray, wavelength_m: float,
                                  wfs.n_signals, modes.shape[0], n_jobs)
         R = reconstructor(D, rcond=rcond)
         return {"D": D, "R": R, "calibration_s": np.array(time.perf_counter() - t0),
-                "calibration_jobs": np.array(n_jobs)}
+                "calibration_cpu_s": np.array(cpu_s() - c0), "calibration_jobs": np.array(n_jobs)}
 
     inputs = dict(cache_inputs)
     inputs.update({"wfs": name, "n_modes": int(modes.shape[0]), "rcond": float(rcond),
