@@ -93,6 +93,20 @@ def _die_with_parent() -> None:
         pass
 
 
+def _one_blas_thread():
+    """One BLAS thread per batch process (``jobs`` processes already fill the CPUs; more
+    threads would only contend). The sensors' matrices do not depend on it (measured: the
+    B-WFS D is bit-identical with 1 and 2 OpenBLAS threads)."""
+    try:
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(limits=1, user_api="blas")
+    except Exception:   # pragma: no cover - threadpoolctl missing
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
 def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_cols: int,
                      jobs: Optional[int] = None, dtype: Any = np.float32) -> np.ndarray:
     """The ``(n_rows, n_cols)`` matrix whose columns ``lo:hi`` are ``compute(lo, hi)``, built in
@@ -102,7 +116,7 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
     or pickled) that write their columns into an anonymous shared buffer; this process
     computes batch 1 meanwhile. A child that fails is reported (its traceback on stderr) and
     its batch recomputed here, so the result never silently lacks columns. Without ``os.fork``
-    (or with one job) everything runs here.
+    (or with one job) everything runs here. Each batch process uses one BLAS thread.
     """
     dtype = np.dtype(dtype)
     batches = column_batches(n_cols, calibration_jobs(jobs))
@@ -121,7 +135,8 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
                 code = 1
                 try:
                     _die_with_parent()
-                    out[:, lo:hi] = compute(lo, hi)
+                    with _one_blas_thread():
+                        out[:, lo:hi] = compute(lo, hi)
                     code = 0
                 except BaseException:
                     traceback.print_exc()
@@ -132,7 +147,8 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
                         os._exit(code)
             children[pid] = (lo, hi)
         lo, hi = batches[0]
-        out[:, lo:hi] = compute(lo, hi)
+        with _one_blas_thread():
+            out[:, lo:hi] = compute(lo, hi)
         failed = []
         while children:
             pid, status = os.waitpid(next(iter(children)), 0)
