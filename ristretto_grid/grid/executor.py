@@ -20,7 +20,8 @@ whatever the child does.  ``cluster.isolation``:
 Children die with their parent (``PR_SET_PDEATHSIG`` on Linux; the fork server exits when
 its worker dies), so killing a worker or the whole sweep leaves nothing running.
 
-Outcomes of a task (``result["outcome"]``): ``returned`` (a record; its own status may be
+A task is a :class:`Task` and comes back as a :class:`TaskResult` (dataclasses, picklable).
+Outcomes of a task (``TaskResult.outcome``): ``returned`` (a record; its own status may be
 ok/diverged/failed), ``raised`` (the runner raised: stored failed, not retried),
 ``crashed`` (the child process died, e.g. ``os._exit`` or a segfault: retried by the
 client up to ``cluster.max_attempts``), ``timeout`` (``cluster.run_timeout_s`` exceeded).
@@ -39,6 +40,7 @@ import socket
 import threading
 import time
 import traceback
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional
 
@@ -46,6 +48,44 @@ from ..config import ConfigError
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
+
+log = logging.getLogger(__name__)
+
+#: What can become of a task (see the module docstring).
+OUTCOMES = ("returned", "raised", "crashed", "timeout")
+
+
+# --------------------------------------------------------------------------- tasks and results
+@dataclass
+class Task:
+    """One unit of work for a worker: ``function(config)`` in a child process."""
+    kind: str                                   # "run" (a record comes back) | "prepare" (calibration pre-warm)
+    function: str                               # "package.module:function"
+    config: Dict[str, Any]                      # the resolved plain config of the run
+    run_id: str = ""
+    attempt: int = 1                            # 1-based try of this run
+    env: Dict[str, str] = field(default_factory=dict)    # environment variables set for the run
+    isolation: str = "forkserver"               # forkserver | spawn | none (cluster.isolation)
+    timeout_s: Optional[float] = None           # cluster.run_timeout_s (runs only)
+    preload: List[str] = field(default_factory=list)     # modules the fork server imports once
+
+
+@dataclass
+class TaskResult:
+    """What came of a :class:`Task` (never an exception: errors are in ``error``)."""
+    outcome: str                                # one of OUTCOMES
+    record: Any = None                          # the runner's return value (outcome "returned")
+    error: str = ""                             # "ExcType: message" or why the process died
+    traceback: str = ""
+    exitcode: Optional[int] = None              # of a crashed run process
+    host: str = ""
+    worker: str = ""                            # Dask worker address
+    start_time: str = ""                        # ISO 8601, UTC
+    end_time: str = ""
+    wall_s: float = float("nan")                # seconds the task took on the worker
+    kind: str = ""
+    run_id: str = ""
+    attempt: int = 1
 
 
 # --------------------------------------------------------------------------- helpers
@@ -98,62 +138,81 @@ def _die_with_parent() -> None:
 
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
-    except Exception:   # pragma: no cover - not Linux
-        pass
+    except (OSError, AttributeError) as exc:   # pragma: no cover - not Linux
+        log.debug("PR_SET_PDEATHSIG not available (%s): a run may outlive its worker", exc)
 
 
-def _release_fork_server() -> None:
+def _release_fork_server() -> bool:
     """In a child forked by the fork server: close our copy of the server's "alive" pipe.
 
     multiprocessing hands every forkserver child that pipe so that the server outlives all
     of them; with it closed, the server exits as soon as its worker dies, and this child
-    then gets SIGKILL (PDEATHSIG) instead of finishing an orphaned run."""
-    try:
-        from multiprocessing import forkserver
+    then gets SIGKILL (PDEATHSIG) instead of finishing an orphaned run.
 
-        fs = forkserver._forkserver   # type: ignore[attr-defined]
-        fd = getattr(fs, "_forkserver_alive_fd", None)
-        if fd is not None:
-            fs._forkserver_alive_fd = None
-            os.close(fd)
-    except Exception:   # pragma: no cover - other Python versions
-        pass
+    The one use of multiprocessing internals (``forkserver._forkserver._forkserver_alive_fd``,
+    CPython 3.8-3.13); ``tests/test_grid.py::test_release_fork_server_closes_the_alive_pipe``
+    pins it. Returns whether the pipe was closed (False: not a forkserver child, or another
+    Python whose internals differ; logged, and the child then ends with the fork server).
+    """
+    from multiprocessing import forkserver
+
+    fs = getattr(forkserver, "_forkserver", None)
+    if fs is None or not hasattr(fs, "_forkserver_alive_fd"):   # pragma: no cover - other Pythons
+        log.warning("multiprocessing.forkserver has no _forkserver_alive_fd in this Python: "
+                    "an orphaned run ends with its fork server, not at once")
+        return False
+    fd = fs._forkserver_alive_fd
+    if fd is None:
+        return False
+    fs._forkserver_alive_fd = None
+    try:
+        os.close(fd)
+    except OSError as exc:   # pragma: no cover - already closed
+        log.debug("fork server alive pipe already closed: %s", exc)
+        return False
+    return True
 
 
 def _allow_children() -> None:
-    # Dask nannies start daemonic worker processes, and multiprocessing refuses to start a
-    # child from a daemonic process. Our children are daemonic themselves and die with the
-    # worker (PDEATHSIG), which is the guarantee the daemon flag is meant to give.
+    """Let this (possibly daemonic) process start children.
+
+    Dask nannies start daemonic worker processes, and multiprocessing refuses to start a
+    child from a daemonic process. Our children are daemonic themselves and die with the
+    worker (PDEATHSIG), which is the guarantee the daemon flag is meant to give.
+
+    The one use of ``multiprocessing.process.BaseProcess._config`` (what ``daemon`` reads);
+    pinned by ``tests/test_grid.py::test_allow_children_lets_a_daemon_start_a_child``.
+    """
     proc = mp.current_process()
     if proc._config.get("daemon"):   # type: ignore[attr-defined]
         proc._config["daemon"] = False   # type: ignore[attr-defined]
 
 
-def _call(task: Mapping[str, Any]) -> Dict[str, Any]:
+def _call(task: Task) -> TaskResult:
     """Run the task's function here; never raises (the error is in the result)."""
     try:
-        os.environ.update(task.get("env") or {})
-        fn = load_function(task["function"])
-        value = fn(task["config"])
-        if task["kind"] == "prepare":
+        os.environ.update(task.env or {})
+        fn = load_function(task.function)
+        value = fn(task.config)
+        if task.kind == "prepare":
             value = None
-        return {"outcome": "returned", "record": value}
+        return TaskResult("returned", record=value)
     except BaseException as exc:   # noqa: BLE001 - a run may raise anything
         if isinstance(exc, KeyboardInterrupt):
             raise
-        return {"outcome": "raised", "error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(limit=30)}
+        return TaskResult("raised", error=f"{type(exc).__name__}: {exc}",
+                          traceback=traceback.format_exc(limit=30))
 
 
-def _send(conn: Any, result: Dict[str, Any]) -> None:
+def _send(conn: Any, result: TaskResult) -> None:
     try:
         conn.send(result)
-    except Exception as exc:   # e.g. an unpicklable record
-        conn.send({"outcome": "raised", "error": f"cannot send the result back: {type(exc).__name__}: {exc}",
-                   "traceback": traceback.format_exc(limit=10)})
+    except Exception as exc:   # e.g. an unpicklable record: reported as the run's error
+        conn.send(TaskResult("raised", error=f"cannot send the result back: {type(exc).__name__}: {exc}",
+                             traceback=traceback.format_exc(limit=10)))
 
 
-def _child_main(task: Mapping[str, Any], conn: Any, parent_pid: Optional[int]) -> None:
+def _child_main(task: Task, conn: Any, parent_pid: Optional[int]) -> None:
     """One-shot child (isolation=spawn): run one task, send its result, exit."""
     _die_with_parent()
     if parent_pid is not None and os.getppid() != parent_pid:   # parent died before prctl
@@ -177,7 +236,7 @@ def _server_main(conn: Any) -> None:
         _send(conn, _call(task))
 
 
-def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> Dict[str, Any]:
+def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> TaskResult:
     """Wait for the child's result with the GIL released; crashed/timeout when it does not come."""
     t0 = time.monotonic()
     while True:
@@ -190,18 +249,53 @@ def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> Dict[str, Any]:
             if conn.poll(0):
                 try:
                     return conn.recv()
-                except (EOFError, OSError):
+                except (EOFError, OSError):   # died while sending: reported as crashed below
                     pass
             break
         if timeout and time.monotonic() - t0 > timeout:
             proc.kill()
             proc.join(10)
-            return {"outcome": "timeout",
-                    "error": f"run exceeded cluster.run_timeout_s={timeout:g} s and was killed"}
+            return TaskResult("timeout", error=f"run exceeded cluster.run_timeout_s={timeout:g} s and was killed")
     proc.join(10)
     code = proc.exitcode
     how = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-    return {"outcome": "crashed", "error": f"run process died ({how})", "exitcode": code}
+    return TaskResult("crashed", error=f"run process died ({how})", exitcode=code)
+
+
+def _import_error(preload: List[str]) -> str:
+    """Why the fork server could not start: its preload imported in a fresh interpreter
+    (same flags, working directory and path), the last line of its error; "" if it imports."""
+    import subprocess
+    import sys
+    from multiprocessing import util
+
+    code = "".join(f"import {m}\n" for m in preload) or "pass\n"
+    try:
+        out = subprocess.run([sys.executable, *util._args_from_interpreter_flags(), "-c", code],
+                             capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"{type(exc).__name__}: {exc}"
+    if out.returncode == 0:
+        return ""
+    lines = [ln for ln in out.stderr.strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else f"exit code {out.returncode}"
+
+
+def _shadowing_files(directory: Optional[Path] = None) -> List[str]:
+    """``*.py`` files or packages of ``directory`` (default: the working directory) named like a
+    standard-library module (``inspect.py``): imported instead of it by a process that has the
+    directory on its path."""
+    import sys
+
+    d = Path(directory or os.getcwd())
+    names = getattr(sys, "stdlib_module_names", ())
+    try:
+        found = [p.name for p in d.iterdir()
+                 if (p.suffix == ".py" and p.stem in names) or (p.is_dir() and p.name in names
+                                                                and (p / "__init__.py").exists())]
+    except OSError:
+        return []
+    return sorted(found)
 
 
 class _RunServer:
@@ -211,6 +305,10 @@ class _RunServer:
     ~0.1 s once per worker; it keeps whatever the runner caches in its process (e.g. a
     built instrument) from one run to the next. Its parent is the fork server, which exits
     when this worker dies, and the child then gets SIGKILL (PR_SET_PDEATHSIG).
+
+    The fork server is started with ``PYTHONSAFEPATH=1`` (its ``python -c`` would otherwise
+    put the working directory first on its path, and a user's ``inspect.py`` there broke
+    every run with "EOFError: unexpected EOF").
     """
 
     def __init__(self, preload: List[str]) -> None:
@@ -219,61 +317,86 @@ class _RunServer:
         _allow_children()
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_server_main, args=(child,), daemon=True, name="ristretto-run-server")
-        self.proc.start()
-        child.close()
+        old = os.environ.get("PYTHONSAFEPATH")
+        os.environ["PYTHONSAFEPATH"] = "1"       # read by the fork server's interpreter only
+        try:
+            self.proc.start()
+        except (EOFError, OSError) as exc:       # the fork server died while starting
+            why = _import_error(list(preload))
+            shadow = _shadowing_files()
+            msg = f"could not start the run process: the multiprocessing fork server died ({type(exc).__name__}: {exc})"
+            if why:
+                msg += f"; importing {', '.join(preload)} fails: {why}"
+            if shadow:
+                msg += f"; the working directory {os.getcwd()} has {', '.join(shadow)}, named like a standard module"
+            raise ServerStartError(msg) from exc
+        finally:
+            if old is None:
+                os.environ.pop("PYTHONSAFEPATH", None)
+            else:
+                os.environ["PYTHONSAFEPATH"] = old
+            child.close()
 
     def alive(self) -> bool:
         return self.proc.is_alive()
 
-    def run(self, task: Mapping[str, Any]) -> Dict[str, Any]:
+    def run(self, task: Task) -> TaskResult:
         try:
             self.conn.send(task)
         except (OSError, EOFError):
-            return {"outcome": "crashed", "error": "run process died before the run started"}
-        return _wait(self.conn, self.proc, task.get("timeout_s"))
+            return TaskResult("crashed", error="run process died before the run started")
+        return _wait(self.conn, self.proc, task.timeout_s)
 
     def close(self) -> None:
         try:
             self.conn.close()
-        except OSError:
-            pass
+        except OSError as exc:
+            log.debug("closing the run server pipe: %s", exc)
         self.proc.join(2)
         if self.proc.is_alive():
             self.proc.kill()
             self.proc.join(5)
 
 
+class ServerStartError(RuntimeError):
+    """The run process of a worker could not be started (the message says why)."""
+
+
 _SERVERS: Dict[int, _RunServer] = {}     # one per worker thread; process management only
 _SERVERS_LOCK = threading.Lock()
 
 
-def _run_on_server(task: Mapping[str, Any]) -> Dict[str, Any]:
+def _run_on_server(task: Task) -> TaskResult:
     key = threading.get_ident()
     with _SERVERS_LOCK:
         srv = _SERVERS.get(key)
         if srv is None or not srv.alive():
             if srv is not None:
                 srv.close()
-            srv = _SERVERS[key] = _RunServer(list(task.get("preload") or []))
+            try:
+                srv = _SERVERS[key] = _RunServer(list(task.preload))
+            except ServerStartError as exc:   # not retried: the next start would fail the same way
+                _SERVERS.pop(key, None)
+                return TaskResult("raised", error=str(exc), traceback=traceback.format_exc(limit=10))
     result = srv.run(task)
-    if result.get("outcome") in ("crashed", "timeout"):
+    if result.outcome in ("crashed", "timeout"):
         with _SERVERS_LOCK:
             _SERVERS.pop(key, None)
         srv.close()
     return result
 
 
-def _run_in_child(task: Mapping[str, Any]) -> Dict[str, Any]:
+def _run_in_child(task: Task) -> TaskResult:
     """isolation=spawn: a fresh interpreter for this one run."""
     ctx = mp.get_context("spawn")
     _allow_children()
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child_main, args=(task, send, os.getpid()), daemon=True,
-                       name=f"run-{task.get('run_id', '')}")
+                       name=f"run-{task.run_id}")
     proc.start()
     send.close()
     try:
-        result = _wait(recv, proc, task.get("timeout_s"))
+        result = _wait(recv, proc, task.timeout_s)
     finally:
         recv.close()
     proc.join(30)
@@ -283,30 +406,32 @@ def _run_in_child(task: Mapping[str, Any]) -> Dict[str, Any]:
     return result
 
 
-def execute(task: Dict[str, Any]) -> Dict[str, Any]:
-    """The Dask task: run ``task["function"](task["config"])`` in a child process.
+def _worker_address() -> str:
+    from distributed import get_worker
 
-    Returns a dict with ``outcome``, ``record`` (when returned), ``error``/``traceback``,
-    ``host``, ``worker``, ``start_time``, ``end_time``, ``wall_s``.
+    try:
+        return get_worker().address
+    except ValueError:   # not in a Dask worker (isolation tests, direct calls)
+        return ""
+
+
+def execute(task: Task) -> TaskResult:
+    """The Dask task: run ``task.function(task.config)`` in a child process (``task.isolation``).
+
+    Never raises for what the run does: the :class:`TaskResult` says what happened, where
+    (``host``, ``worker``) and when (``start_time``, ``end_time``, ``wall_s``).
     """
     start_iso, t0 = now_iso(), time.time()
-    try:
-        from distributed import get_worker
-
-        worker = get_worker().address
-    except Exception:
-        worker = ""
-    isolation = task.get("isolation") or "forkserver"
+    worker = _worker_address()
+    isolation = task.isolation or "forkserver"
     if isolation == "none":
         result = _call(task)
     elif isolation == "spawn":
         result = _run_in_child(task)
     else:
         result = _run_on_server(task)
-    result.update(host=socket.gethostname(), worker=worker, start_time=start_iso, end_time=now_iso(),
-                  wall_s=time.time() - t0, kind=task["kind"], run_id=task.get("run_id"),
-                  attempt=task.get("attempt", 1))
-    return result
+    return replace(result, host=socket.gethostname(), worker=worker, start_time=start_iso, end_time=now_iso(),
+                   wall_s=time.time() - t0, kind=task.kind, run_id=task.run_id, attempt=task.attempt)
 
 
 # --------------------------------------------------------------------------- clusters
@@ -411,14 +536,14 @@ class Executor:
         if self._own_client and self.client is not None:
             try:
                 self.client.close(timeout=10)
-            except Exception:
-                pass
+            except Exception as exc:   # shutting down: what is stored is stored
+                log.warning("closing the Dask client: %s: %s", type(exc).__name__, exc)
             self.client = None
         if self.cluster is not None:
             try:
                 self.cluster.close(timeout=20)
-            except Exception:
-                pass
+            except Exception as exc:
+                log.warning("closing the Dask cluster: %s: %s", type(exc).__name__, exc)
             self.cluster = None
 
     def slots(self) -> int:
@@ -427,10 +552,10 @@ class Executor:
         if now - self._slots_t > 2.0:
             try:
                 self._slots = max(1, len(self.client.nthreads()))
-            except Exception:
-                pass
+            except (OSError, TimeoutError) as exc:   # scheduler briefly unreachable: keep the last count
+                log.debug("reading the workers of the cluster: %s", exc)
             self._slots_t = now
         return self._slots
 
-    def submit(self, task: Dict[str, Any], key: str):
+    def submit(self, task: Task, key: str):
         return self.client.submit(execute, task, key=key, pure=False, retries=0)

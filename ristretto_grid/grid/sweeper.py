@@ -30,7 +30,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 from .. import record as rrec
 from ..config import ConfigError, flatten, physics_dict
-from .executor import Executor, check_cluster, function_exists, resolve_prepare, task_env
+from .executor import Executor, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
 from .lock import StoreLock, describe
 from .provenance import code_version, provenance
@@ -147,27 +147,25 @@ class Sweep:
         self.store_path = default_store_path(self.plan, extend, results_dir)
 
     # -- tasks
-    def _task(self, kind: str, function: str, point: Point, attempt: int, env: Mapping[str, str]) -> dict:
+    def _task(self, kind: str, function: str, point: Point, attempt: int, env: Mapping[str, str]) -> Task:
         c = self.plan.cluster
         runner_module = c["runner"].split(":", 1)[0]
-        return {"kind": kind, "function": function, "config": point.config, "run_id": point.run_id,
-                "attempt": attempt, "env": dict(env), "isolation": c["isolation"],
-                "timeout_s": c.get("run_timeout_s") if kind == "run" else None,
-                "preload": ["ristretto_grid.grid.executor", runner_module]}
+        return Task(kind=kind, function=function, config=point.config, run_id=point.run_id,
+                    attempt=attempt, env=dict(env), isolation=c["isolation"],
+                    timeout_s=c.get("run_timeout_s") if kind == "run" else None,
+                    preload=["ristretto_grid.grid.executor", runner_module])
 
-    def _record_of(self, store: Store, point: Point, res: Mapping[str, Any], attempt: int):
+    def _record_of(self, store: Store, point: Point, res: TaskResult, attempt: int):
         wl = [float(w) for w in point.config["piaan"]["wavelengths_m"]]
-        outcome = res.get("outcome")
-        if outcome == "returned":
-            rec = res.get("record")
-            why = store.check_record(rec)
+        if res.outcome == "returned":
+            why = store.check_record(res.record)
             if why is None:
-                return rec
+                return res.record
             return _failed_record(rrec.STATUS_FAILED, f"invalid record: {why}", wl)
-        if outcome == "raised":
-            return _failed_record(rrec.STATUS_FAILED, str(res.get("error")), wl)
+        if res.outcome == "raised":
+            return _failed_record(rrec.STATUS_FAILED, res.error, wl)
         extra = f" (attempt {attempt} of {self.plan.cluster['max_attempts']})"
-        return _failed_record(rrec.STATUS_FAILED, str(res.get("error")) + extra, wl)
+        return _failed_record(rrec.STATUS_FAILED, res.error + extra, wl)
 
     def run(self, *, client: Any = None, progress: bool = False,
             log: Optional[Callable[[str], None]] = None) -> SweepResult:
@@ -264,23 +262,23 @@ class Sweep:
                             out = _result(f)
                             ready.add(iid)
                             res.prepared += 1
-                            if out.get("outcome") != "returned":
-                                log(f"calibration pre-warm of instrument {iid} failed ({out.get('error')}); "
+                            if out.outcome != "returned":
+                                log(f"calibration pre-warm of instrument {iid} failed ({out.error}); "
                                     "its runs calibrate themselves")
                             continue
                         p, a = inflight.pop(f)
                         out = _result(f)
-                        if out.get("outcome") == "crashed" and a < max_attempts:
+                        if out.outcome == "crashed" and a < max_attempts:
                             res.retries += 1
-                            log(f"run {p.run_id} ({p.label}): {out.get('error')}; retrying "
+                            log(f"run {p.run_id} ({p.label}): {out.error}; retrying "
                                 f"(attempt {a + 1} of {max_attempts})")
                             pending.appendleft(p)
                             continue
                         rec = self._record_of(store, p, out, a)
-                        meta = {"host": out.get("host", ""), "worker": out.get("worker", ""),
-                                "start_time": out.get("start_time", ""), "end_time": out.get("end_time", ""),
-                                "run_wall_s": out.get("wall_s", float("nan")), "attempts": a,
-                                "traceback": out.get("traceback", ""), "code_version": version}
+                        meta = {"host": out.host, "worker": out.worker,
+                                "start_time": out.start_time, "end_time": out.end_time,
+                                "run_wall_s": out.wall_s, "attempts": a,
+                                "traceback": out.traceback, "code_version": version}
                         try:
                             status = store.write_run(index[p.run_id], rec, meta)
                         except Exception as exc:   # a record the store cannot hold
@@ -320,16 +318,16 @@ def _failed_record(status: str, reason: str, wavelengths_m: Sequence[float]):
         return rrec.failed_record(status, reason, wavelengths_m)
 
 
-def _result(fut: Any) -> Dict[str, Any]:
+def _result(fut: Any) -> TaskResult:
     from distributed import KilledWorker
 
     try:
         out = fut.result()
-        return out if isinstance(out, dict) else {"outcome": "crashed", "error": f"task returned {out!r}"}
+        return out if isinstance(out, TaskResult) else TaskResult("crashed", error=f"task returned {out!r}")
     except KilledWorker as exc:
-        return {"outcome": "crashed", "error": f"its worker died ({type(exc).__name__}: {exc})"}
+        return TaskResult("crashed", error=f"its worker died ({type(exc).__name__}: {exc})")
     except Exception as exc:   # lost worker, cancelled, comm error: worth a retry
-        return {"outcome": "crashed", "error": f"task failed: {type(exc).__name__}: {exc}"}
+        return TaskResult("crashed", error=f"task failed: {type(exc).__name__}: {exc}")
 
 
 class _NoBar:
