@@ -1,33 +1,84 @@
 """The ``ristretto-grid`` command line: thin, it parses, calls the library and prints.
 
-    ristretto-grid simulate [overrides] [--out FILE] [--json]
-    ristretto-grid bench    [overrides] [--json] [--frames N]
-    ristretto-grid sweep    [overrides] [--extend] [--no-progress]
+    ristretto-grid simulate [overrides] [--out FILE] [--json] [--cfg]
+    ristretto-grid bench    [overrides] [--json] [--frames N] [--cfg]
+    ristretto-grid sweep    [overrides] [--extend] [--retry-failed] [--no-progress] [--cfg]
     ristretto-grid status   STORE
     ristretto-grid show     STORE [--vs-fourier]
-    ristretto-grid fourier  [overrides]
+    ristretto-grid fourier  [overrides] [--json] [--cfg]
     ristretto-grid plot     STORE [--out DIR] [--run RUN | --sel KEY=VALUE ...] [--no-fourier]
     ristretto-grid compare  NEW BASELINE [--tolerances FILE] [--report DIR] [--match run_id|label] [--exact]
     ristretto-grid bless    STORE [--name NAME] [--message TEXT]
 
 Overrides are Hydra overrides (``condition=p90 airmass=2.0 xao=baseline``). Configuration
-errors exit with status 2 and a message naming the key.
+errors, bad paths and bad arguments are checked before any work and exit with status 2 and
+one line naming the key or the path; ``--cfg`` prints the resolved config and the run
+identity without running.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Callable, List, Optional
 
 from .config import ConfigError
+
+#: Suffixes ``simulate --out`` can write.
+RECORD_SUFFIXES = (".zarr", ".nc", ".netcdf")
+
+
+def version_text() -> str:
+    """``ristretto-grid VERSION (code CODE_VERSION)``."""
+    from importlib import metadata
+
+    from .grid.provenance import code_version
+
+    try:
+        pkg = metadata.version("ristretto-grid")
+    except metadata.PackageNotFoundError:   # running from a checkout that is not installed
+        pkg = "(not installed)"
+    code, _ = code_version()
+    return f"ristretto-grid {pkg} (code {code})"
+
+
+def config_text(cfg) -> str:
+    """The resolved config (YAML) and its identities: what ``--cfg`` prints."""
+    import yaml
+
+    from .config import instrument_id, run_id, to_plain
+
+    plain = to_plain(cfg)
+    return (yaml.safe_dump(plain, sort_keys=False).rstrip() +
+            f"\n# run_id {run_id(plain)}  instrument_id {instrument_id(plain)}")
+
+
+def check_out_path(out: Optional[str]) -> None:
+    """ConfigError (exit 2) for an ``--out`` the record could not be saved to, before running."""
+    if not out:
+        return
+    p = Path(out)
+    if p.suffix not in RECORD_SUFFIXES:
+        raise ConfigError(f"--out {out}: use a .zarr or .nc suffix (the format is chosen by it)")
+    parent = p.resolve().parent
+    if not parent.is_dir():
+        raise ConfigError(f"--out {out}: the folder {parent} does not exist")
+    import os
+
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"--out {out}: cannot write in {parent}")
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import compose
     from .simulate import simulate, summary_text
 
+    check_out_path(args.out)
     cfg = compose(args.overrides)
+    if args.cfg:
+        print(config_text(cfg))
+        return 0
     ds = simulate(cfg, progress=not args.no_progress)
     if args.json:
         from .simulate import summary_dict
@@ -46,6 +97,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench, format_bench
 
+    if args.frames < 1:
+        raise ConfigError(f"--frames {args.frames}: must be >= 1")
+    if args.cfg:
+        from .config import compose
+
+        print(config_text(compose(args.overrides)))
+        return 0
     result = run_bench(args.overrides, n_frames=args.frames)
     print(json.dumps(result) if args.json else format_bench(result))
     return 0
@@ -63,44 +121,64 @@ def _grid_command(name: str) -> Callable[[argparse.Namespace], int]:
 def _cmd_fourier(args: argparse.Namespace) -> int:
     from .fourier import commands
 
+    if args.cfg:
+        from .config import compose
+
+        print(config_text(compose(args.overrides)))
+        return 0
     return commands.fourier_main(args)
+
+
+OVERRIDES_HELP = ("Hydra overrides, e.g. condition=p90 airmass=2.0 xao=baseline (names of conf/; "
+                  "a misspelled key fails with the closest one)")
+CFG_HELP = "print the resolved config (YAML) and its run identity, and exit without running"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ristretto-grid", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version="%(prog)s", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("simulate", help="run one configuration and print its summary")
-    s.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. condition=p90 airmass=2.0")
-    s.add_argument("--out", help="save the record (.zarr or .nc by suffix)")
+    s.add_argument("overrides", nargs="*", help=OVERRIDES_HELP)
+    s.add_argument("--out", help="save the record to this file (.zarr or .nc, by suffix; checked before the run)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--cfg", action="store_true", help=CFG_HELP)
     s.set_defaults(func=_cmd_simulate)
 
     b = sub.add_parser("bench", help="milliseconds per closed-loop frame and its breakdown")
-    b.add_argument("overrides", nargs="*")
+    b.add_argument("overrides", nargs="*", help=OVERRIDES_HELP)
     b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--frames", type=int, default=200, help="frames to time (after warm-up)")
+    b.add_argument("--frames", type=int, default=200, help="frames to time (after warm-up), default 200")
+    b.add_argument("--cfg", action="store_true", help=CFG_HELP)
     b.set_defaults(func=_cmd_bench)
 
     w = sub.add_parser("sweep", help="run a grid of configurations into a Zarr store")
-    w.add_argument("overrides", nargs="*", help="Hydra overrides; key=a,b adds a sweep axis")
+    w.add_argument("overrides", nargs="*", help="Hydra overrides: grid=NAME, store=PATH, cluster.KEY=VALUE; "
+                                                "key=a,b adds a sweep axis, key=value pins one")
     w.add_argument("--extend", action="store_true", help="allow adding runs of a different grid to an existing store")
-    w.add_argument("--no-progress", action="store_true")
+    w.add_argument("--retry-failed", action="store_true",
+                   help="recompute the runs stored failed (e.g. timed out, or after a fix); diverged runs are kept")
+    w.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (a line per finished run is printed instead)")
+    w.add_argument("--cfg", action="store_true",
+                   help="print the plan (store, points with their run identity) and exit without running")
     w.set_defaults(func=_grid_command("sweep_main"))
 
     st = sub.add_parser("status", help="done / failed / missing runs of a store")
-    st.add_argument("store")
+    st.add_argument("store", help="path of a results store (a .zarr folder)")
     st.set_defaults(func=_grid_command("status_main"))
 
     sh = sub.add_parser("show", help="table of mean rho_star, rho_planet, Strehl per grid point")
-    sh.add_argument("store")
+    sh.add_argument("store", help="path of a results store (a .zarr folder)")
     sh.add_argument("--vs-fourier", action="store_true", help="compare with the Fourier model at the same points")
     sh.set_defaults(func=_grid_command("show_main"))
 
     f = sub.add_parser("fourier", help="analytic (PSD) model of one configuration")
-    f.add_argument("overrides", nargs="*")
-    f.add_argument("--json", action="store_true")
+    f.add_argument("overrides", nargs="*", help=OVERRIDES_HELP)
+    f.add_argument("--json", action="store_true", help="print one JSON object")
+    f.add_argument("--cfg", action="store_true", help=CFG_HELP)
     f.set_defaults(func=_cmd_fourier)
 
     from .analysis.commands import add_parsers as _analysis_parsers   # plot, compare, bless
@@ -111,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
+    if argv is None:
+        argv = sys.argv[1:]
+    if list(argv)[:1] == ["--version"]:
+        print(version_text())
+        return 0
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
@@ -120,6 +203,21 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print("ristretto-grid: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of our output went away (``status STORE | head``): not an error
+        _silence_stdout()
+        return 0
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe: point stdout at /dev/null so that the exit flush does not fail."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):   # stdout is not a real file (captured in tests)
+        return
 
 
 if __name__ == "__main__":  # pragma: no cover

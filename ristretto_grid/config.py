@@ -16,6 +16,7 @@ Public API
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -320,8 +321,9 @@ def conf_dir() -> Path:
 def compose(overrides: Optional[List[str]] = None, config_name: str = "config") -> DictConfig:
     """Compose the run config from ``conf/`` with Hydra overrides and validate it.
 
-    Raises :class:`ConfigError` with the offending key for unknown keys, wrong types
-    or unphysical values.
+    Raises :class:`ConfigError` with the offending key for unknown keys (``+key=value``
+    included: the schema is closed), wrong types or unphysical values; the message lists
+    every option of a config group and suggests the closest key of a misspelled one.
     """
     from hydra import compose as hcompose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -337,15 +339,92 @@ def compose(overrides: Optional[List[str]] = None, config_name: str = "config") 
             cfg = hcompose(config_name=config_name, overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
         raise ConfigError(f"bad configuration: {_short(exc)}") from exc
+    if config_name == "config":
+        unknown = sorted(set(flatten(to_plain(cfg))) - set(schema_keys()))
+        if unknown:
+            raise ConfigError("bad configuration: " + "; ".join(
+                f"unknown key {k}{_did_you_mean(k, schema_keys())}" for k in unknown))
     validate(cfg)
     return cfg
 
 
+def schema_keys() -> List[str]:
+    """Every dotted key of the run schema (leaves and sections), e.g. ``xao.rwfs.sides``."""
+    return list(_schema_keys())
+
+
+@functools.lru_cache(maxsize=1)
+def _schema_keys() -> tuple:
+    leaves = flatten(OmegaConf.to_container(OmegaConf.structured(RunConfig)))
+    keys = set(leaves)
+    for k in leaves:
+        parts = k.split(".")
+        keys.update(".".join(parts[:i]) for i in range(1, len(parts)))
+    return tuple(sorted(keys))
+
+
+def _did_you_mean(word: str, candidates: List[str]) -> str:
+    """`` (did you mean X?)`` with the closest candidate (same section first), or ""."""
+    import difflib
+
+    parent = word.rsplit(".", 1)[0] + "." if "." in word else ""
+    near = [c for c in candidates if c.startswith(parent) and c.count(".") == word.count(".")] or list(candidates)
+    best = difflib.get_close_matches(word, near, n=1, cutoff=0.6)
+    return f" (did you mean {best[0]}?)" if best else ""
+
+
+def _group_option_lines(text: str) -> List[str]:
+    block = text.split("Available options in", 1)[1].split("Config search path", 1)[0]
+    return [ln.strip() for ln in block.splitlines()[1:] if ln.strip()]
+
+
+def _causes(exc: BaseException) -> List[BaseException]:
+    out: List[BaseException] = []
+    e: Optional[BaseException] = exc
+    while e is not None and e not in out:
+        out.append(e)
+        e = e.__cause__ or e.__context__
+    return out
+
+
 def _short(exc: BaseException) -> str:
-    msg = str(exc).strip()
-    # OmegaConf messages carry a "full_key:" line naming the key; keep the message compact.
-    lines = [ln for ln in msg.splitlines() if ln.strip()]
-    return " | ".join(lines[:4])
+    """One readable message from a Hydra / OmegaConf error: every option of a config group
+    (without the internal ``*_schema`` entries), the cause of a failed override (what could
+    not be converted to what, with the key), a "did you mean" for a misspelled key, and for
+    a comma-separated value the command that sweeps it."""
+    import re
+
+    text = str(exc).strip()
+    m = re.search(r"Could not find '([^']+)/([^']+)'", text)
+    if m and "Available options in" in text:
+        group, choice = m.groups()
+        opts = [o for o in _group_option_lines(text) if not o.endswith("_schema")]
+        return (f"{group}={choice}: no {group} named {choice!r} (conf/{group}/{choice}.yaml); "
+                f"the options are: {', '.join(opts)}{_did_you_mean(choice, opts)}")
+    m = re.match(r"Ambiguous value for argument '(.*)'", text)
+    if m:
+        arg = m.group(1)
+        return (f"{arg}: a comma-separated value is a sweep axis; run it with `ristretto-grid sweep {arg}` "
+                f"(or write a list as key=[a,b], a string as key='a,b')")
+    chain = _causes(exc)
+    for e in chain:
+        m = re.match(r"Key '([^']+)' not in '([^']+)'", str(e))
+        if m:
+            fk = re.search(r"full_key: (\S+)", str(e))
+            key = fk.group(1) if fk else m.group(1)
+            return f"unknown key {key}{_did_you_mean(key, schema_keys())}"
+    for e in chain[1:]:
+        lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+        if not lines or "$VALUE" in lines[0]:
+            continue
+        fk = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("full_key:")), None)
+        head = text.splitlines()[0]
+        head = re.sub(r"^Error merging override ", "", head)
+        where = f" (key {fk})" if fk else ""
+        return f"{head}: {lines[0]}{where}"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(
+        ("reference_type=", "object_type="))]
+    return " | ".join(lines)
 
 
 def to_plain(cfg: Any) -> dict:

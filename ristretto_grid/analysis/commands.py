@@ -19,14 +19,14 @@ def _err(msg: str) -> int:
 def add_parsers(sub: Any) -> None:
     """Add the three subcommands to the CLI's subparsers."""
     pl = sub.add_parser("plot", help="PNG figures of a results store")
-    pl.add_argument("store")
+    pl.add_argument("store", help="path of a results store (a .zarr folder)")
     pl.add_argument("--out", help="folder for the PNGs (default: <store>-figures beside the store)")
     pl.add_argument("--run", help="run id (or a unique prefix) of the per-run figures (default: first ok run)")
     pl.add_argument("--sel", action="append", metavar="KEY=VALUE",
                     help="choose the run of the per-run figures by its coordinates, e.g. --sel condition=p50 "
                          "--sel airmass=1.0 (repeatable)")
     pl.add_argument("--no-fourier", action="store_true", help="leave out the end-to-end vs Fourier figure")
-    pl.add_argument("--dpi", type=int, default=110)
+    pl.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (dots per inch), default 110")
     pl.set_defaults(func=plot_main)
 
     cp = sub.add_parser("compare", help="compare a store with a baseline; exit 1 on a regression")
@@ -41,7 +41,7 @@ def add_parsers(sub: Any) -> None:
     cp.set_defaults(func=compare_main)
 
     bl = sub.add_parser("bless", help="make a store the committed baseline (copy + provenance)")
-    bl.add_argument("store")
+    bl.add_argument("store", help="path of a finished results store")
     bl.add_argument("--name", help="baseline name (default: the store's grid name, e.g. nightly)")
     bl.add_argument("--dir", default=None, help="baselines folder (default results/baselines)")
     bl.add_argument("--message", "-m", default="", help="why this store becomes the baseline")
@@ -50,14 +50,18 @@ def add_parsers(sub: Any) -> None:
 
 
 def plot_main(args: argparse.Namespace) -> int:
+    from ..config import ConfigError
+    from ..grid.paths import check_readable
     from ..grid.store import open_store
     from .figures import make_figures
     from .tables import parse_sel
 
     store = Path(args.store)
+    if args.dpi < 10:
+        return _err(f"--dpi {args.dpi}: must be >= 10")
     try:
-        ds = open_store(store)
-    except (FileNotFoundError, ValueError) as exc:
+        ds = open_store(check_readable(store))
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
         return _err(str(exc))
     out = Path(args.out) if args.out else store.with_name(store.name.removesuffix(".zarr") + "-figures")
     try:
@@ -75,10 +79,14 @@ def compare_main(args: argparse.Namespace) -> int:
     from .baseline import resolve_baseline
     from .compare import Tolerances, compare_stores, write_report
 
+    from ..grid.paths import check_readable
+
     base = resolve_baseline(args.baseline)
-    for p in (Path(args.new), base):
-        if not (p / "zarr.json").exists():
-            return _err(f"no results store at {p}")
+    try:
+        for p in (Path(args.new), base):
+            check_readable(p)
+    except ConfigError as exc:
+        return _err(str(exc))
     try:
         tol = Tolerances.load(args.tolerances)
         cmp = compare_stores(args.new, base, tol, match=args.match, exact=args.exact)
@@ -92,12 +100,15 @@ def compare_main(args: argparse.Namespace) -> int:
 
 
 def bless_main(args: argparse.Namespace) -> int:
+    from ..config import ConfigError
+    from ..grid.paths import check_readable
     from .baseline import BASELINES_DIR, SIZE_LIMIT_BYTES, BlessError, bless
 
     try:
+        check_readable(args.store)
         prov = bless(args.store, name=args.name, directory=args.dir or BASELINES_DIR, message=args.message,
                      allow_incomplete=args.allow_incomplete)
-    except (BlessError, FileNotFoundError, ValueError) as exc:
+    except (BlessError, ConfigError, FileNotFoundError, ValueError) as exc:
         return _err(str(exc))
     r = prov["runs"]
     print(f"blessed {prov['source_store']} as {prov['path']} ({r['ok']} ok, {r['diverged']} diverged, "

@@ -44,27 +44,40 @@ def result_dict(res: FourierResult, model: FourierModel) -> Dict[str, Any]:
     }
 
 
+def _n(v: Any, fmt: str) -> str:
+    """``v`` formatted with ``fmt``, or a dash (right-aligned to its width) when there is no
+    value (None: e.g. the B-WFS noise gain of a configuration without a B-WFS)."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        width = fmt.split(".")[0]
+        return format("-", f">{width}") if width.isdigit() else "-"
+    return format(v, fmt)
+
+
+def _mul(v: Any, k: float) -> Any:
+    return None if v is None else v * k
+
+
 def format_result(d: Dict[str, Any]) -> str:
     wl = list(d["strehl"].keys())
     lines = ["Fourier (PSD) model", f"  {'term [nm RMS]':<20s}" + "".join(f"{w:>10s}" for w in wl)]
     for t in TERMS:
-        lines.append(f"  {t:<20s}" + "".join(f"{d['wfe_terms_nm'][t][w]:10.1f}" for w in wl))
-    lines.append(f"  {'total':<20s}" + "".join(f"{d['wfe_nm'][w]:10.1f}" for w in wl))
-    lines.append(f"  {'low order (<3 c/p)':<20s}" + "".join(f"{d['wfe_low_order_nm'][w]:10.1f}" for w in wl))
-    lines.append(f"  {'strehl':<20s}" + "".join(f"{d['strehl'][w]:10.3f}" for w in wl))
+        lines.append(f"  {t:<20s}" + "".join(f"{_n(d['wfe_terms_nm'][t][w], '10.1f')}" for w in wl))
+    lines.append(f"  {'total':<20s}" + "".join(f"{_n(d['wfe_nm'][w], '10.1f')}" for w in wl))
+    lines.append(f"  {'low order (<3 c/p)':<20s}" + "".join(f"{_n(d['wfe_low_order_nm'][w], '10.1f')}" for w in wl))
+    lines.append(f"  {'strehl':<20s}" + "".join(f"{_n(d['strehl'][w], '10.3f')}" for w in wl))
     if d["rho_star_mean"] is not None:
-        lines.append(f"  {'rho_star (outer)':<20s}" + "".join(f"{d['rho_star_outer'][w]:10.2e}" for w in wl))
-        lines.append(f"  {'rho_planet (outer)':<20s}" + "".join(f"{d['rho_planet_outer'][w]:10.3f}" for w in wl))
-        lines.append(f"  {'rho_star (central)':<20s}" + "".join(f"{d['rho_star_central'][w]:10.3f}" for w in wl))
-        lines.append(f"  rho_star_mean {d['rho_star_mean']:.3e} (requirement <= 1e-4), "
-                     f"rho_planet_mean {d['rho_planet_mean']:.3f} (>= 0.5), "
-                     f"relative integration time {d['relative_integration_time']:.2f}")
+        lines.append(f"  {'rho_star (outer)':<20s}" + "".join(f"{_n(d['rho_star_outer'][w], '10.2e')}" for w in wl))
+        lines.append(f"  {'rho_planet (outer)':<20s}" + "".join(f"{_n(d['rho_planet_outer'][w], '10.3f')}" for w in wl))
+        lines.append(f"  {'rho_star (central)':<20s}" + "".join(f"{_n(d['rho_star_central'][w], '10.3f')}" for w in wl))
+        lines.append(f"  rho_star_mean {_n(d['rho_star_mean'], '.3e')} (requirement <= 1e-4), "
+                     f"rho_planet_mean {_n(d['rho_planet_mean'], '.3f')} (>= 0.5), "
+                     f"relative integration time {_n(d['relative_integration_time'], '.2f')}")
     i = d["info"]
-    lines.append(f"  open-loop WFE {d['wfe_open_loop_nm']:.0f} nm; r0(500 nm, line of sight) "
-                 f"{i['r0_500_m'] * 100:.1f} cm, v_eff {i['v_eff_mps']:.1f} m/s, tau0 {i['tau0_s'] * 1e3:.2f} ms")
-    lines.append(f"  noise gain R-WFS {i['noise_gain_rwfs']:.3f}, B-WFS {i['noise_gain_bwfs']:.3f}; "
-                 f"photons/subap/frame R {i['photons_per_subap_rwfs']:.1f}, B {i['photons_per_subap_bwfs']:.1f}")
-    lines.append(f"  coupling: {i['coupling_model']}; evaluated in {i['eval_s'] * 1e3:.0f} ms")
+    lines.append(f"  open-loop WFE {_n(d['wfe_open_loop_nm'], '.0f')} nm; r0(500 nm, line of sight) "
+                 f"{_n(_mul(i.get('r0_500_m'), 100), '.1f')} cm, v_eff {_n(i['v_eff_mps'], '.1f')} m/s, tau0 {_n(_mul(i.get('tau0_s'), 1e3), '.2f')} ms")
+    lines.append(f"  noise gain R-WFS {_n(i['noise_gain_rwfs'], '.3f')}, B-WFS {_n(i['noise_gain_bwfs'], '.3f')}; "
+                 f"photons/subap/frame R {_n(i['photons_per_subap_rwfs'], '.1f')}, B {_n(i['photons_per_subap_bwfs'], '.1f')}")
+    lines.append(f"  coupling: {i['coupling_model']}; evaluated in {_n(_mul(i.get('eval_s'), 1e3), '.0f')} ms")
     return "\n".join(lines)
 
 

@@ -139,11 +139,46 @@ def status_text(path: Any) -> str:
 
 
 # --------------------------------------------------------------------------- commands
+def plan_text(sw: Any) -> str:
+    """What ``sweep --cfg`` prints: the store, the axes and every point with its identity."""
+    plan = sw.plan
+    lines = [f"grid     {plan.grid_name}: {len(plan.points)} runs ({plan.duplicates} duplicate points merged)",
+             f"store    {sw.store_path}"]
+    for ax in plan.axes:
+        lines.append(f"axis     {', '.join(ax.keys)}: {', '.join('/'.join(st) for st in ax.steps)} ({ax.source})")
+    if plan.fixed:
+        lines.append(f"fixed    {' '.join(plan.fixed)}")
+    c = plan.cluster
+    lines.append(f"cluster  {c['kind']} (n_workers {c.get('n_workers') or 'one per core'}, isolation {c['isolation']}, "
+                 f"max_attempts {c['max_attempts']}, run_timeout_s {c.get('run_timeout_s')})")
+    lines.append("points   run_id            instrument_id     label")
+    lines += [f"         {p.run_id}  {p.instrument_id}  {p.label}" for p in plan.points]
+    return "\n".join(lines)
+
+
+def _interrupted_text(path: Any, ids: set) -> str:
+    """One line after Ctrl-C: what the store holds of this sweep and how to resume."""
+    from .store import DONE_STATUSES, Store
+
+    try:
+        st = Store.open(path, mode="r")
+        done = [s for r, s in zip(st.run_ids, st.statuses()) if r in ids and s in DONE_STATUSES]
+        held = f"{len(done)} of the {len(ids)} runs are stored in {path} ({done.count('ok')} ok)"
+    except (OSError, ValueError, KeyError):
+        held = f"nothing stored yet in {path}"
+    return (f"ristretto-grid: interrupted: {held}; the runs in flight are lost; "
+            "run the same command again to compute the rest")
+
+
 def sweep_main(args: argparse.Namespace) -> int:
     from .sweeper import Sweep
 
     progress = not getattr(args, "no_progress", False) and sys.stderr.isatty()
-    sw = Sweep(list(args.overrides or []), extend=bool(getattr(args, "extend", False)))
+    sw = Sweep(list(args.overrides or []), extend=bool(getattr(args, "extend", False)),
+               retry_failed=bool(getattr(args, "retry_failed", False)))
+    if getattr(args, "cfg", False):
+        print(plan_text(sw))
+        return 0
     n = len(sw.plan.points)
     print(f"sweep {sw.plan.grid_name}: {n} runs -> {sw.store_path}", flush=True)
     if progress:
@@ -156,12 +191,17 @@ def sweep_main(args: argparse.Namespace) -> int:
     def _term(signum: int, frame: Any) -> None:   # SIGTERM (e.g. a batch system) = Ctrl-C
         raise KeyboardInterrupt
 
+    ids = {p.run_id for p in sw.plan.points}
     old = signal.signal(signal.SIGTERM, _term)
     try:
-        res = sw.run(progress=progress, log=log)
+        res = sw.run(progress=progress, progress_lines=not progress, log=log)
     except StoreLocked as exc:
         print(f"ristretto-grid: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        _quiet_shutdown()
+        print(_interrupted_text(sw.store_path, ids), file=sys.stderr)
+        return 130
     finally:
         signal.signal(signal.SIGTERM, old)
     from .store import _str_list, open_store
@@ -169,31 +209,45 @@ def sweep_main(args: argparse.Namespace) -> int:
     ds = open_store(res.store)
     print(results_table(ds))
     st = _str_list(ds["status"].values)
-    ids = {p.run_id for p in sw.plan.points}
     mine = [s for r, s in zip(_str_list(ds["run"].values), st) if r in ids]
+    retried = f", {res.retried_failed} failed runs recomputed" if res.retried_failed else ""
     print(f"{res.stored} runs stored in {res.wall_s:.1f} s ({res.already_done} already done, "
-          f"{res.retries} retried); store {res.store}: {mine.count('ok')} ok, {mine.count('diverged')} diverged, "
+          f"{res.retries} retried{retried}); store {res.store}: {mine.count('ok')} ok, {mine.count('diverged')} diverged, "
           f"{mine.count('failed')} failed of {len(mine)}")
+    if "failed" in mine and not res.retried_failed:
+        print(f"{mine.count('failed')} failed runs are kept: `ristretto-grid sweep ... --retry-failed` "
+              "(same overrides) recomputes them")
     return 1 if "failed" in mine else 0
 
 
+def _quiet_shutdown() -> None:
+    """After Ctrl-C: no log noise from Dask's own shutdown (tornado, distributed)."""
+    import logging
+
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
 def status_main(args: argparse.Namespace) -> int:
-    print(status_text(args.store))
+    from .paths import check_readable
+
+    print(status_text(check_readable(args.store)))
     return 0
 
 
 def _fourier_compare():
     try:
         from ..fourier.compare import compare_with_fourier
-    except Exception:
+    except ImportError:
         return None
     return compare_with_fourier
 
 
 def show_main(args: argparse.Namespace) -> int:
+    from .paths import check_readable
     from .store import open_store
 
-    ds = open_store(args.store)
+    ds = open_store(check_readable(args.store))
     print(results_table(ds))
     if getattr(args, "vs_fourier", False):
         compare = _fourier_compare()

@@ -454,18 +454,77 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
         raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
 
 
+class _SigintHeld:
+    """Hold Ctrl-C while the cluster starts its processes (main thread only).
+
+    SIGINT is blocked (not lost: it stays pending) while the worker processes are spawned, so
+    that they inherit the blocked mask: a Ctrl-C (sent by the terminal to the whole process
+    group) then reaches only this client, which stops the sweep and closes the cluster, instead
+    of every worker and run printing its own KeyboardInterrupt traceback. A Ctrl-C pressed
+    meanwhile is raised as KeyboardInterrupt once the cluster is up (``interrupted``)."""
+
+    def __enter__(self) -> "_SigintHeld":
+        import signal
+
+        self.active = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
+        self.interrupted = False
+        if self.active:
+            # multiprocessing's resource tracker, when it starts, unblocks SIGINT in the thread
+            # that starts it (the cluster's event loop): start it now, before blocking
+            from multiprocessing import resource_tracker
+
+            resource_tracker.ensure_running()
+            self._old_handler = signal.signal(signal.SIGINT, self._note)
+            self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        self.interrupted = True
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        if self.active:
+            signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)   # a pending SIGINT -> _note
+            signal.signal(signal.SIGINT, self._old_handler)
+
+
 def local_cluster(cluster: Mapping[str, Any]):
-    """The embedded LocalCluster: one single-threaded worker process per core."""
+    """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
+    is held: see :class:`_SigintHeld`)."""
     import dask
     from distributed import LocalCluster
 
     n = int(cluster.get("n_workers") or os.cpu_count() or 1)
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
                           "distributed.worker.daemon": False}):
-        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            memory_limit=cluster.get("memory_limit") or "auto",
-                            dashboard_address=cluster.get("dashboard_address") or ":0",
-                            silence_logs=logging.ERROR)
+        with _SigintHeld() as held:
+            lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                              memory_limit=cluster.get("memory_limit") or "auto",
+                              dashboard_address=cluster.get("dashboard_address") or ":0",
+                              silence_logs=logging.ERROR)
+    if held.interrupted:
+        lc.close(timeout=20)
+        raise KeyboardInterrupt
+    return lc
+
+
+def dashboard_line(client: Any) -> str:
+    """Where the Dask dashboard of ``client``'s cluster is, or why there is none."""
+    import importlib.util
+
+    try:
+        services = client.scheduler_info().get("services", {})
+    except (OSError, TimeoutError) as exc:
+        return f"Dask dashboard: unknown ({type(exc).__name__}: {exc})"
+    bokeh = importlib.util.find_spec("bokeh") is not None
+    if "dashboard" in services:
+        need = "" if bokeh else " (its plots need bokeh: pip install 'bokeh>=3.1', or pip install -e '.[dashboard]')"
+        return f"Dask dashboard: {client.dashboard_link}{need}"
+    if not bokeh:
+        return ("Dask dashboard: not available (it needs bokeh: pip install 'bokeh>=3.1', or "
+                "pip install -e '.[dashboard]'; a fixed port with cluster.dashboard_address=:8787)")
+    return "Dask dashboard: off on this cluster"
 
 
 def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] = None):
@@ -531,6 +590,9 @@ class Executor:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+    def dashboard_line(self) -> str:
+        return dashboard_line(self.client)
 
     def close(self) -> None:
         if self._own_client and self.client is not None:

@@ -672,3 +672,15 @@ def cube(ds: xr.Dataset, dims: Optional[Iterable[str]] = None) -> xr.Dataset:
         out = out.assign_coords({d: (RUN, c, ds[d].attrs)})
     out = out.set_index({RUN: dims}).unstack(RUN)
     return out.transpose(*dims, ...)
+
+
+# --------------------------------------------------------------------------- sweep hooks
+def stored_attempts(store: Store) -> List[int]:
+    """Times each run of ``store`` was started so far, across sweeps (0: never)."""
+    return [int(a) for a in np.asarray(store.arrays()["attempts"][:]).reshape(-1)]
+
+
+def note_attempt(store: Store, index: int, attempts: int) -> None:
+    """Record, when run ``index`` starts, that it has now been started ``attempts`` times, so
+    that a run computed again after its client was killed counts both starts."""
+    store.arrays()["attempts"][index] = int(attempts)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import collections
 import datetime as _dt
+import logging
 import os
 import time
 import uuid
@@ -33,10 +34,13 @@ from ..config import ConfigError, flatten, physics_dict
 from .executor import Executor, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
 from .lock import StoreLock, describe
+from .paths import check_writable
 from .provenance import code_version, provenance
-from .store import DONE_STATUSES, Store, load_config_yaml
+from .store import DONE_STATUSES, Store, load_config_yaml, note_attempt, stored_attempts
 
 RESULTS_DIR = Path("results")
+
+_log = logging.getLogger(__name__)
 
 
 class GridMismatch(ConfigError):
@@ -51,6 +55,8 @@ class SweepResult:
     stored: int = 0
     counts: Dict[str, int] = field(default_factory=lambda: {s: 0 for s in rrec.STATUSES})
     retries: int = 0
+    retried_failed: int = 0         # runs stored failed that --retry-failed recomputes
+    kept_failed: int = 0            # runs stored failed and kept (no --retry-failed)
     prepared: int = 0
     wall_s: float = 0.0
     interrupted: bool = False
@@ -71,8 +77,8 @@ def default_store_path(plan: Plan, extend: bool = False, results_dir: Path = RES
         try:
             if ids <= set(Store.open(c, mode="r").run_ids):
                 return c
-        except Exception:
-            continue
+        except (OSError, ValueError, KeyError) as exc:   # not a store / damaged: not a candidate
+            _log.warning("skipping %s as a store to resume: %s: %s", c, type(exc).__name__, exc)
     if extend and cands:
         return cands[0]
     return results_dir / f"{plan.grid_name}-{_dt.date.today().isoformat()}.zarr"
@@ -134,17 +140,20 @@ def describe_difference(store: Store, plan: Plan, new: Sequence[Point]) -> str:
 class Sweep:
     """A planned sweep; ``run()`` computes what its store does not hold yet."""
 
-    def __init__(self, overrides: Sequence[str] = (), *, extend: bool = False,
-                 plan: Optional[Plan] = None, results_dir: Path = RESULTS_DIR) -> None:
+    def __init__(self, overrides: Sequence[str] = (), *, extend: bool = False, retry_failed: bool = False,
+                 plan: Optional[Plan] = None, results_dir: Path = RESULTS_DIR,
+                 heartbeat_s: float = 60.0) -> None:
         self.overrides = list(overrides)
         self.extend = extend
+        self.retry_failed = retry_failed
+        self.heartbeat_s = heartbeat_s
         self.plan = plan if plan is not None else expand(self.overrides)
         check_cluster(self.plan.cluster)
         runner = self.plan.cluster["runner"]
         if not function_exists(runner):
             raise ConfigError(f"cluster.runner={runner!r} cannot be imported here "
                               "(is the simulator installed?)")
-        self.store_path = default_store_path(self.plan, extend, results_dir)
+        self.store_path = check_writable(default_store_path(self.plan, extend, results_dir))
 
     # -- tasks
     def _task(self, kind: str, function: str, point: Point, attempt: int, env: Mapping[str, str]) -> Task:
@@ -164,13 +173,18 @@ class Sweep:
             return _failed_record(rrec.STATUS_FAILED, f"invalid record: {why}", wl)
         if res.outcome == "raised":
             return _failed_record(rrec.STATUS_FAILED, res.error, wl)
-        extra = f" (attempt {attempt} of {self.plan.cluster['max_attempts']})"
+        if res.outcome == "timeout":   # not retried: the same run would time out again
+            return _failed_record(rrec.STATUS_FAILED, res.error + "; not retried (sweep --retry-failed "
+                                  "recomputes it, e.g. with a longer cluster.run_timeout_s)", wl)
+        extra = f" (attempt {attempt} of {self.plan.cluster['max_attempts']}; sweep --retry-failed recomputes it)"
         return _failed_record(rrec.STATUS_FAILED, res.error + extra, wl)
 
-    def run(self, *, client: Any = None, progress: bool = False,
+    def run(self, *, client: Any = None, progress: bool = False, progress_lines: bool = False,
             log: Optional[Callable[[str], None]] = None) -> SweepResult:
-        """Compute the runs the store lacks; returns counts. ``client``: an existing Dask
-        client to use instead of the configured cluster (tests, notebooks)."""
+        """Compute the runs the store lacks (and, with ``retry_failed``, those stored failed);
+        returns counts. ``client``: an existing Dask client to use instead of the configured
+        cluster (tests, notebooks). ``progress``: a tqdm bar; ``progress_lines``: a log line per
+        finished run and one every ``heartbeat_s`` meanwhile (batch logs, no TTY)."""
         user_log = log or (lambda s: None)
         t_start = time.time()
         plan, path = self.plan, self.store_path
@@ -198,22 +212,30 @@ class Sweep:
                 store = Store.create(path, plan, prov, command)
             index = {rid: i for i, rid in enumerate(store.run_ids)}
             statuses = store.statuses()
-            todo = [p for p in plan.points if statuses[index[p.run_id]] not in DONE_STATUSES]
+            failed = [p for p in plan.points if statuses[index[p.run_id]] == rrec.STATUS_FAILED]
+            redo = {p.run_id for p in failed} if self.retry_failed else set()
+            todo = [p for p in plan.points
+                    if statuses[index[p.run_id]] not in DONE_STATUSES or p.run_id in redo]
             res.already_done = len(plan.points) - len(todo)
+            res.retried_failed = len(redo)
+            res.kept_failed = len(failed) - len(redo)
             store.log_command({"time": prov["time"], "command": command, "code_version": prov["code_version"],
                                "host": prov["host"], "pid": os.getpid(), "planned": len(plan.points),
                                "to_compute": len(todo)})
             if plan.duplicates:
                 log(f"{plan.duplicates} grid points have the same run identity as another one: computed once")
             if res.already_done:
-                log(f"{res.already_done} of {len(plan.points)} runs already in {path}: skipped")
+                kept = f", of which {res.kept_failed} failed (--retry-failed recomputes them)" if res.kept_failed else ""
+                log(f"{res.already_done} of {len(plan.points)} runs already in {path}: skipped{kept}")
+            if res.retried_failed:
+                log(f"recomputing {res.retried_failed} runs stored failed (--retry-failed)")
             if todo:
-                self._compute(store, index, todo, res, client, progress, log)
+                self._compute(store, index, todo, res, client, progress, progress_lines, log)
         res.wall_s = time.time() - t_start
         return res
 
     def _compute(self, store: Store, index: Dict[str, int], todo: List[Point], res: SweepResult,
-                 client: Any, progress: bool, log: Callable[[str], None]) -> None:
+                 client: Any, progress: bool, progress_lines: bool, log: Callable[[str], None]) -> None:
         from distributed import wait
 
         c = self.plan.cluster
@@ -226,8 +248,11 @@ class Sweep:
         ready = set()
         prep_futs: Dict[Any, str] = {}
         inflight: Dict[Any, tuple] = {}
+        prior = stored_attempts(store)      # starts by earlier sweeps (a killed client's included)
         bar = _bar(len(todo), store.path.name, progress)
+        lines = _ProgressLines(len(todo), log, self.heartbeat_s) if progress_lines else None
         with Executor(c, client=client, log=log) as ex:
+            log(ex.dashboard_line())
             try:
                 if prepare:
                     first = {}
@@ -248,9 +273,12 @@ class Sweep:
                         pending.remove(p)
                         attempts[p.run_id] += 1
                         a = attempts[p.run_id]
+                        note_attempt(store, index[p.run_id], prior[index[p.run_id]] + a)
                         f = ex.submit(self._task("run", c["runner"], p, a, env), key=_key("run", p.run_id, a))
                         inflight[f] = (p, a)
                     _postfix(bar, res, len(inflight), len(prep_futs))
+                    if lines:
+                        lines.tick(res, len(inflight), len(prep_futs))
                     futs = list(inflight) + list(prep_futs)
                     try:
                         done, _ = wait(futs, timeout=1.0, return_when="FIRST_COMPLETED")
@@ -277,7 +305,7 @@ class Sweep:
                         rec = self._record_of(store, p, out, a)
                         meta = {"host": out.host, "worker": out.worker,
                                 "start_time": out.start_time, "end_time": out.end_time,
-                                "run_wall_s": out.wall_s, "attempts": a,
+                                "run_wall_s": out.wall_s, "attempts": prior[index[p.run_id]] + a,
                                 "traceback": out.traceback, "code_version": version}
                         try:
                             status = store.write_run(index[p.run_id], rec, meta)
@@ -292,12 +320,14 @@ class Sweep:
                             reason = str(rec["reason"].values) if "reason" in rec else ""
                             log(f"run {p.run_id} ({p.label}): {status}: {reason[:200]}")
                         bar.update(1)
+                        if lines:
+                            lines.finished(res, p, status, out.wall_s, len(inflight), len(prep_futs))
             except KeyboardInterrupt:
                 res.interrupted = True
                 try:
                     ex.client.cancel(list(inflight) + list(prep_futs))
-                except Exception:
-                    pass
+                except Exception as exc:   # the cluster is being torn down anyway
+                    _log.debug("cancelling the runs in flight: %s", exc)
                 raise
             finally:
                 _postfix(bar, res, 0, 0)
@@ -330,6 +360,53 @@ def _result(fut: Any) -> TaskResult:
         return TaskResult("crashed", error=f"task failed: {type(exc).__name__}: {exc}")
 
 
+def _duration(s: float) -> str:
+    s = max(0.0, float(s))
+    if s < 60:
+        return f"{s:.0f}s"
+    if s < 3600:
+        return f"{int(s // 60)}m{int(s % 60):02d}s"
+    return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m"
+
+
+class _ProgressLines:
+    """Progress for batch logs (no TTY): a line per finished run, and a line every
+    ``heartbeat_s`` while nothing finishes (calibration, long runs)."""
+
+    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0) -> None:
+        self.total, self.log, self.heartbeat_s = total, log, heartbeat_s
+        self.t0 = self.last = time.monotonic()
+        self.done = 0
+
+    def _counts(self, res: SweepResult, running: int, calibrating: int) -> str:
+        c = res.counts
+        parts = [f"{self.done}/{self.total} done", f"{c.get('ok', 0)} ok"]
+        for k in ("failed", "diverged"):
+            if c.get(k):
+                parts.append(f"{c[k]} {k}")
+        parts.append(f"{running} running")
+        if calibrating:
+            parts.append(f"{calibrating} calibrating")
+        el = time.monotonic() - self.t0
+        parts.append(f"elapsed {_duration(el)}")
+        if 0 < self.done < self.total:
+            parts.append(f"ETA {_duration(el / self.done * (self.total - self.done))}")
+        return ", ".join(parts)
+
+    def finished(self, res: SweepResult, p: Point, status: str, wall_s: float, running: int,
+                 calibrating: int) -> None:
+        self.done += 1
+        self.last = time.monotonic()
+        wall = f" in {wall_s:.1f} s" if wall_s == wall_s else ""
+        self.log(f"[{self.done}/{self.total}] {status} {p.label}{wall}; {self._counts(res, running, calibrating)}")
+
+    def tick(self, res: SweepResult, running: int, calibrating: int) -> None:
+        if time.monotonic() - self.last >= self.heartbeat_s:
+            self.last = time.monotonic()
+            what = " (calibration: minutes at paper fidelity)" if calibrating else ""
+            self.log(f"progress: {self._counts(res, running, calibrating)}{what}")
+
+
 class _NoBar:
     def update(self, n: int = 1) -> None:
         pass
@@ -359,7 +436,8 @@ def _postfix(bar: Any, res: SweepResult, running: int, calibrating: int) -> None
     bar.set_postfix(post, refresh=False)
 
 
-def sweep(overrides: Sequence[str] = (), *, extend: bool = False, client: Any = None,
-          progress: bool = False, log: Optional[Callable[[str], None]] = None) -> SweepResult:
+def sweep(overrides: Sequence[str] = (), *, extend: bool = False, retry_failed: bool = False,
+          client: Any = None, progress: bool = False,
+          log: Optional[Callable[[str], None]] = None) -> SweepResult:
     """Plan and run a sweep (the library form of ``ristretto-grid sweep``)."""
-    return Sweep(overrides, extend=extend).run(client=client, progress=progress, log=log)
+    return Sweep(overrides, extend=extend, retry_failed=retry_failed).run(client=client, progress=progress, log=log)
