@@ -520,6 +520,7 @@ def validate(cfg: Any) -> None:
     if c.get("duration_s") is not None:
         check("duration_s", c["duration_s"] > 0, "must be > 0 s")
     check("model", c["model"] in ("e2e", "fourier"), "one of e2e, fourier")
+    check("seed", isinstance(c["seed"], int) and c["seed"] >= 0, "must be an integer >= 0 (numpy SeedSequence entropy)")
     if errs:
         raise ConfigError("bad configuration: " + "; ".join(errs))
 

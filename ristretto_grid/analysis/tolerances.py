@@ -1,0 +1,121 @@
+"""Tolerances of the regression check: ``conf/compare.yaml`` and a ``--tolerances`` file merged over it.
+
+A value passes when ``|new - base| <= max(abs, rel * |base|)`` (:class:`Tolerance`).
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Tuple
+
+import numpy as np
+import yaml
+
+from ..config import ConfigError
+
+
+def default_tolerances_path() -> Path:
+    from ..config import conf_dir
+
+    return conf_dir() / "compare.yaml"
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """Pass when ``|new - base| <= max(abs, rel * |base|)``."""
+    rel: float = 0.0
+    abs: float = 0.0
+
+    def limit(self, base: np.ndarray) -> np.ndarray:
+        return np.maximum(self.abs, self.rel * np.abs(base))
+
+    def formula(self) -> str:
+        if self.rel and self.abs:
+            return f"max({self.abs:g}, {self.rel:g} x |baseline|)"
+        if self.rel:
+            return f"{self.rel:g} x |baseline|"
+        return f"{self.abs:g}"
+
+    def text(self) -> str:
+        parts = []
+        if self.rel:
+            parts.append(f"{100 * self.rel:g} % relative")
+        if self.abs:
+            parts.append(f"{self.abs:g} absolute")
+        return " or ".join(parts) if parts else "exact"
+
+
+@dataclass
+class Tolerances:
+    variables: Dict[str, Tolerance]
+    never: Tuple[str, ...] = ()
+    n_sigma: float = 3.0
+    min_seeds: int = 2
+    source: str = ""
+
+    @classmethod
+    def load(cls, path: Optional[Any] = None) -> "Tolerances":
+        """The defaults (``conf/compare.yaml``) with ``path`` merged over them."""
+        base = _read_yaml(default_tolerances_path())
+        sources = [str(default_tolerances_path())]
+        if path is not None:
+            extra = _read_yaml(Path(path))
+            base = _merge(base, extra)
+            sources.append(str(path))
+        return cls.from_dict(base, source=" + ".join(sources))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "") -> "Tolerances":
+        unknown = set(d) - {"variables", "never", "ensemble"}
+        if unknown:
+            raise ConfigError(f"tolerances: unknown keys {sorted(unknown)} (expected variables, never, ensemble)")
+        never = tuple(d.get("never") or ())
+        vars_: Dict[str, Tolerance] = {}
+        for name, spec in (d.get("variables") or {}).items():
+            if spec is None:          # `name: null` in an override file drops the variable
+                continue
+            if name in never:
+                raise ConfigError(f"tolerances: {name} is never compared (timing or bookkeeping)")
+            if isinstance(spec, (int, float)):
+                spec = {"rel": spec}
+            bad = set(spec) - {"rel", "abs"}
+            if bad:
+                raise ConfigError(f"tolerances: variable {name}: unknown keys {sorted(bad)} (rel, abs)")
+            rel, ab = float(spec.get("rel", 0.0)), float(spec.get("abs", 0.0))
+            if rel < 0 or ab < 0 or not (math.isfinite(rel) and math.isfinite(ab)):
+                raise ConfigError(f"tolerances: variable {name}: rel and abs must be finite and >= 0")
+            vars_[name] = Tolerance(rel=rel, abs=ab)
+        ens = d.get("ensemble") or {}
+        bad = set(ens) - {"n_sigma", "min_seeds"}
+        if bad:
+            raise ConfigError(f"tolerances: ensemble: unknown keys {sorted(bad)} (n_sigma, min_seeds)")
+        n_sigma, min_seeds = float(ens.get("n_sigma", 3.0)), int(ens.get("min_seeds", 2))
+        if n_sigma <= 0 or min_seeds < 2:
+            raise ConfigError("tolerances: ensemble.n_sigma must be > 0 and ensemble.min_seeds >= 2")
+        return cls(vars_, never, n_sigma, min_seeds, source)
+
+
+def _read_yaml(path: Path) -> Dict[str, Any]:
+    try:
+        d = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError as exc:
+        raise ConfigError(f"no tolerance file {path}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"tolerance file {path}: {exc}") from exc
+    if not isinstance(d, dict):
+        raise ConfigError(f"tolerance file {path} must be a mapping")
+    return d
+
+
+def _merge(a: Mapping[str, Any], b: Mapping[str, Any]) -> Dict[str, Any]:
+    out = copy.deepcopy(dict(a))
+    for k, v in b.items():
+        if k in ("variables", "ensemble") and isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            merged = dict(out[k])
+            merged.update(v)
+            out[k] = merged
+        else:
+            out[k] = v
+    return out
