@@ -58,6 +58,32 @@ def _spans_decades(values: Any, factor: float = 10.0) -> bool:
 def _auto_log(ax: Any, values: Any, axis: str = "y") -> None:
     if _spans_decades(values):
         (ax.set_yscale if axis == "y" else ax.set_xscale)("log")
+        _log_ticks(ax, axis)
+
+
+def _log_ticks(ax: Any, axis: str = "y") -> None:
+    """Readable ticks on a log axis: labels at 1, 2, 5 x 10^k when the axis spans less than
+    three decades, at the decades otherwise; no labels on the other minor ticks (matplotlib
+    labels them on a short log axis, and they overlapped)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    a = ax.yaxis if axis == "y" else ax.xaxis
+    lo, hi = (ax.get_ylim() if axis == "y" else ax.get_xlim())
+    span = math.log10(hi / lo) if lo > 0 and hi > lo else 3.0
+    subs = (1.0, 2.0, 5.0) if span < 3 else (1.0,)
+    a.set_major_locator(LogLocator(base=10.0, subs=subs))
+    a.set_minor_locator(LogLocator(base=10.0, subs=tuple(float(k) for k in range(2, 10) if k not in subs)))
+    a.set_major_formatter(FuncFormatter(_log_label))
+    a.set_minor_formatter(NullFormatter())
+
+
+def _log_label(v: float, _pos: Any = None) -> str:
+    if v <= 0:
+        return ""
+    if 1e-2 <= v < 1e3:
+        return f"{v:g}"
+    m, e = f"{v:.0e}".split("e")
+    return f"{m}e{int(e)}"
 
 
 def _nanmean_se(v: np.ndarray) -> Tuple[float, float]:
@@ -138,6 +164,7 @@ def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None) -> Any:
         _condition_ticks(ax, sub, X_SEEING)
         if not any_ok:
             _no_data(ax, "no ok run in this panel\n(x: failed or diverged)")
+    _share_y(axes)
     for ax in axes:
         _auto_log(ax, all_y)
         _sci(ax)
@@ -145,6 +172,15 @@ def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None) -> Any:
     _legend(fig, axes[0], failed=frame["status"].isin([rrec.STATUS_DIVERGED, rrec.STATUS_FAILED]).any())
     fig.suptitle("star leak into the outer fibers against the seeing")
     return fig
+
+
+def _share_y(axes: Sequence[Any]) -> None:
+    """The same y limits on every panel (their union), so that panels compare at a glance."""
+    lims = [ax.get_ylim() for ax in axes]
+    if len(lims) > 1:
+        lo, hi = min(l[0] for l in lims), max(l[1] for l in lims)
+        for ax in axes:
+            ax.set_ylim(lo, hi)
 
 
 def _colors(n: int) -> List[Any]:
@@ -323,6 +359,10 @@ def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
     if mesh is not None:
         cb = fig.colorbar(mesh, ax=axes, shrink=0.9)
         cb.set_label("relative integration time [1] (1 = requirements)")
+        if fin.size:   # the colours stay centred on 1; the bar shows only the data's range (and 1)
+            lo, hi = min(float(fin.min()), 1.0) / 1.15, max(float(fin.max()), 1.0) * 1.15
+            cb.ax.set_ylim(max(lo, norm.vmin), min(hi, norm.vmax))
+            _log_ticks(cb.ax, "y")
     fig.suptitle("integration time to a given SNR relative to the requirements")
     return fig
 
@@ -398,13 +438,53 @@ def _fiber_separation_lod(ds: xr.Dataset, run: str) -> float:
         i = str_values(ds["run"].values).index(run)
         cfg = load_config_yaml(str_values(ds["config_yaml"].values)[i])
         return float(cfg["piaan"]["fiber_separation_lod"])
-    except Exception:
+    except (KeyError, ValueError, TypeError, IndexError):   # an old store without it: the default
         return 2.0
+
+
+def _point_styles(cmp: xr.Dataset) -> Tuple[List[Tuple[str, Any, str, float]], Dict[str, Any]]:
+    """Per run of ``cmp``: (legend group, colour, marker, marker size); colour = condition,
+    marker = loop setting (rate, delay, gain ...), size = airmass. And the legend entries."""
+    import pandas as pd
+    from matplotlib.lines import Line2D
+
+    n = cmp.sizes["run"]
+    col = lambda name: (str_values(cmp[name].values) if name in cmp.coords else [""] * n)
+    frame = pd.DataFrame({k: (np.asarray(cmp[k].values) if k in cmp.coords else np.full(n, np.nan))
+                          for k in ("seeing_arcsec", "airmass", "rate_hz", "delay_frames", "gain")})
+    frame["condition"] = col("condition")
+    keys = [k for k in ("rate_hz", "delay_frames", "gain") if frame[k].nunique() > 1]
+    loops = [tuple(r) for r in frame[keys].itertuples(index=False)] if keys else [()] * n
+    conds = sorted(set(frame["condition"]), key=lambda c: (len(c), c))
+    loop_set = sorted(set(loops))
+    air = np.asarray(frame["airmass"], float)
+    air_set = sorted({float(a) for a in air if np.isfinite(a)})
+    colors = _colors(len(conds))
+    markers = "osD^v<>phX*P"
+    size = {a: 4.0 + 3.0 * k for k, a in enumerate(air_set)}
+    styles = []
+    for i in range(n):
+        c = colors[conds.index(frame["condition"][i])]
+        m = markers[loop_set.index(loops[i]) % len(markers)]
+        styles.append((frame["condition"][i], c, m, size.get(float(air[i]), 5.0)))
+    legend: Dict[str, Any] = {}
+    for c, cn in zip(colors, conds):
+        legend[cn or "all"] = Line2D([], [], color=c, marker="o", linestyle="none")
+    if len(loop_set) > 1:
+        for k, lv in enumerate(loop_set):
+            legend[describe_key(keys, lv)] = Line2D([], [], color="0.35", marker=markers[k % len(markers)],
+                                                    linestyle="none", mfc="none")
+    if len(air_set) > 1:
+        for a in air_set:
+            legend[f"airmass {a:g}"] = Line2D([], [], color="0.35", marker="o", linestyle="none", ms=size[a])
+    return styles, legend
 
 
 def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> Any:
     """End-to-end against the Fourier model at the same configurations
-    (:func:`ristretto_grid.fourier.compare.compare_with_fourier`): rho_star, Strehl and WFE."""
+    (:func:`ristretto_grid.fourier.compare.compare_with_fourier`): rho_star, Strehl and WFE;
+    colour = condition, marker = loop setting, marker size = airmass (so an outlier can be
+    traced to its grid point)."""
     cmp = comparison if comparison is not None else fourier_comparison(ds)
     e = lambda q: np.asarray(cmp[f"{q}_e2e"].values, float)
     f = lambda q: np.asarray(cmp[f"{q}_fourier"].values, float)
@@ -412,11 +492,13 @@ def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> A
     if not both.any():
         raise FigureSkipped("no run has both an end-to-end and a Fourier result")
     fig, axes = _figure(3, width=4.0)
+    styles, legend = _point_styles(cmp)
     panels = [("rho_star_mean", "rho_star, outer mean [fraction]", "rho_star"),
               ("strehl", "Strehl per wavelength [fraction]", "Strehl"),
               ("wfe_nm", "residual WFE RMS [nm]", "residual WFE")]
     for ax, (q, label, title) in zip(axes, panels):
-        xe, xf = e(q).ravel(), f(q).ravel()
+        ve, vf = e(q), f(q)
+        xe, xf = ve.ravel(), vf.ravel()
         ok = np.isfinite(xe) & np.isfinite(xf)
         ax.set_title(f"{title}: e2e vs Fourier")
         ax.set_xlabel(f"Fourier: {label}")
@@ -424,17 +506,30 @@ def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> A
         if not ok.any():
             _no_data(ax, "no pair")
             continue
-        ax.plot(xf[ok], xe[ok], linestyle="none", marker="o", ms=4, alpha=0.8)
+        per_run = ve.reshape(ve.shape[0], -1).shape[1]
+        for i, (_, c, m, ms) in enumerate(styles):
+            sl = slice(i * per_run, (i + 1) * per_run)
+            k = ok[sl]
+            if k.any():
+                ax.plot(xf[sl][k], xe[sl][k], linestyle="none", marker=m, ms=ms, color=c, alpha=0.8)
         lo, hi = float(min(xe[ok].min(), xf[ok].min())), float(max(xe[ok].max(), xf[ok].max()))
-        if _spans_decades([lo, hi]) and lo > 0:
+        log = _spans_decades([lo, hi]) and lo > 0
+        if log:
             ax.set_xscale("log")
             ax.set_yscale("log")
         pad = 0.05 * (hi - lo) if hi > lo else 0.05 * abs(hi) + 1e-12
-        ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="k", lw=0.8, ls="--", label="1:1")
+        one = [lo / 1.1, hi * 1.1] if log else [lo - pad, hi + pad]
+        ax.plot(one, one, color="k", lw=0.8, ls="--", label="1:1")
+        if log:
+            _log_ticks(ax, "x")
+            _log_ticks(ax, "y")
         ratio = np.nanmedian(xe[ok] / xf[ok]) if np.all(xf[ok] != 0) else math.nan
         _sci(ax, "x") if q == "rho_star_mean" else None
         _sci(ax, "y") if q == "rho_star_mean" else None
-        ax.legend(fontsize=7, title=f"median e2e/Fourier {ratio:.3g}", title_fontsize=7)
+        ax.legend(fontsize=7, title=f"median e2e/Fourier {ratio:.3g}", title_fontsize=7, loc="best")
+    if legend:
+        fig.legend(list(legend.values()), list(legend.keys()), fontsize=7, loc="outside right upper",
+                   title="colour: condition\nmarker: loop\nsize: airmass", title_fontsize=7)
     fig.suptitle("end-to-end simulation against the Fourier model at the same configurations")
     return fig
 
@@ -449,7 +544,7 @@ def fourier_comparison(ds: xr.Dataset) -> xr.Dataset:
         raise FigureSkipped("no ok end-to-end run")
     try:
         from ..fourier.compare import compare_with_fourier
-    except Exception as exc:   # pragma: no cover - the Fourier package is part of the project
+    except ImportError as exc:   # pragma: no cover - the Fourier package is part of the project
         raise FigureSkipped(f"the Fourier model is not available ({exc})") from exc
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
