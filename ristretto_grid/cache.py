@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 import tempfile
 from pathlib import Path
@@ -41,7 +42,9 @@ def cached_arrays(kind: str, inputs: Dict[str, Any], build: Callable[[], Dict[st
         try:
             with np.load(path, allow_pickle=False) as f:
                 return {k: f[k] for k in f.files}
-        except Exception:  # corrupt file: rebuild it
+        except Exception as exc:  # corrupt or truncated file (any numpy / zip error): rebuild it
+            logging.getLogger(__name__).warning("calibration cache file %s is unreadable (%s: %s): rebuilt",
+                                                path, type(exc).__name__, exc)
             path.unlink(missing_ok=True)
     arrays = build()
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")

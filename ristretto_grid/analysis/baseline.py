@@ -59,7 +59,7 @@ def tree_bytes(path: Any) -> int:
 def _user() -> str:
     try:
         user = getpass.getuser()
-    except Exception:   # no login name (containers)
+    except (OSError, KeyError):   # no login name (containers)
         user = os.environ.get("USER", "unknown")
     try:
         name = subprocess.run(["git", "config", "user.name"], capture_output=True, text=True,

@@ -29,13 +29,17 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import logging
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
 from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from .. import config as rconfig
 from ..config import ConfigError, flatten
+
+_log = logging.getLogger(__name__)
 
 #: Top-level keys that are execution settings (not physics, never swept).
 EXECUTION_PREFIXES = tuple(rconfig.EXECUTION_KEYS)
@@ -136,7 +140,11 @@ def parse_overrides(overrides: Sequence[str]) -> list:
 
 
 def _value_str(value: Any) -> str:
-    """Hydra override text of a YAML value (strings escaped, lists bracketed)."""
+    """Hydra override text of a YAML value (strings escaped, lists bracketed).
+
+    The one use of a private Hydra function (``Override._get_value_element_as_str``, the
+    inverse of Hydra's own override parser); ``tests/test_grid.py::test_value_str_round_trips``
+    pins what it returns and that Hydra parses it back to the same value."""
     from hydra.core.override_parser.types import Override
 
     return Override._get_value_element_as_str(value)
@@ -190,8 +198,11 @@ class _Composer:
         if fast:
             try:
                 return self._fast(tuple(group_ovs), value_ovs)
-            except Exception:
-                pass   # the canonical composition below gives the message (or the config)
+            except (ConfigError, OmegaConfBaseException, ValueError, TypeError, KeyError, AttributeError,
+                    IndexError) as exc:
+                # a bad point: the canonical composition below gives the message (or the config)
+                _log.debug("fast composition of %s failed (%s: %s); composing with Hydra",
+                           overrides, type(exc).__name__, exc)
         return rconfig.to_plain(rconfig.compose(overrides))
 
     def _fast(self, group_ovs: Tuple[str, ...], value_ovs: list) -> Dict[str, Any]:
