@@ -29,17 +29,15 @@ P90_D2 = lambda p: p.config["condition"]["name"] == "p90" and p.config["xao"]["d
 
 
 @pytest.fixture(scope="module")
-def smoke():
-    """The smoke grid (2 conditions x 2 loop settings), expanded once (Hydra takes ~0.5 s)."""
-    from ristretto_grid.grid.expand import expand
-
-    return expand(["grid=smoke"])
+def smoke(smoke_plan):
+    """The smoke grid (2 conditions x 2 loop settings): tests/conftest.py's smoke_plan."""
+    return smoke_plan
 
 
 @pytest.fixture(scope="module")
-def base(tmp_path_factory, smoke):
-    """The smoke grid, all ok."""
-    return write_store(tmp_path_factory.mktemp("base") / "base.zarr", plan=smoke)
+def base(smoke_store):
+    """The smoke grid, all ok (tests/conftest.py)."""
+    return smoke_store
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,6 @@ import sys
 import time
 from pathlib import Path
 
-import dask
 import numpy as np
 import pytest
 
@@ -23,26 +22,10 @@ from ristretto_grid.grid.sweeper import Sweep
 from ristretto_grid.grid.testing import fake_record, markers
 
 RUNNER = "cluster.runner=ristretto_grid.grid.testing:"
-TTL_S = 2     # distributed.scheduler.worker-ttl of the test cluster (effective: max(2, 10 x 0.5 s) = 5 s)
+from conftest import TTL_S   # noqa: E402  (the worker TTL of the shared test cluster)
 
 
-@pytest.fixture(scope="module")
-def client():
-    from distributed import Client
-
-    with dask.config.set({"distributed.scheduler.worker-ttl": f"{TTL_S}s"}):
-        cluster = gexec.local_cluster({"n_workers": 2})
-    c = Client(cluster)
-    yield c
-    c.close()
-    cluster.close()
-
-
-@pytest.fixture
-def fake_dir(tmp_path, monkeypatch):
-    d = tmp_path / "fake"
-    monkeypatch.setenv("RISTRETTO_FAKE_DIR", str(d))
-    return d
+# fixtures client (2-worker LocalCluster) and fake_dir: tests/conftest.py
 
 
 def _done(store: Path) -> dict:

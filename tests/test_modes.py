@@ -15,9 +15,7 @@ from fft_screens import fft_screens
 L0 = 20.0
 
 
-@pytest.fixture(scope="module")
-def pupil32():
-    return make_pupil(32)
+# fixture pupil32: tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -46,20 +46,18 @@ def _opd(phase_rad, lam):
     return phase_rad * lam / (2 * np.pi)
 
 
-@pytest.fixture(scope="module")
-def vlt32():
-    return make_pupil(32)
+# fixture pupil32 (the VLT pupil on 32 px): tests/conftest.py
 
 
 @pytest.fixture(scope="module")
-def sensors(vlt32):
+def sensors(pupil32):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return {
-            "pyr3": (PyramidWFS(vlt32, LAM_R, n_subap=16, sides=3), LAM_R),
-            "pyr4_mod3": (PyramidWFS(vlt32, LAM_R, n_subap=16, sides=4, modulation_lod=3.0,
+            "pyr3": (PyramidWFS(pupil32, LAM_R, n_subap=16, sides=3), LAM_R),
+            "pyr4_mod3": (PyramidWFS(pupil32, LAM_R, n_subap=16, sides=4, modulation_lod=3.0,
                                      modulation_steps=20), LAM_R),
-            "zer_pi8": (ZernikeWFS(vlt32, LAM_B, n_subap=16, phase_shift_rad=math.pi / 8), LAM_B),
+            "zer_pi8": (ZernikeWFS(pupil32, LAM_B, n_subap=16, phase_shift_rad=math.pi / 8), LAM_B),
         }
 
 
@@ -168,41 +166,41 @@ def test_pyramid_geometry_rules():
         PyramidWFS(make_pupil(32), n_subap=12)         # 12 does not divide 32
 
 
-def test_unmodulated_pyramid_is_more_sensitive_at_low_order(vlt32):
+def test_unmodulated_pyramid_is_more_sensitive_at_low_order(pupil32):
     # The modulated pyramid's tilt gain falls as ~1 / (pi r_mod / 2) once r_mod >> 1 lambda/D
     # (geometric regime), while the unmodulated one keeps the diffraction-limited gain:
     # expect a factor of several at 3 lambda/D (measured 12 with 4 faces).
-    tilt = _modes(vlt32)["tilt"]
+    tilt = _modes(pupil32)["tilt"]
     a = 0.01
     gains = {}
     for r in (0.0, 3.0):
-        w = PyramidWFS(vlt32, LAM_R, n_subap=16, sides=4, modulation_lod=r, modulation_steps=20)
+        w = PyramidWFS(pupil32, LAM_R, n_subap=16, sides=4, modulation_lod=r, modulation_steps=20)
         gains[r] = np.linalg.norm(w.measure(_opd(a * tilt, LAM_R)) - w.measure(_opd(-a * tilt, LAM_R))) / (2 * a)
     assert gains[0.0] > 3 * gains[3.0], gains
 
 
-def test_modulation_sampling_warning(vlt32):
+def test_modulation_sampling_warning(pupil32):
     with pytest.warns(UserWarning, match="modulation_steps"):
-        PyramidWFS(vlt32, n_subap=16, sides=4, modulation_lod=3.0, modulation_steps=12)
+        PyramidWFS(pupil32, n_subap=16, sides=4, modulation_lod=3.0, modulation_steps=12)
     assert PyramidWFS.min_modulation_steps(3.0) == 19
 
 
-def test_polychromatic_pyramid_is_achromatic_in_lambda_over_d(vlt32):
+def test_polychromatic_pyramid_is_achromatic_in_lambda_over_d(pupil32):
     # The mask is the same in lambda/D at every wavelength (achromatic deviation), so a flat
     # wavefront gives the same image at every lambda and, to first order, a fixed OPD gives
     # the monochromatic response scaled by lambda0 / lambda (phase = 2 pi OPD / lambda).
     lams = [1500e-9, 1600e-9, 1700e-9]
-    poly = PyramidWFS(vlt32, LAM_R, n_subap=16, polychromatic_wavelengths_m=lams)
-    mono = PyramidWFS(vlt32, LAM_R, n_subap=16)
+    poly = PyramidWFS(pupil32, LAM_R, n_subap=16, polychromatic_wavelengths_m=lams)
+    mono = PyramidWFS(pupil32, LAM_R, n_subap=16)
     assert np.abs(poly.reference - mono.reference).max() < 1e-7
-    mode = _modes(vlt32)["defocus"]
+    mode = _modes(pupil32)["defocus"]
     a = 0.003
     resp = lambda w: (w.measure(_opd(a * mode, LAM_R)) - w.measure(_opd(-a * mode, LAM_R))) / (2 * a)
     expect = np.mean([LAM_R / lam for lam in lams]) * resp(mono)
     assert np.linalg.norm(resp(poly) - expect) < 1e-3 * np.linalg.norm(expect)
     # weights: all the light at one wavelength = the monochromatic sensor there
-    only = PyramidWFS(vlt32, LAM_R, n_subap=16, polychromatic_wavelengths_m=lams, polychromatic_weights=[0, 0, 1])
-    at1700 = PyramidWFS(vlt32, 1700e-9, n_subap=16)
+    only = PyramidWFS(pupil32, LAM_R, n_subap=16, polychromatic_wavelengths_m=lams, polychromatic_weights=[0, 0, 1])
+    at1700 = PyramidWFS(pupil32, 1700e-9, n_subap=16)
     opd = _opd(0.5 * mode, LAM_R)
     assert np.abs(only.image(opd) - at1700.image(opd)).max() < 1e-7
 
@@ -367,20 +365,20 @@ def test_detector_pixel_subset_gives_the_same_statistics(sensors):
     assert abs(var.sum() / pred.sum() - 1) < 5 * sigma + 2e-3
 
 
-def test_factory_from_config(vlt32):
+def test_factory_from_config(pupil32):
     from ristretto_grid.config import BWFSConfig, RWFSConfig
     from ristretto_grid.wfs.factory import band_wavelengths, make_wfs
 
-    r = make_wfs(RWFSConfig(), vlt32, 16)
+    r = make_wfs(RWFSConfig(), pupil32, 16)
     assert isinstance(r, PyramidWFS) and r.sides == 3 and r.modulation_lod == 0 and r.wavelength_m == 1600e-9
-    b = make_wfs(BWFSConfig(), vlt32, 16)
+    b = make_wfs(BWFSConfig(), pupil32, 16)
     assert isinstance(b, ZernikeWFS) and b.phase_shift_rad == pytest.approx(math.pi / 8)
     poly = make_wfs({"type": "pyramid", "polychromatic": True, "n_wavelengths": 2,
-                     "band_m": [1500e-9, 1700e-9], "wavelength_m": 1600e-9}, vlt32, 16)
+                     "band_m": [1500e-9, 1700e-9], "wavelength_m": 1600e-9}, pupil32, 16)
     assert np.allclose(poly.wavelengths_m, [1550e-9, 1650e-9])
     assert np.allclose(band_wavelengths([1500e-9, 1700e-9], 3), [1533.33e-9, 1600e-9, 1666.67e-9], rtol=1e-5)
     with pytest.raises(ValueError):
-        make_wfs({"type": "shack"}, vlt32, 16)
+        make_wfs({"type": "shack"}, pupil32, 16)
 
 
 @pytest.mark.parametrize("lam", [0.05, 1.0, 4.2, 12.0, 24.9, 40.0])
@@ -411,10 +409,10 @@ def test_detector_poisson_sampler_matches_the_pmf():
 
 
 @pytest.mark.parametrize("sides", [3, 4])
-def test_pyramid_windowed_image_gives_the_full_frame_signal(vlt32, sides):
+def test_pyramid_windowed_image_gives_the_full_frame_signal(pupil32, sides):
     # the loop's windowed frame: same valid pixels as the full frame (float32 rounding),
     # zero outside the pupil-image windows
-    wfs = PyramidWFS(vlt32, LAM_R, n_subap=16, sides=sides)
+    wfs = PyramidWFS(pupil32, LAM_R, n_subap=16, sides=sides)
     opd = _opd(0.5 * _modes(wfs.pupil)["defocus"], LAM_R).ravel()
     full, win = wfs.image(opd), wfs.image(opd, windows_only=True)
     v = wfs.valid_index
@@ -427,11 +425,11 @@ def test_pyramid_windowed_image_gives_the_full_frame_signal(vlt32, sides):
 @pytest.mark.parametrize("kw", [dict(modulation_lod=0.0), dict(modulation_lod=3.0, modulation_steps=19),
                                 dict(modulation_lod=2.0, modulation_steps=13,
                                      polychromatic_wavelengths_m=[1500e-9, 1600e-9, 1700e-9])])
-def test_pyramid_linear_response_is_the_push_pull_limit(vlt32, kw):
+def test_pyramid_linear_response_is_the_push_pull_limit(pupil32, kw):
     # push-pull at +-0.01 rad differs from the exact derivative by O(0.01^2) x |cubic / linear|:
     # measured 2e-5 - 6e-4 per mode (float32 rounding included); bound 2e-3
     from ristretto_grid.control.calibration import interaction_matrix, push_pull_amplitude_m
-    wfs = PyramidWFS(vlt32, LAM_R, n_subap=16, **kw)
+    wfs = PyramidWFS(pupil32, LAM_R, n_subap=16, **kw)
     m = _modes(wfs.pupil)
     x = np.asarray(wfs.pupil.grid.x) / 8.0
     modes = np.array([m["defocus"], np.cos(2 * np.pi * 3 * x), np.random.default_rng(0).standard_normal(x.size)])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from typing import Any, Dict
 
 import numpy as np
@@ -22,7 +23,14 @@ def _f(v: float) -> Any:
 
 
 def result_dict(res: FourierResult, model: FourierModel) -> Dict[str, Any]:
-    """JSON-friendly summary of a Fourier result."""
+    """JSON-friendly summary of a Fourier result (None where there is no value, e.g. the
+    couplings with ``piaan.enabled=false``)."""
+    with warnings.catch_warnings():   # all-NaN couplings (no PIAAN): None, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _result_dict(res, model)
+
+
+def _result_dict(res: FourierResult, model: FourierModel) -> Dict[str, Any]:
     wl = [f"{w * 1e9:.0f}nm" for w in res.wavelengths_m]
     rs = float(np.nanmean(res.rho_star[1:]))
     rp = float(np.nanmean(res.rho_planet[1:]))

@@ -264,15 +264,17 @@ def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> TaskResult:
 
 def _import_error(preload: List[str]) -> str:
     """Why the fork server could not start: its preload imported in a fresh interpreter
-    (same flags, working directory and path), the last line of its error; "" if it imports."""
+    (same flags, working directory and ``sys.path`` as the fork server), the last line of its
+    error; "" if it imports."""
     import subprocess
     import sys
     from multiprocessing import util
 
     code = "".join(f"import {m}\n" for m in preload) or "pass\n"
+    env = dict(os.environ, PYTHONSAFEPATH="1", PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     try:
         out = subprocess.run([sys.executable, *util._args_from_interpreter_flags(), "-c", code],
-                             capture_output=True, text=True, timeout=120)
+                             capture_output=True, text=True, timeout=120, env=env)
     except (OSError, subprocess.TimeoutExpired) as exc:
         return f"{type(exc).__name__}: {exc}"
     if out.returncode == 0:
