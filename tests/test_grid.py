@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -215,3 +216,99 @@ def test_task_env_shares_the_calibration_cache(monkeypatch):
     env = gexec.task_env({"kind": "local"})
     assert env["RISTRETTO_CACHE"].endswith("ristretto_grid") and env["RISTRETTO_FAKE_X"] == "1"
     assert gexec.task_env({"kind": "address", "cache_dir": "/shared/c"})["RISTRETTO_CACHE"] == "/shared/c"
+
+
+# --------------------------------------------------------------------------- pinned internals
+@pytest.mark.parametrize("value", [1, 1.5, 2.0, -3, "p50", "a b", [1.0, 2.0], ["x", "y z"], True, None])
+def test_value_str_round_trips(value):
+    # grid/expand.py uses Hydra's private Override._get_value_element_as_str: its text must
+    # parse back (with Hydra's public parser) to the same value
+    from ristretto_grid.grid.expand import _value_str, parse_overrides
+
+    text = _value_str(value)
+    (ov,) = parse_overrides([f"k={text}"])
+    assert ov.value() == value and type(ov.value()) is type(value)
+    assert _value_str(2.0) == "2.0" and _value_str([1.0, 2.0]) == "[1.0,2.0]" and _value_str("a b") == "a\\ b"
+
+
+def test_release_fork_server_closes_the_alive_pipe():
+    # executor._release_fork_server reaches into multiprocessing.forkserver: pin that in a
+    # forkserver child the attribute exists, holds an fd, and is closed by it
+    import multiprocessing as mp
+
+    from ristretto_grid.grid import testing as gt
+
+    ctx = mp.get_context("forkserver")
+    recv, send = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=gt.probe_fork_server_release, args=(send,))
+    p.start()
+    send.close()
+    before, released, after = recv.recv()
+    p.join(30)
+    assert isinstance(before, int) and before >= 0
+    assert released is True and after is None
+
+
+def test_allow_children_lets_a_daemon_start_a_child():
+    # executor._allow_children flips multiprocessing's private daemon flag: pin that a daemonic
+    # process is refused a child before, and can start one after
+    import multiprocessing as mp
+
+    from ristretto_grid.grid import testing as gt
+
+    ctx = mp.get_context("spawn")
+    recv, send = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=gt.probe_daemon_children, args=(send,), daemon=True)
+    p.start()
+    send.close()
+    refused, exitcode = recv.recv()
+    p.join(60)
+    assert "daemonic processes are not allowed to have children" in refused and exitcode == 0
+
+
+# --------------------------------------------------------------------------- the run process (issue 16 item 15)
+PROBE = '''import sys
+from ristretto_grid.config import compose, to_plain
+from ristretto_grid.grid.executor import Task, execute
+if __name__ == "__main__":
+    cfg = to_plain(compose(["duration_s=0.03"]))
+    r = execute(Task("run", "ristretto_grid.grid.testing:fake_simulate", cfg, run_id="x", preload=sys.argv[1:]))
+    print(r.outcome, "|", r.error)
+'''
+
+
+def _probe(tmp_path, cwd, preload, pythonpath=()):
+    launch = tmp_path / "launch"
+    launch.mkdir(exist_ok=True)
+    (launch / "probe.py").write_text(PROBE)      # run as a script: its own folder, not cwd, is on its path
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), *map(str, pythonpath)]))
+    env.pop("PYTHONSAFEPATH", None)
+    out = subprocess.run([sys.executable, str(launch / "probe.py"), *preload], cwd=cwd, env=env,
+                         capture_output=True, text=True, timeout=180)
+    return out.stdout.strip().splitlines()[-1] if out.stdout.strip() else out.stderr
+
+
+def test_an_inspect_py_in_the_working_directory_does_not_break_the_runs(tmp_path):
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "inspect.py").write_text("x = 1   # a user's helper named like a standard module\n")
+    line = _probe(tmp_path, work, ["ristretto_grid.grid.executor", "ristretto_grid.grid.testing"])
+    assert line == "returned |", line
+
+
+def test_a_run_process_that_cannot_start_says_why(tmp_path):
+    mods = tmp_path / "mods"
+    mods.mkdir()
+    (mods / "boom_mod.py").write_text("raise RuntimeError('boom at import')\n")
+    line = _probe(tmp_path, tmp_path, ["ristretto_grid.grid.executor", "boom_mod"], pythonpath=[mods])
+    assert line.startswith("raised | could not start the run process"), line
+    assert "RuntimeError: boom at import" in line
+
+
+def test_shadowing_files_are_found(tmp_path):
+    from ristretto_grid.grid.executor import _shadowing_files
+
+    (tmp_path / "inspect.py").write_text("")
+    (tmp_path / "mine.py").write_text("")
+    assert _shadowing_files(tmp_path) == ["inspect.py"]

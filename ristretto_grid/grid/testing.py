@@ -158,3 +158,42 @@ def markers(directory: Any, prefix: str = "run") -> Dict[str, int]:
         ident = p.name[len(prefix) + 1:].rsplit("-", 1)[0]
         out[ident] = out.get(ident, 0) + 1
     return out
+
+
+# --------------------------------------------------------------------------- process probes
+def probe_fork_server_release(conn: Any) -> None:
+    """In a forkserver child: send (fd before, _release_fork_server(), fd after) of the
+    fork server's "alive" pipe (tests pin the multiprocessing internals the executor uses)."""
+    from multiprocessing import forkserver
+
+    from .executor import _release_fork_server
+
+    fs = forkserver._forkserver
+    before = getattr(fs, "_forkserver_alive_fd", "absent")
+    released = _release_fork_server()
+    conn.send((before, released, getattr(fs, "_forkserver_alive_fd", "absent")))
+    conn.close()
+
+
+def _child_ok() -> None:
+    pass
+
+
+def probe_daemon_children(conn: Any) -> None:
+    """In a daemonic process: send (refused before _allow_children, exit code of a child after)."""
+    import multiprocessing as mp
+
+    from .executor import _allow_children
+
+    ctx = mp.get_context("spawn")
+    try:
+        ctx.Process(target=_child_ok).start()
+        refused = ""
+    except AssertionError as exc:
+        refused = str(exc)
+    _allow_children()
+    p = ctx.Process(target=_child_ok)
+    p.start()
+    p.join(60)
+    conn.send((refused, p.exitcode))
+    conn.close()
