@@ -125,6 +125,8 @@ def test_a_run_over_its_time_limit_is_killed_and_stored_failed(client, fake_dir,
     assert time.time() - t0 < 20 and res.counts["failed"] == 1 and res.retries == 0
     reason = open_store(tmp_path / "t.zarr")["reason"].values[0]
     assert reason.startswith("run exceeded cluster.run_timeout_s=1.5 s and was killed")
+    # no "(attempt 1 of 3)": a timed-out run is not retried, and the reason says how to recompute it
+    assert "attempt" not in reason and "not retried" in reason and "--retry-failed" in reason
 
 
 def test_a_dying_worker_is_replaced_and_its_run_retried(client, fake_dir, tmp_path):
@@ -229,6 +231,12 @@ def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(cli
         if r in kept:
             np.testing.assert_array_equal(ds["rho_star"].values[i], kept[r])
     assert not lock_path(store).exists()
+    # every start counts, across the interrupted, the killed and the resuming client: a run whose
+    # runner was called twice (in flight when its client died) shows attempts >= 2 (issue 16 item 16)
+    calls = {r: markers(tmp_path / "fake1").get(r, 0) + markers(tmp_path / "fake2").get(r, 0)
+             for r in ds["run"].values}
+    attempts = dict(zip(ds["run"].values, ds["attempts"].values.tolist()))
+    assert all(attempts[r] >= calls[r] >= 1 for r in calls), (attempts, calls)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ristretto_grid.simulate") is None,
@@ -270,3 +278,91 @@ def test_sigkill_of_the_client_leaves_no_run_process_behind(tmp_path):
             return True
         return False
     _wait_for(gone, timeout=20)
+
+
+# --------------------------------------------------------------------------- issue 16: batch use, retries
+def test_progress_lines_and_the_dashboard_link_in_the_log(client, fake_dir, tmp_path):
+    logs = []
+    sw = Sweep(["grid=smoke", RUNNER + "fake_simulate", f"store={tmp_path / 'p.zarr'}"], heartbeat_s=0.0)
+    sw.run(client=client, progress_lines=True, log=logs.append)
+    assert any(m.startswith("Dask dashboard: ") for m in logs), logs
+    done = [m for m in logs if m.startswith("[")]
+    assert [m.split("]")[0] for m in done] == ["[1/4", "[2/4", "[3/4", "[4/4"]
+    assert all(" ok condition=p" in m and "done" in m and "running" in m for m in done), done
+    assert "ETA" in done[0] and "4/4 done, 4 ok" in done[-1]
+    assert any(m.startswith("progress: ") for m in logs)        # the heartbeat while nothing finishes
+
+
+def test_dashboard_line_gives_the_link_or_how_to_get_it():
+    class Fake:
+        dashboard_link = "http://127.0.0.1:8787/status"
+
+        def __init__(self, services):
+            self.services = services
+
+        def scheduler_info(self):
+            return {"services": self.services}
+
+    assert gexec.dashboard_line(Fake({"dashboard": 8787})).startswith("Dask dashboard: http://127.0.0.1:8787/status")
+    line = gexec.dashboard_line(Fake({}))
+    assert line.startswith("Dask dashboard: ") and ("bokeh" in line or "off" in line)
+
+
+def test_retry_failed_recomputes_the_failed_runs_and_counts_their_attempts(client, fake_dir, tmp_path):
+    store = tmp_path / "r.zarr"
+    ov = ["grid=smoke", f"store={store}"]
+    first = Sweep(ov + [RUNNER + "raise_on_p90"]).run(client=client)
+    assert first.counts["failed"] == 2 and first.counts["ok"] == 2
+    logs = []
+    again = Sweep(ov + [RUNNER + "fake_simulate"]).run(client=client, log=logs.append)
+    assert again.stored == 0 and again.kept_failed == 2
+    assert any("2 failed (--retry-failed recomputes them)" in m for m in logs), logs
+    retried = Sweep(ov + [RUNNER + "fake_simulate"], retry_failed=True).run(client=client, log=logs.append)
+    assert retried.stored == 2 and retried.retried_failed == 2 and retried.counts["ok"] == 2
+    ds = open_store(store)
+    assert list(ds["status"].values) == ["ok"] * 4
+    p90 = ds["condition"].values == "p90"
+    assert ds["attempts"].values[p90].tolist() == [2, 2] and ds["attempts"].values[~p90].tolist() == [1, 1]
+
+
+def test_a_start_by_a_killed_client_counts_as_an_attempt(client, fake_dir, tmp_path):
+    from ristretto_grid.grid.store import note_attempt
+
+    store = tmp_path / "a.zarr"
+    ov = ["grid=smoke", RUNNER + "fake_simulate", f"store={store}"]
+    sw = Sweep(ov)
+    from ristretto_grid.grid.provenance import provenance
+
+    st = Store.create(store, sw.plan, provenance(), "test")
+    note_attempt(st, 0, 1)            # started by a client that was then killed, never stored
+    sw.run(client=client)
+    assert open_store(store)["attempts"].values.tolist() == [2, 1, 1, 1]
+
+
+def test_ctrl_c_of_a_sweep_prints_one_line_saying_what_is_stored(tmp_path):
+    # the whole process group gets SIGINT, as from a terminal; progress lines in a non-TTY log
+    store = tmp_path / "c.zarr"
+    env = dict(os.environ, RISTRETTO_FAKE_SLEEP_S="1.5", RISTRETTO_FAKE_DIR=str(tmp_path / "fake"))
+    cmd = [sys.executable, "-m", "ristretto_grid.cli", "sweep", "grid=smoke", "seed=1,2",
+           RUNNER + "fake_simulate", f"store={store}", "cluster.n_workers=2"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    err = []
+    try:
+        for line in proc.stderr:
+            err.append(line)
+            if line.startswith("[1/8]"):
+                break
+        os.killpg(proc.pid, signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)[1], None
+        err.append(rest)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    text = "".join(err)
+    assert proc.returncode == 130, text
+    assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
+    last = text.strip().splitlines()[-1]
+    assert last.startswith("ristretto-grid: interrupted: ") and "of the 8 runs are stored in" in last, text
+    assert "run the same command again" in last and len(text.strip().splitlines()) <= 6, text
+    assert any(ln.startswith("Dask dashboard: ") for ln in text.splitlines())
