@@ -145,3 +145,58 @@ def test_plot_command_writes_the_pngs(smoke_path, tmp_path, capsys):
     assert "skipped: --no-fourier" in capsys.readouterr().out
     assert main(["plot", str(store), "--out", str(out), "--sel", "condition=p50"]) == 2
     assert main(["plot", str(tmp_path / "nope.zarr")]) == 2
+
+
+# --------------------------------------------------------------------------- issue 16 item 10: figure defects
+def test_rho_star_panels_share_their_y_limits(wide):
+    fig = F.rho_star_vs_seeing(wide)
+    axes = [ax for ax in fig.axes if ax.get_title().startswith("airmass")]
+    assert len(axes) == 2 and axes[0].get_ylim() == axes[1].get_ylim()
+
+
+def test_log_axis_ticks_do_not_crowd(smoke):
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import NullFormatter
+
+    for lo, hi in ((2e-5, 3e-4), (1e-6, 1e-2), (0.15, 0.9)):
+        ax = Figure().subplots()
+        ax.plot([lo, hi], [lo, hi])
+        ax.set_yscale("log")
+        ax.set_ylim(lo, hi)
+        F._log_ticks(ax, "y")
+        fig = ax.figure
+        fig.canvas.draw() if hasattr(fig.canvas, "draw") else None
+        labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text() and lo <= t.get_position()[1] <= hi]
+        assert 2 <= len(labels) <= 8 and len(set(labels)) == len(labels), (lo, hi, labels)
+        assert isinstance(ax.yaxis.get_minor_formatter(), NullFormatter)
+
+
+def test_integration_time_colour_bar_spans_only_the_data(wide):
+    fig = F.integration_time_map(wide)
+    cbar = fig.axes[-1]
+    t = np.asarray(T.runs_frame(wide)["t_rel"], float)
+    t = t[np.isfinite(t) & (t > 0)]
+    lo, hi = cbar.get_ylim()
+    assert lo >= min(t.min(), 1.0) / 1.2 and hi <= max(t.max(), 1.0) * 1.2, (lo, hi, t.min(), t.max())
+
+
+def test_e2e_vs_fourier_points_say_condition_loop_and_airmass(wide):
+    import xarray as xr
+
+    ok = np.flatnonzero(np.asarray(T.str_values(wide["status"].values)) == rrec.STATUS_OK)
+    sub = wide.isel(run=ok)
+    n, nw = sub.sizes["run"], sub.sizes["wavelength"]
+    rng = np.random.default_rng(0)
+    cmp = xr.Dataset(coords={c: sub[c] for c in ("run", "condition", "airmass", "rate_hz", "delay_frames", "gain")})
+    for q, shape in (("rho_star_mean", (n,)), ("strehl", (n, nw)), ("wfe_nm", (n,))):
+        dims = ("run",) if len(shape) == 1 else ("run", "wavelength")
+        v = rng.uniform(1e-5, 3e-4, shape) if q == "rho_star_mean" else rng.uniform(0.2, 0.9, shape) * 100
+        cmp[f"{q}_e2e"] = (dims, v)
+        cmp[f"{q}_fourier"] = (dims, v * 1.1)
+    fig = F.e2e_vs_fourier(sub, comparison=cmp)
+    ax = fig.axes[0]
+    pts = [ln for ln in ax.get_lines() if ln.get_linestyle() == "None"]
+    assert len({ln.get_color() if isinstance(ln.get_color(), str) else tuple(ln.get_color()) for ln in pts}) == 2
+    assert len({ln.get_marker() for ln in pts}) == 4 and len({ln.get_markersize() for ln in pts}) == 2
+    legend = [t.get_text() for lg in fig.legends for t in lg.get_texts()]
+    assert {"p10", "p90", "airmass 1", "airmass 2"} <= set(legend), legend

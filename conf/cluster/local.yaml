@@ -3,3 +3,6 @@
 # the GIL for minutes never blocks the worker's heartbeats. Schema: config.ClusterConfig.
 kind: local
 n_workers: null
+# Dask dashboard of the embedded cluster: null = a free port (its link is printed when the
+# sweep starts); ":8787" for a fixed port. Its plots need bokeh (pip install -e ".[dashboard]").
+dashboard_address: null
