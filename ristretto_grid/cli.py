@@ -70,6 +70,49 @@ def check_out_path(out: Optional[str]) -> None:
         raise ConfigError(f"--out {out}: cannot write in {parent}")
 
 
+class BatchProgress:
+    """Progress of ``simulate`` for a log (stderr not a TTY): a line every ``every_s`` seconds,
+    "calibrating" until the first frame (minutes at paper fidelity from an empty cache), then
+    the frames done and the ETA. A callable ``(done, total)`` for :func:`simulate`."""
+
+    def __init__(self, every_s: float = 30.0, write: Optional[Callable[[str], None]] = None) -> None:
+        import threading
+        import time
+
+        self._time = time.monotonic
+        self.every_s = every_s
+        self.write = write or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.t0 = self.last = self._time()
+        self.done, self.total = 0, 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name="simulate-progress")
+
+    def __enter__(self) -> "BatchProgress":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def __call__(self, done: int, total: int) -> None:
+        self.done, self.total = done, total
+
+    def line(self) -> str:
+        el = self._time() - self.t0
+        if not self.done:
+            return f"simulate: building the instrument (calibration, cached), {el:.0f} s elapsed"
+        eta = el / self.done * (self.total - self.done)
+        return (f"simulate: frame {self.done}/{self.total} ({100 * self.done / max(self.total, 1):.0f} %), "
+                f"{el:.0f} s elapsed, ETA {eta:.0f} s")
+
+    def _beat(self) -> None:
+        while not self._stop.wait(min(5.0, self.every_s)):
+            if self._time() - self.last >= self.every_s:
+                self.last = self._time()
+                self.write(self.line())
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from .config import compose
     from .simulate import simulate, summary_text
@@ -79,7 +122,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.cfg:
         print(config_text(cfg))
         return 0
-    ds = simulate(cfg, progress=not args.no_progress)
+    if args.no_progress:
+        ds = simulate(cfg, progress=None)
+    elif sys.stderr.isatty():
+        ds = simulate(cfg, progress=True)
+    else:   # a batch log: a line every 30 s (calibration first, then frames), no bar
+        with BatchProgress() as bp:
+            ds = simulate(cfg, progress=bp)
     if args.json:
         from .simulate import summary_dict
 

@@ -189,3 +189,16 @@ def test_extreme_relative_changes_are_formatted_sanely():
     assert _pct(0.1234) == "+12.34 %" and _pct(-0.5) == "-50.00 %"
     assert _pct(-1.84e234) == "-1.84e+236 %"
     assert len(_pct(1e300)) < 16 and _nse(3.21) == "3.2" and _nse(1e230) == "1.00e+230"
+
+
+# --------------------------------------------------------------------------- 4. progress in a batch log
+def test_simulate_progress_lines_for_a_log():
+    import time
+
+    lines = []
+    with cli.BatchProgress(every_s=0.05, write=lines.append) as bp:
+        time.sleep(0.3)                       # building the instrument: no frame yet
+        bp(50, 200)
+        time.sleep(0.3)
+    assert any(ln.startswith("simulate: building the instrument") for ln in lines), lines
+    assert any(ln.startswith("simulate: frame 50/200 (25 %)") and "ETA" in ln for ln in lines), lines

@@ -61,7 +61,8 @@ def _probe(directory: Path) -> None:
 
 def check_writable(path: Any) -> Path:
     """``path`` as a Path when a sweep can create or extend a store there (and its lock beside
-    it); else StorePathError. Nothing is created but a probe file, removed at once."""
+    it); else StorePathError. Nothing is created but a probe file beside the store (where the
+    lock goes), removed at once."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise StorePathError(f"store={p} is a regular file, not a results store (a Zarr folder): "
@@ -76,12 +77,16 @@ def check_writable(path: Any) -> Path:
         anc = anc.parent
     if not anc.is_dir():
         raise StorePathError(f"store={p}: {anc} is a file, not a folder")
-    for d in ([p] if p.is_dir() else []) + [anc]:
-        try:
-            _probe(d)
-        except OSError as exc:
-            why = {errno.EROFS: "read-only file system", errno.EACCES: "permission denied",
-                   errno.EPERM: "operation not permitted", errno.ENOSPC: "no space left on device"}.get(
-                exc.errno, exc.strerror or str(exc))
-            raise StorePathError(f"store={p}: cannot write in {d} ({why})") from exc
+    try:   # the lock goes beside the store: probe that folder (never inside a store being written)
+        _probe(anc)
+    except OSError as exc:
+        raise StorePathError(f"store={p}: cannot write in {anc} ({_why(exc)})") from exc
+    if p.is_dir() and not os.access(p, os.W_OK):
+        raise StorePathError(f"store={p}: cannot write in it (permission denied or read-only)")
     return p
+
+
+def _why(exc: OSError) -> str:
+    return {errno.EROFS: "read-only file system", errno.EACCES: "permission denied",
+            errno.EPERM: "operation not permitted", errno.ENOSPC: "no space left on device"}.get(
+        exc.errno, exc.strerror or str(exc))

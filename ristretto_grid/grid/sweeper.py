@@ -196,6 +196,8 @@ class Sweep:
 
         prov = provenance()
         command = "ristretto-grid sweep " + " ".join(self.overrides)
+        if self.retry_failed:
+            command += " --retry-failed"
         with StoreLock(path, command) as lock:
             if lock.taken_over:
                 log(f"took over the stale lock of a dead sweep ({describe(lock.taken_over)})")
