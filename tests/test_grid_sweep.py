@@ -114,7 +114,8 @@ def test_a_dying_run_process_is_retried_then_marked_failed(client, fake_dir, tmp
                  f"store={store2}", "seed=7"]).run(client=client)
     assert res.counts["failed"] == 2 and res.retries == 2
     ds = open_store(store2)
-    assert all(r == "run process died (exit code 13) (attempt 2 of 2)" for r in ds["reason"].values)
+    assert all(r == "run process died (exit code 13) (attempt 2 of 2; sweep --retry-failed recomputes it)"
+               for r in ds["reason"].values)
 
 
 def test_a_run_over_its_time_limit_is_killed_and_stored_failed(client, fake_dir, tmp_path, monkeypatch):
