@@ -57,7 +57,7 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "wall_s": ((), "s", "wall-clock time of the run, calibration excluded"),
     "calibration_s": ((), "s", "wall-clock time spent building or loading the instrument"),
     "ms_per_frame": ((), "ms", "wall-clock time per closed-loop frame"),
-    "wfe_term_nm": (("term", "wavelength"), "nm", "residual wavefront error RMS per error term of the Fourier model; along term: fitting, aliasing, servo_lag, noise, dar, chromatism"),
+    "wfe_term_nm": (("term", "wavelength"), "nm", "residual wavefront error RMS per error term of the Fourier model; along term: fitting, aliasing, servo_lag, noise, dar (DAR alone, perfect temporal response), chromatism, servo_dar (lag x DAR cross-term, signed: sign(v) sqrt(|v|), negative where it lowers the variance)"),
 }
 
 COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {

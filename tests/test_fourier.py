@@ -252,14 +252,16 @@ def test_model_terms_and_record():
     wt = ds["wfe_term_nm"].values                      # (term, wavelength)
     assert wt.shape == (len(TERMS), 5) and np.all(np.isfinite(wt))
     # terms add in variance; the total is the record's wfe at lambda0 = 730 nm
-    assert math.sqrt(np.sum(wt[:, 2] ** 2)) == pytest.approx(float(ds["wfe_nm"].values), rel=1e-9)
+    # (servo_dar is signed: sign(v) sqrt(|v|))
+    var_t = np.sign(wt) * wt ** 2
+    assert math.sqrt(np.sum(var_t[:, 2])) == pytest.approx(float(ds["wfe_nm"].values), rel=1e-9)
     # Marechal Strehl from the total variance, growing with wavelength
-    tot = np.sqrt(np.sum(wt ** 2, axis=0)) * 1e-9
+    tot = np.sqrt(np.sum(var_t, axis=0)) * 1e-9
     lam = ds["wavelength"].values
     assert np.allclose(ds["strehl"].values, np.exp(-(2 * np.pi * tot / lam) ** 2))
     assert np.all(np.diff(ds["strehl"].values) > 0)
     # no DAR at zenith; the long-exposure PSF peak is close to the Strehl (coherent core + halo)
-    assert np.all(wt[TERMS.index("dar")] == 0)
+    assert np.all(wt[TERMS.index("dar")] == 0) and np.all(wt[TERMS.index("servo_dar")] == 0)
     psf = ds["psf_730"].values
     assert psf.max() == pytest.approx(float(ds["strehl"].values[2]), rel=0.05)
     # couplings: planet ~ Strehl x flat coupling (0.5), star leak between the design leak and 1e-2
@@ -274,9 +276,28 @@ def test_dar_and_chromatism_physics():
     m1 = FourierModel(_cfg("airmass=2.0")).evaluate()
     m0 = FourierModel(_cfg("airmass=2.0", "atmosphere.chromatic_shift=false")).evaluate()
     dar = m1.wfe_terms_nm["dar"]
-    assert np.all(m0.wfe_terms_nm["dar"] == 0)
+    assert np.all(m0.wfe_terms_nm["dar"] == 0) and np.all(m0.wfe_terms_nm["servo_dar"] == 0)
     assert np.all(dar > 0)
     assert dar[0] > dar[-1]                # 620 nm is farther from both WFS bands than 840 nm
+    # issue 17: dar is the DAR of a perfect temporal response, servo_dar the lag x DAR cross-term;
+    # together with servo_lag they are exactly the servo+DAR PSD (the total is unchanged)
+    mod = FourierModel(_cfg("airmass=2.0"))
+    t = mod.psd_terms()
+    c, bd, rd = mod.domains()
+    lay = mod.layers
+    from ristretto_grid.fourier import inputs
+    both = np.zeros_like(t["dar"])
+    for dom, wfs, ctl in ((rd, mod.wfs_r, mod.ctrl_r), (bd, mod.wfs_b, mod.ctrl_b)):
+        for i, lam in enumerate(mod.wavelengths_m):
+            sh = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, mod.c)
+            both[i] += terms.servo_dar_psd(mod.grid, mod.open_loop_psd(), dom, ctl, lay.weights,
+                                           lay.vx_mps, lay.vy_mps, sh)
+    np.testing.assert_allclose((t["servo_lag"] + t["dar"] + t["servo_dar"]).sum(axis=(1, 2)),
+                               both.sum(axis=(1, 2)), rtol=1e-10)
+    # a (nearly) lag-free loop: the cross-term 2 Re{E^* (e^{-ia} - 1)} vanishes with E, dar stays
+    fast = FourierModel(_cfg("airmass=2.0", "xao.rate_hz=1e7")).evaluate().wfe_terms_nm
+    assert np.all(np.abs(fast["servo_dar"]) < 0.05 * fast["dar"])
+    np.testing.assert_allclose(fast["dar"], dar, rtol=1e-9)
     # chromatism: ((n_s - n_w)/(n_w - 1))^2 of the corrected power, largest at 620 nm
     ch = m1.wfe_terms_nm["chromatism"]
     assert ch[0] > ch[-1] > 0

@@ -82,3 +82,43 @@ def test_terms_agree_with_p3(case, monkeypatch, tmp_path):
     for term, value in theirs.items():
         ours = float(res.wfe_terms_nm[term][i])
         assert ours == pytest.approx(value, rel=0.20), (case, term, ours, value)
+
+
+def test_dar_alone_agrees_with_p3(monkeypatch, tmp_path):
+    """DAR error of a perfect temporal response against P3's ``differentialRefractionPSD`` (issue 17).
+
+    The issue's case: 40x40 unmodulated pyramid at 925 nm, 2 kHz, 2 frames, gain 0.5, airmass
+    1.27, science at 730 nm. P3 evaluates the refractive index at its default conditions (sea
+    level, 15 C, 1013.25 hPa, 20 % RH: ``get_refractive_index`` is called without the site) and
+    uses the layer height itself (not density weighted): with the same conditions here the two
+    must agree within 10 % in WFE (measured: 6.83 nm both). At Paranal's 744 hPa / 10 C the
+    dispersion n(925) - n(730) is 0.747 x the sea-level one, and so is our DAR term (5.1 nm);
+    with the density-weighted heights (the default) 3.0 nm. The old ``dar`` term (servo+DAR minus
+    servo, clipped at 0) was 0 here: the lag x DAR cross-term is -6 to -8 nm.
+    """
+    from p3.aoSystem.fourierModel import fourierModel
+
+    monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
+    base = ["fidelity=paper", "xao=baseline", "xao.bwfs.enabled=false", "fidelity.n_subap=40",
+            "xao.rwfs.wavelength_m=925e-9", "xao.gain=0.5", "airmass=1.27", "piaan.enabled=false",
+            # a disc holding the whole 40x40 DM square (P3's "square" AO area), corners included
+            "fidelity.n_modes=2600", "atmosphere.density_weighted_height=false"]
+    p3_site = ["atmosphere.pressure_hpa=1013.25", "atmosphere.temperature_c=15", "atmosphere.relative_humidity=0.2"]
+    model = FourierModel(to_plain(compose(base + p3_site)))
+    res = model.evaluate()
+    cfg = _p3_config(model, 0.0)
+    cfg["telescope"]["ZenithAngle"] = float(np.degrees(np.arccos(1.0 / 1.27)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        p3 = fourierModel(None, calcPSF=False, display=False, verbose=False, getErrorBreakDown=True,
+                          config_dict=cfg)
+    i = int(np.argmin(np.abs(res.wavelengths_m - SCI_WL)))
+    theirs = float(np.atleast_1d(p3.wfeDiffRef)[0])
+    ours = float(res.wfe_terms_nm["dar"][i])
+    assert ours == pytest.approx(theirs, rel=0.10), (ours, theirs)
+    # servo+DAR = servo + dar + cross-term, and the cross-term is negative here (it hid the DAR)
+    assert float(res.wfe_terms_nm["servo_dar"][i]) < 0
+    # at the site conditions the DAR scales as the dispersion, n - 1 ~ P / T
+    site = FourierModel(to_plain(compose(base))).evaluate()
+    ratio = float(site.wfe_terms_nm["dar"][i]) / ours
+    assert ratio == pytest.approx((744.0 / 1013.25) * (288.15 / 283.15), rel=0.02), ratio

@@ -13,7 +13,7 @@ of ``fidelity.n_modes`` modes and the WFS Nyquist band (``fidelity`` gives the s
 ``quick`` Fourier run models the ``quick`` end-to-end instrument).
 
 Per science wavelength the residual OPD PSD is
-``fitting + aliasing + servo_lag + noise + dar + chromatism`` on the grid of
+``fitting + aliasing + servo_lag + noise + dar + chromatism + servo_dar`` on the grid of
 :class:`~ristretto_grid.fourier.psd.FrequencyGrid` (``n = 2 pupil_px``, ``dk = 1/(2D)``);
 the von Karman power beyond the grid is added to the fitting term (analytic tail). From it:
 
@@ -55,7 +55,12 @@ from . import inputs, psd, terms
 from .coupling import CoherenceCoupling, from_piaan
 
 #: Order of the error terms in outputs.
-TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism")
+#: ``dar`` is the DAR error of a perfect temporal response, ``servo_dar`` the lag x DAR cross-term
+#: (signed: its WFE is ``sign(v) sqrt(|v|)``, negative where it lowers the variance; issue 17).
+#: Appended last so that the indices of the older terms are unchanged.
+TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism", "servo_dar")
+#: Terms whose variance may be negative (reported signed).
+SIGNED_TERMS = ("servo_dar",)
 
 #: Long-exposure PSF stored in the record: half-width [lambda/D at 730 nm] (sampling 0.5 lambda/D).
 PSF_HALF_WIDTH_LOD = 24.0
@@ -211,7 +216,9 @@ class FourierModel:
                     shifts = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, c)
                     if np.any(shifts):
                         both = terms.servo_dar_psd(g, w_open, dom, ctl, lay.weights, lay.vx_mps, lay.vy_mps, shifts)
-                        out["dar"][i] += both - servo
+                        dar = terms.dar_psd(g, w_open, dom, lay.weights, shifts)
+                        out["dar"][i] += dar
+                        out["servo_dar"][i] += both - servo - dar
                     out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, c))
             if noise_on:
                 out["noise"][:] += terms.noise_psd(g, dom, wfs, ctl, piston=pf)
@@ -260,6 +267,7 @@ class FourierModel:
             psf = full[cc - half:cc + half, cc - half:cc + half]
             axis = (np.arange(2 * half) - half) * 0.5
         to_nm = lambda v: 1e9 * np.sqrt(np.maximum(v, 0.0))  # noqa: E731
+        signed_nm = lambda v: 1e9 * np.sign(v) * np.sqrt(np.abs(v))  # noqa: E731
         ilam0 = int(np.argmin(np.abs(lam - float(self.c["piaan"]["lambda0_m"]))))
         info = {
             "r0_500_m": self.layers.r0_500_m, "v_eff_mps": self.layers.v_eff_mps,
@@ -275,7 +283,8 @@ class FourierModel:
         }
         return FourierResult(
             wavelengths_m=lam, terms_psd=tps, tail_variance_m2=float(tail),
-            wfe_terms_nm={k: to_nm(v) for k, v in var.items()}, wfe_nm=to_nm(var_tot),
+            wfe_terms_nm={k: (signed_nm(v) if k in SIGNED_TERMS else to_nm(v)) for k, v in var.items()},
+            wfe_nm=to_nm(var_tot),
             wfe_low_order_nm=to_nm(var_lo), wfe_open_loop_nm=float(to_nm(var_ol)),
             strehl=strehl, gamma=gam, rho_star=rho_s, rho_planet=rho_p, psf_730=psf,
             psf_axis_lod=axis, info=info)

@@ -78,8 +78,18 @@ WFS beam (SPEC section 1), so its residual is ``phi - H e^{2 pi i k.Delta} phi``
 
     W_servo+dar(k) = sum_l w_l |1 - H(k . v_l) e^{2 pi i k . Delta_l}|^2 W(k),
 
-``W_servo = sum_l w_l |E(k . v_l)|^2 W(k)`` (``Delta = 0``) and ``W_dar`` the difference
-(exact, not the small-term sum).
+``W_servo = sum_l w_l |E(k . v_l)|^2 W(k)`` (``Delta = 0``), split exactly as
+
+    W_servo+dar = W_servo + W_dar + W_servo_dar,
+    W_dar = sum_l w_l |1 - e^{2 pi i k . Delta_l}|^2 W(k)     (a perfect temporal response, H = 1),
+    W_servo_dar = sum_l w_l 2 Re{E^*(k . v_l) (e^{-i a_l} - 1)} W(k),   a_l = 2 pi k . Delta_l,
+
+(from ``1 - H e^{ia} = (1 - e^{ia}) + E e^{ia}``), the lag x DAR cross-term, of either sign;
+computed as the difference ``W_servo+dar - W_servo - W_dar`` so that the total is unchanged.
+
+The cross-term is negative where the lag and the footprint shift partly compensate (the
+science beam's footprint leads the WFS beam's along the wind): before issue 17 the model
+reported only ``W_servo+dar - W_servo`` (clipped at zero in the WFE), which hid the DAR error.
 
 Chromatism: the turbulence OPD scales as ``n - 1``; a correction measured at ``lambda_w``
 leaves ``((n_s - n_w) / (n_w - 1))^2 W(k)`` at ``lambda_s`` in the corrected domain.
@@ -304,6 +314,20 @@ def servo_dar_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, c
     for w, ux, uy, (sx, sy) in zip(weights, vx, vy, shifts_m):
         h = ctrl.closed_loop(kx * ux + ky * uy)
         acc += w * np.abs(1.0 - h * np.exp(2j * np.pi * (kx * sx + ky * sy))) ** 2
+    out = np.zeros(grid.kx.shape)
+    out[domain] = acc * w_open[domain]
+    return out
+
+
+def dar_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, weights: np.ndarray,
+            shifts_m: np.ndarray) -> np.ndarray:
+    """DAR alone, the error of a perfect temporal response (``H = 1``):
+    ``sum_l w_l |1 - exp(2 pi i k.Delta_l)|^2 W(k) = sum_l 2 w_l (1 - cos 2 pi k.Delta_l) W(k)``
+    in ``domain`` (P3's ``differentialRefractionPSD``). ``shifts_m`` as in :func:`servo_dar_psd`."""
+    kx, ky = grid.kx[domain], grid.ky[domain]
+    acc = np.zeros(kx.shape)
+    for w, (sx, sy) in zip(weights, shifts_m):
+        acc += 2.0 * w * (1.0 - np.cos(2 * np.pi * (kx * sx + ky * sy)))
     out = np.zeros(grid.kx.shape)
     out[domain] = acc * w_open[domain]
     return out

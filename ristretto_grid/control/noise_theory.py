@@ -1,0 +1,199 @@
+"""Analytic propagation of WFS detector noise through the closed loop (issue 17, item 3).
+
+The noise-only residual of the loop on a static flat wavefront, per KL mode, from the
+calibrated sensor and the integrator - the theory the end-to-end loop is checked against
+(``tests/test_noise_theory.py``) and the SPEC section 9 flux anchor.
+
+Measurement noise per mode
+--------------------------
+The detector (:mod:`ristretto_grid.wfs.detector`) reads pixel ``j`` of the valid pixels with
+``lam_j = N I_j`` expected photo-electrons (``N`` photons per frame after the duty cycle,
+``I_j`` the noiseless image at the operating point, the flat-wavefront reference): variance
+``v_j = F lam_j + sigma_ro^2`` electrons^2, independent between pixels. The signal is
+``s = n_sig e / sum(e) - r`` (:mod:`ristretto_grid.wfs.base`), linearised around the
+reference: ``ds = (n_sig / E) (I - p 1^T) de`` with ``E = sum lam``, ``p = lam / E`` (the
+per-frame flux normalisation removes the common flux fluctuation). The modal estimate is
+``R s``, so the measurement-noise covariance is ``R C_s R^T`` and its diagonal
+
+    sigma_i^2 = (n_sig / E)^2 sum_j (R_ij - (R p)_i)^2 v_j       [m^2 OPD, per frame].
+
+In the photon-noise limit ``sigma_i^2 ~ F / N``: the 1/N_photons scaling of SPEC section 9.
+The sensitivity per mode in the convention of :mod:`ristretto_grid.fourier.terms`
+(Chambouleyron et al. 2023: a mode of unit RMS phase measured with N photons has noise
+variance ``1 / (N s^2)`` rad^2) is ``s_i^2 = (lambda / 2 pi)^2 F / (N sigma_i^2)`` without read
+noise (:func:`modal_sensitivity2`).
+
+Closed-loop noise transfer
+--------------------------
+Modal integrator with delay ``d`` (:mod:`ristretto_grid.control.loop`: the state ``a_k``
+computed in frame k is applied from frame k+d), flat wavefront, measurement ``r_k + n_k``
+with the residual ``r_k = -a_{k-d}``:
+
+    a_k = (1 - leak) a_{k-1} - g a_{k-d} + g n_k.
+
+The residual variance is ``sigma^2 sum_k h_k^2`` with ``h`` the impulse response of
+``g z^-d / (1 - (1-leak) z^-1 + g z^-d)`` (:func:`noise_gain`). Closed forms without leak
+(:func:`noise_gain_closed_form`):
+
+    d = 1:  g / (2 - g)                      (1 at g = 1: the residual is the last measurement)
+    d = 2:  g (1 + g) / ((1 - g) (2 + g))    (0.389 at g = 0.4, 0.6 at g = 0.5)
+
+from the variance of the AR(1) and AR(2) processes. With optical-gain compensation the modal
+gain is ``g / og_i`` and the loop gain ``g`` (on a flat wavefront og = 1); in turbulence the
+noise is amplified by ``1 / og_i^2`` at fixed loop gain (:func:`noise_residual_per_mode`'s
+``compensation``).
+"""
+from __future__ import annotations
+
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+
+# ------------------------------------------------------------------------------ loop transfer
+def noise_gain_closed_form(gain: float, delay_frames: int) -> float:
+    """``sum h_k^2`` of the closed-loop noise transfer of the integrator (no leak), d = 1 or 2.
+
+    Raises ValueError for other delays or for an unstable loop (``g`` outside (0, 2) for
+    d = 1, outside (0, 1) for d = 2).
+    """
+    g, d = float(gain), int(delay_frames)
+    if d == 1:
+        if not 0 < g < 2:
+            raise ValueError(f"gain {g} with delay 1 is unstable (stable for 0 < g < 2)")
+        return g / (2.0 - g)
+    if d == 2:
+        if not 0 < g < 1:
+            raise ValueError(f"gain {g} with delay 2 is unstable (stable for 0 < g < 1)")
+        return g * (1.0 + g) / ((1.0 - g) * (2.0 + g))
+    raise ValueError(f"closed form only for delay 1 or 2, got {d}")
+
+
+def noise_gain(gain: float, delay_frames: int, leak: float = 0.0, n_terms: int = 20000) -> float:
+    """``sum h_k^2`` of the loop's noise transfer by direct recursion (any delay, leak); inf if unstable."""
+    from ..fourier.terms import Controller
+
+    return Controller(1.0, int(delay_frames), float(gain), float(leak)).noise_gain
+
+
+# ------------------------------------------------------------------------------ sensor noise
+def pixel_noise_variance_e2(image: np.ndarray, valid_index: np.ndarray, photons_per_frame: float,
+                            excess_noise_factor: float, read_noise_e: float) -> np.ndarray:
+    """Per-pixel electron variance ``F N I_j + sigma_ro^2`` of the valid pixels."""
+    lam = np.maximum(np.ravel(image)[valid_index].astype(np.float64), 0.0) * float(photons_per_frame)
+    return float(excess_noise_factor) * lam + float(read_noise_e) ** 2
+
+
+def modal_noise_variance_m2(R: np.ndarray, image: np.ndarray, valid_index: np.ndarray,
+                            photons_per_frame: float, excess_noise_factor: float = 1.0,
+                            read_noise_e: float = 0.0) -> np.ndarray:
+    """Per-frame measurement-noise variance of each mode [m^2 OPD RMS^2] (module docstring).
+
+    ``R``: reconstructor (n_modes x n_signals, m per signal unit), ``image`` the noiseless frame
+    at the operating point (fraction of the photons per pixel), ``valid_index`` the signal
+    pixels, in signal order.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    lam = np.maximum(np.ravel(image)[valid_index].astype(np.float64), 0.0) * float(photons_per_frame)
+    E = float(lam.sum())
+    if E <= 0:
+        raise ValueError("no light on the valid pixels")
+    v = float(excess_noise_factor) * lam + float(read_noise_e) ** 2
+    p = lam / E
+    n_sig = lam.size
+    rp = R @ p
+    # sum_j (R_ij - rp_i)^2 v_j = (R^2) v - 2 rp (R v) + rp^2 sum v
+    out = (R * R) @ v - 2.0 * rp * (R @ v) + rp * rp * v.sum()
+    return (n_sig / E) ** 2 * out
+
+
+def wfs_modal_noise_variance_m2(wfs: Any, R: np.ndarray, detector: Any,
+                                opd_m: Optional[np.ndarray] = None) -> np.ndarray:
+    """:func:`modal_noise_variance_m2` for a sensor object and a :class:`~ristretto_grid.wfs.detector.Detector`
+    (photons per frame, F and read noise taken from it), at ``opd_m`` (None: flat)."""
+    img = wfs.reference if opd_m is None else wfs.image(opd_m)
+    return modal_noise_variance_m2(R, img, wfs.valid_index, detector.n_photons,
+                                   detector.excess_noise_factor, detector.read_noise_e)
+
+
+def modal_sensitivity2(noise_var_m2: np.ndarray, wavelength_m: float, photons_per_frame: float,
+                       excess_noise_factor: float = 1.0) -> np.ndarray:
+    """Sensitivity ``s_i^2`` per mode (Chambouleyron convention; 4 is the fundamental limit)
+    from a photon-noise-only modal variance (read noise 0)."""
+    k = 2 * np.pi / float(wavelength_m)
+    return float(excess_noise_factor) / (float(photons_per_frame) * np.asarray(noise_var_m2) * k * k)
+
+
+def noise_residual_per_mode(noise_var_m2: np.ndarray, gain: Any, delay_frames: int, leak: float = 0.0,
+                            compensation: Any = 1.0) -> np.ndarray:
+    """Closed-loop noise-only residual variance per mode [m^2]: ``sigma_i^2 c_i^2 G(g)``.
+
+    ``gain`` the loop gain per mode (scalar or array: the *effective* loop gain, optical gain x
+    modal gain), ``compensation`` the optical-gain compensation ``c_i = 1 / og_i`` applied to the
+    measurement (1 on a flat wavefront).
+    """
+    v = np.asarray(noise_var_m2, dtype=np.float64)
+    g = np.broadcast_to(np.asarray(gain, dtype=np.float64), v.shape)
+    c = np.broadcast_to(np.asarray(compensation, dtype=np.float64), v.shape)
+    cache = {}
+    G = np.empty(v.shape)
+    for i, gi in enumerate(g):
+        if gi not in cache:
+            cache[gi] = noise_gain(gi, delay_frames, leak)
+        G[i] = cache[gi]
+    return v * c * c * G
+
+
+# ------------------------------------------------------------------------------ the instrument
+def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
+    """Analytic noise-only residual per KL mode of the built instrument ``inst`` for the run
+    config ``cfg`` (steady state after the B-WFS hand-over when the B-WFS is used).
+
+    Returns a dict: ``var_m2`` (n_modes,) residual variance per mode [m^2], ``meas_rwfs_m2`` /
+    ``meas_bwfs_m2`` per-frame measurement variances, ``photons_rwfs`` / ``photons_bwfs``
+    photons per frame, ``noise_gain_rwfs`` / ``noise_gain_bwfs``, ``bwfs_modes`` (slice).
+    Ignores optical-gain compensation (1 on a flat wavefront), the LODM offload and aliasing of
+    the other modes into a sensor's reconstruction (``R_b`` fitted on its 100 modes only).
+    """
+    from ..config import as_structured
+    from ..wfs.detector import Detector
+
+    c = as_structured(cfg)
+    x = c.xao
+    dt = 1.0 / float(x.rate_hz)
+    d = int(x.delay_frames)
+    det_r = Detector.from_config(x.rwfs.detector, dt, None, enabled=False)
+    meas_r = wfs_modal_noise_variance_m2(inst.rwfs, inst.R_r, det_r)
+    g_r = noise_gain(float(x.gain), d, float(x.leak))
+    var = meas_r * g_r
+    out = {"meas_rwfs_m2": meas_r, "photons_rwfs": det_r.n_photons, "noise_gain_rwfs": g_r,
+           "bwfs_modes": None}
+    if bool(x.bwfs.enabled) and inst.bwfs is not None:
+        lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
+        det_b = Detector.from_config(x.bwfs.detector, dt, None, enabled=False)
+        meas_b = wfs_modal_noise_variance_m2(inst.bwfs, inst.R_b, det_b)
+        g_b = noise_gain(float(x.bwfs.gain), d, float(x.leak))
+        var = var.copy()
+        var[lo:hi] = meas_b * g_b
+        out.update({"meas_bwfs_m2": meas_b, "photons_bwfs": det_b.n_photons, "noise_gain_bwfs": g_b,
+                    "bwfs_modes": slice(lo, hi)})
+    out["var_m2"] = var
+    return out
+
+
+def mode_bins(n_modes: int, edges: Sequence[int] = (1, 11, 31, 101, 201, 401, 701)) -> list:
+    """Mode bins (0-based slices) from 1-based first-mode ``edges``, the last to ``n_modes``."""
+    e = [int(v) - 1 for v in edges if int(v) - 1 < n_modes] + [int(n_modes)]
+    return [slice(a, b) for a, b in zip(e[:-1], e[1:]) if b > a]
+
+
+def low_order_fraction(inst: Any, var_m2: np.ndarray) -> float:
+    """Variance [m^2] within 3 cycles per pupil of independent modal residuals ``var_m2``:
+    ``sum_i var_i ||L m_i||^2`` with ``L`` the instrument's low-order filter."""
+    tot = 0.0
+    for i in range(len(var_m2)):
+        if var_m2[i] <= 0:
+            continue
+        r = inst.low_order_rms_m(inst.modes[i].astype(np.float64))
+        tot += var_m2[i] * r * r
+    return tot
