@@ -45,6 +45,7 @@ noise is amplified by ``1 / og_i^2`` at fixed loop gain (:func:`noise_residual_p
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -181,19 +182,93 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     return out
 
 
+def nonlinear_bias_m(wfs: Any, R: np.ndarray, modes: np.ndarray, var_m2: np.ndarray,
+                     n_samples: int = 64, rng: Optional[np.random.Generator] = None,
+                     rows: Optional[slice] = None) -> np.ndarray:
+    """Mean modal estimate of the *noiseless* sensor on a random residual [m], per mode.
+
+    The residual is Gaussian with independent KL coefficients of variance ``var_m2`` (the
+    closed-loop noise residual of every mode); ``R`` reconstructs modes ``rows`` (default all).
+    A linear sensor gives 0; the second-order response of an intensity sensor gives
+    ``E[R Q(a, a)] = sum_j var_j R Q_jj``, a zero-point shift that the integrator turns into a
+    static residual ``-bias`` (the loop drives the estimate, not the residual, to zero). For
+    the unmodulated pyramid at 4 kHz on the flat wavefront (8.2e4 photons/frame, 28 nm RMS of
+    noise residual) it is 0.26 x the noise variance on modes 4-10 (< 0.03 elsewhere).
+    """
+    rng = rng or np.random.default_rng(0)
+    M = np.asarray(modes, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    sd = np.sqrt(np.asarray(var_m2, dtype=np.float64))
+    rows = rows if rows is not None else slice(0, R.shape[0])
+    acc = np.zeros(R.shape[0])
+    for _ in range(int(n_samples)):
+        a = sd * rng.standard_normal(sd.size)
+        acc += R @ np.asarray(wfs.measure(M.T @ a), dtype=np.float64) - a[rows]
+    return acc / int(n_samples)
+
+
+def instrument_nonlinear_bias(inst: Any, cfg: Any, var_m2: np.ndarray, n_samples: int = 64,
+                              seed: int = 0) -> np.ndarray:
+    """:func:`nonlinear_bias_m` of the sensor that controls each mode (R-WFS, B-WFS after the
+    hand-over) for the residual variances ``var_m2`` (n_modes,) [m]."""
+    from ..config import as_structured
+
+    x = as_structured(cfg).xao
+    bias = nonlinear_bias_m(inst.rwfs, inst.R_r, inst.modes, var_m2, n_samples, np.random.default_rng(seed))
+    if bool(x.bwfs.enabled) and inst.bwfs is not None:
+        lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
+        bias[lo:hi] = nonlinear_bias_m(inst.bwfs, inst.R_b, inst.modes, var_m2, n_samples,
+                                       np.random.default_rng(seed + 1), rows=slice(lo, hi))
+    return bias
+
+
+def low_order_weights(inst: Any) -> np.ndarray:
+    """``||L m_i||^2`` per KL mode: the fraction of mode i's variance within 3 cycles per pupil
+    (the loop's ``wfe_low_order_nm`` filter), so the low-order variance of independent modal
+    residuals is ``sum_i var_i w_i``."""
+    w = getattr(inst, "_noise_theory_low_order_weights", None)
+    if w is None or w.size != inst.n_modes:
+        lf = inst.low_order            # LowOrderFilter.rms, vectorised over the modes (its separable DFT)
+        n = lf.n_px
+        w = np.empty(inst.n_modes)
+        for a in range(0, inst.n_modes, 100):
+            p = inst.modes[a:a + 100].astype(np.float64)
+            x = ((p - (p @ lf._wn)[:, None]) * lf.weights).reshape(-1, n, n)
+            X = lf._dft @ (x @ lf._dft_t)
+            w[a:a + 100] = np.sum(np.abs(X[:, lf._disc]) ** 2, axis=1) / (lf.m * lf.m) / lf._w2
+        w.setflags(write=False)
+        inst._noise_theory_low_order_weights = w     # memo on the (read-only) instrument
+    return w
+
+
+def photons_for_low_order_rms(inst: Any, cfg: Any, target_rms_m: float = 10e-9, sensor: str = "rwfs",
+                              gain: Optional[float] = None, delay_frames: Optional[int] = None,
+                              read_noise_e: Optional[float] = None,
+                              excess_noise_factor: Optional[float] = None) -> float:
+    """Photons per frame the sensor needs for a noise residual of ``target_rms_m`` within 3 cycles
+    per pupil (SPEC section 9 anchor), the modes of that sensor (R-WFS: all; B-WFS: its modes) at
+    ``gain`` / ``delay_frames`` (default: the config's loop; F and read noise default to the
+    config's detector). The low-order variance is ``P / N + Q / N^2`` (photon + excess noise,
+    read noise), solved exactly for ``N``."""
+    from ..config import as_structured
+
+    x = as_structured(cfg).xao
+    wfs, R, dc = (inst.rwfs, inst.R_r, x.rwfs.detector) if sensor == "rwfs" else (inst.bwfs, inst.R_b, x.bwfs.detector)
+    F = float(dc.excess_noise_factor if excess_noise_factor is None else excess_noise_factor)
+    ro = float(dc.read_noise_e if read_noise_e is None else read_noise_e)
+    g = float((x.gain if sensor == "rwfs" else x.bwfs.gain) if gain is None else gain)
+    d = int(x.delay_frames if delay_frames is None else delay_frames)
+    G = noise_gain(g, d, float(x.leak))
+    w = low_order_weights(inst)
+    rows = slice(0, R.shape[0]) if sensor == "rwfs" else slice(int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode))
+    img = wfs.reference
+    P = float(np.sum(modal_noise_variance_m2(R, img, wfs.valid_index, 1.0, F, 0.0) * w[rows])) * G
+    Q = float(np.sum(modal_noise_variance_m2(R, img, wfs.valid_index, 1.0, 0.0, ro) * w[rows])) * G if ro > 0 else 0.0
+    T = float(target_rms_m) ** 2
+    return (P + math.sqrt(P * P + 4.0 * T * Q)) / (2.0 * T)
+
+
 def mode_bins(n_modes: int, edges: Sequence[int] = (1, 11, 31, 101, 201, 401, 701)) -> list:
     """Mode bins (0-based slices) from 1-based first-mode ``edges``, the last to ``n_modes``."""
     e = [int(v) - 1 for v in edges if int(v) - 1 < n_modes] + [int(n_modes)]
     return [slice(a, b) for a, b in zip(e[:-1], e[1:]) if b > a]
-
-
-def low_order_fraction(inst: Any, var_m2: np.ndarray) -> float:
-    """Variance [m^2] within 3 cycles per pupil of independent modal residuals ``var_m2``:
-    ``sum_i var_i ||L m_i||^2`` with ``L`` the instrument's low-order filter."""
-    tot = 0.0
-    for i in range(len(var_m2)):
-        if var_m2[i] <= 0:
-            continue
-        r = inst.low_order_rms_m(inst.modes[i].astype(np.float64))
-        tot += var_m2[i] * r * r
-    return tot
