@@ -4,8 +4,9 @@ What it models (SPEC section 8; the terms are documented in :mod:`ristretto_grid
 ------------------------------------------------------------------------------------------
 The steady state of the loop after the WFS hand-over: the B-WFS (Zernike, 925 nm) controls
 the spatial frequencies of KL modes ``first_mode..last_mode`` of ``xao.bwfs`` (the annulus
-``sqrt((first-1)/pi)/D <= |k| < sqrt(last/pi)/D``, KL modes being ordered by spatial
-frequency: 1-100 -> ``|k| D < 5.64``) with gain ``xao.bwfs.gain``; the R-WFS (pyramid,
+``sqrt((first-1)/(pi A)) <= |k| < sqrt(last/(pi A))``, ``A`` the pupil area, KL modes being
+ordered by spatial frequency: 1-100 -> ``|k| D < 6.43``; :func:`terms.mode_radius`) with gain
+``xao.bwfs.gain``; the R-WFS (pyramid,
 1600 nm) the rest of the controlled domain with ``xao.gain`` (both at ``xao.rate_hz`` with
 ``xao.delay_frames``). ``xao.bwfs.enabled=false``: the R-WFS controls everything.
 The controlled domain is the HODM square ``|kx|,|ky| < (n_act - 1) / (2 D)`` within the disc
@@ -160,12 +161,12 @@ class FourierModel:
         c = self.c
         f = c["fidelity"]
         controlled = terms.controlled_domain(self.grid, self.diameter_m, int(f["hodm_actuators"]),
-                                             int(f["n_modes"]), [int(f["n_subap"])])
+                                             int(f["n_modes"]), [int(f["n_subap"])], self.pupil_area_m2)
         bd = np.zeros_like(controlled)
         if self.bwfs_on:
             b = c["xao"]["bwfs"]
-            k_lo = terms.mode_radius(int(b["first_mode"]) - 1, self.diameter_m)
-            k_hi = terms.mode_radius(int(b["last_mode"]), self.diameter_m)
+            k_lo = terms.mode_radius(int(b["first_mode"]) - 1, self.diameter_m, self.pupil_area_m2)
+            k_hi = terms.mode_radius(int(b["last_mode"]), self.diameter_m, self.pupil_area_m2)
             bd = controlled & (self.grid.k >= k_lo) & (self.grid.k < k_hi)
         return controlled, bd, controlled & ~bd
 

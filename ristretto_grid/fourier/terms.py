@@ -266,21 +266,30 @@ def zernike_sensitivity2(pupil_amplitude: np.ndarray, phase_shift_rad: float,
 
 # ------------------------------------------------------------------------------ domains
 def controlled_domain(grid: FrequencyGrid, diameter_m: float, dm_actuators: int, n_modes: int,
-                      wfs_subaps: Sequence[int]) -> np.ndarray:
+                      wfs_subaps: Sequence[int], pupil_area_m2: Optional[float] = None) -> np.ndarray:
     """Frequencies the AO corrects: the DM square ``|kx|,|ky| < 1/(2 pitch)`` (pitch
-    ``D/(n_act - 1)``), within the disc holding ``n_modes`` Fourier modes
-    (``pi (k D)^2 = n_modes``: KL modes are ordered by spatial frequency) and within every
+    ``D/(n_act - 1)``), within the disc holding ``n_modes`` modes of the pupil
+    (:func:`mode_radius`: KL modes are ordered by spatial frequency) and within every
     WFS's Nyquist band ``1/(2 d)``."""
     kc = (dm_actuators - 1) / (2.0 * diameter_m)
     for ns in wfs_subaps:
         kc = min(kc, ns / (2.0 * diameter_m))
-    kr = np.sqrt(n_modes / np.pi) / diameter_m
+    kr = mode_radius(n_modes, diameter_m, pupil_area_m2)
     return (np.abs(grid.kx) < kc) & (np.abs(grid.ky) < kc) & (grid.k < kr)
 
 
-def mode_radius(n_modes: float, diameter_m: float) -> float:
-    """Spatial frequency [cycles/m] enclosing ``n_modes`` Fourier modes: ``sqrt(n/pi)/D``."""
-    return float(np.sqrt(max(n_modes, 0.0) / np.pi) / diameter_m)
+def mode_radius(n_modes: float, diameter_m: float, pupil_area_m2: Optional[float] = None) -> float:
+    """Spatial frequency [cycles/m] of the disc holding ``n_modes`` modes of the pupil.
+
+    A pupil of area ``A`` has ``A`` degrees of freedom per unit area of the frequency plane
+    (cycles/m)^2 (Landau-Pollak), so ``pi k^2 A = n``: ``k = sqrt(n / (pi A))``. ``None`` takes
+    ``A = D^2`` (the full D x D square: ``sqrt(n/pi)/D``, the form before issue 17). For the
+    VLT pupil ``A = 0.77 D^2``: the KL modes of the quick instrument hold 20.9 degrees of freedom
+    within 3 cycles per pupil (``noise_theory.low_order_weights``), against 21.8 from ``A`` and
+    28.3 from ``D^2`` (``tests/test_fourier_modal.py``).
+    """
+    area = diameter_m ** 2 if pupil_area_m2 is None else float(pupil_area_m2)
+    return float(np.sqrt(max(n_modes, 0.0) / (np.pi * area)))
 
 
 # ------------------------------------------------------------------------------ term PSDs
