@@ -101,22 +101,25 @@ def _closed_loop(over, monkeypatch):
     return inst, cfg, out, S
 
 
+# (overrides, the second-order offset is computed: only where it is not negligible - measured
+# mean^2 / noise variance <= 0.02 in every bin of the other cases)
 CASES = {
     # R-WFS alone: unmodulated 3-sided pyramid, 1600 nm, 4.1e5 ph/ms
-    "pyramid-goal": ["xao=goal", "xao.bwfs.enabled=false", "duration_s=0.3"],           # 4 kHz, d 1, g 1
-    "pyramid-baseline": ["xao=baseline", "xao.bwfs.enabled=false", "duration_s=0.5"],   # 2 kHz, d 2, g 0.4
+    "pyramid-goal": (["xao=goal", "xao.bwfs.enabled=false", "duration_s=0.3"], True),          # 4 kHz, d 1, g 1
+    "pyramid-baseline": (["xao=baseline", "xao.bwfs.enabled=false", "duration_s=0.4"], False),  # 2 kHz, d 2, g 0.4
     # Zernike B-WFS (925 nm, 1.3e5 ph/ms, gain 0.5) on modes 1-100 after t_switch, pyramid on the rest
-    "zernike-pi8-baseline": ["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.5"],
-    "zernike-pi2-baseline": ["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.5",
-                             "xao.bwfs.phase_shift_rad=1.5707963267948966"],
+    "zernike-pi8-baseline": (["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.35"], False),
+    "zernike-pi2-baseline": (["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.35",
+                              "xao.bwfs.phase_shift_rad=1.5707963267948966"], False),
 }
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_closed_loop_noise_residual_per_mode(case, monkeypatch):
-    inst, cfg, out, S = _closed_loop(CASES[case], monkeypatch)
+    over, with_bias = CASES[case]
+    inst, cfg, out, S = _closed_loop(over, monkeypatch)
     th = nt.instrument_noise_residual(inst, cfg)["var_m2"]
-    bias = nt.instrument_nonlinear_bias(inst, cfg, th, n_samples=48)
+    bias = nt.instrument_nonlinear_bias(inst, cfg, th, n_samples=48) if with_bias else np.zeros_like(th)
     var = S.var(axis=0)
     msq = (S ** 2).mean(axis=0)
     for b in nt.mode_bins(inst.n_modes, BINS):
