@@ -8,9 +8,10 @@ integrator's noise gain ``sum h_k^2`` for the delay and gain. Tolerance 30 % (th
 mode bin; the bins hold >= 500 samples (statistical error <= 6 %).
 
 Switched off to isolate the noise propagation: optical-gain compensation (its gains are 1 on a
-flat wavefront anyway), the modulated bootstrap (starts flat), and the LODM (its 500 Hz offload
-is a second integrator on KL modes 1-20: measured 1.2-1.6 x the single-loop noise variance on
-modes 1-30 at 2 kHz / delay 2 with the pi/8 B-WFS - a property of the control, not modelled here).
+flat wavefront anyway), the modulated bootstrap (starts flat), and, except in one case, the LODM:
+its 500 Hz offload is a second integrator on KL modes 1-20 (``noise_theory.noise_gain_with_offload``:
+x1.4 on the noise gain at 2 kHz / delay 2 / gain 0.5; measured 1.2-1.6 x the single-loop noise
+variance on modes 1-30 with the pi/8 B-WFS).
 
 What the theory does not contain and the tests add: the second-order response of the sensor to
 the noise residual itself, whose mean shifts the zero point of some low-order modes (the
@@ -51,6 +52,16 @@ def test_noise_gain_values_and_errors():
     with pytest.raises(ValueError):
         nt.noise_gain_closed_form(0.5, 3)
     assert math.isinf(nt.noise_gain(1.0, 2))
+
+
+def test_noise_gain_with_offload():
+    # no offload gain: the plain integrator; the offload (500 Hz, gain 0.3, 1 ms linear rise) adds
+    # a second integrator that raises the noise gain most at 2 kHz / delay 2 (0.60 -> 0.84 at g 0.5)
+    for rate, d, g in ((2000, 2, 0.5), (4000, 1, 1.0)):
+        every = rate // 500
+        assert nt.noise_gain_with_offload(g, d, rate, every, 0.0, 1e-3) == pytest.approx(nt.noise_gain(g, d), rel=1e-9)
+    assert nt.noise_gain_with_offload(0.5, 2, 2000, 4, 0.3, 1e-3) == pytest.approx(0.84, abs=0.01)
+    assert nt.noise_gain_with_offload(1.0, 1, 4000, 8, 0.3, 1e-3) == pytest.approx(1.022, abs=0.005)
 
 
 # ------------------------------------------------------------------------------ measurement noise

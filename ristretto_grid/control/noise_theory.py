@@ -77,6 +77,44 @@ def noise_gain(gain: float, delay_frames: int, leak: float = 0.0, n_terms: int =
     return Controller(1.0, int(delay_frames), float(gain), float(leak)).noise_gain
 
 
+def noise_gain_with_offload(gain: float, delay_frames: int, rate_hz: float, offload_every: int,
+                            offload_gain: float, rise_time_s: float, leak: float = 0.0,
+                            n_frames: int = 4000) -> float:
+    """Noise gain of a mode the loop offloads to the LODM (:class:`~ristretto_grid.instrument.DMStack`):
+    every ``offload_every`` frames the LODM target grows by ``offload_gain`` x the HODM modal state
+    and the LODM ramps linearly to it over ``rise_time_s``; the fast loop sees HODM + LODM. A
+    perfect LODM fit of the mode is assumed. The recursion is periodic in time, so the impulse
+    response is averaged over the ``offload_every`` phases of the noise impulse. Same timing as
+    :meth:`ristretto_grid.control.loop.Loop.run` (DM step, measurement, integrator, offload)."""
+    d, g = int(delay_frames), float(gain)
+    dt = 1.0 / float(rate_hz)
+    tot = 0.0
+    for phase in range(int(offload_every)):
+        a = 0.0
+        ring = [0.0] * d
+        target = start = pos = 0.0
+        t_since = 0.0
+        acc = 0.0
+        for k in range(n_frames):
+            applied = ring[k % d]
+            t_since += dt
+            if rise_time_s == 0 or t_since >= rise_time_s:
+                pos = target
+            else:
+                pos = start + (target - start) * t_since / rise_time_s
+            r = -(applied + pos)
+            acc += r * r
+            n = 1.0 if k == phase else 0.0
+            a = (1.0 - leak) * a + g * (r + n)
+            ring[k % d] = a
+            if k % offload_every == offload_every - 1:
+                new = target + offload_gain * a
+                if new != target:
+                    start, target, t_since = pos, new, 0.0
+        tot += acc
+    return tot / int(offload_every)
+
+
 # ------------------------------------------------------------------------------ sensor noise
 def pixel_noise_variance_e2(image: np.ndarray, valid_index: np.ndarray, photons_per_frame: float,
                             excess_noise_factor: float, read_noise_e: float) -> np.ndarray:
@@ -153,8 +191,10 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     Returns a dict: ``var_m2`` (n_modes,) residual variance per mode [m^2], ``meas_rwfs_m2`` /
     ``meas_bwfs_m2`` per-frame measurement variances, ``photons_rwfs`` / ``photons_bwfs``
     photons per frame, ``noise_gain_rwfs`` / ``noise_gain_bwfs``, ``bwfs_modes`` (slice).
-    Ignores optical-gain compensation (1 on a flat wavefront), the LODM offload and aliasing of
-    the other modes into a sensor's reconstruction (``R_b`` fitted on its 100 modes only).
+    With an LODM, its first ``offload_modes`` modes get :func:`noise_gain_with_offload` (perfect LODM
+    fit: the fit error that leaks into the next modes is not modelled). Ignores optical-gain
+    compensation (1 on a flat wavefront) and aliasing of the other modes into a sensor's
+    reconstruction (``R_b`` fitted on its 100 modes only: measured negligible).
     """
     from ..config import as_structured
     from ..wfs.detector import Detector
@@ -169,15 +209,36 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     var = meas_r * g_r
     out = {"meas_rwfs_m2": meas_r, "photons_rwfs": det_r.n_photons, "noise_gain_rwfs": g_r,
            "bwfs_modes": None}
+    var = var.copy()
     if bool(x.bwfs.enabled) and inst.bwfs is not None:
         lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
         det_b = Detector.from_config(x.bwfs.detector, dt, None, enabled=False)
         meas_b = wfs_modal_noise_variance_m2(inst.bwfs, inst.R_b, det_b)
         g_b = noise_gain(float(x.bwfs.gain), d, float(x.leak))
-        var = var.copy()
         var[lo:hi] = meas_b * g_b
         out.update({"meas_bwfs_m2": meas_b, "photons_bwfs": det_b.n_photons, "noise_gain_bwfs": g_b,
                     "bwfs_modes": slice(lo, hi)})
+    if getattr(inst, "has_lodm", False) and getattr(inst, "n_offload", 0):
+        # the offloaded modes: the HODM -> LODM offload is a second integrator (perfect LODM fit)
+        n_off = int(inst.n_offload)
+        every = max(1, int(round(float(x.rate_hz) / float(x.offload_rate_hz))))
+        rise = float(c.dm.lodm_rise_time_s)
+        g_of = np.full(n_off, float(x.gain))
+        src = np.array(meas_r[:n_off])
+        if out["bwfs_modes"] is not None:
+            lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
+            sel = np.arange(n_off)
+            inb = (sel >= lo) & (sel < hi)
+            g_of[inb] = float(x.bwfs.gain)
+            src[inb] = out["meas_bwfs_m2"][sel[inb] - lo]
+        cache = {}
+        for i in range(n_off):
+            gi = float(g_of[i])
+            if gi not in cache:
+                cache[gi] = noise_gain_with_offload(gi, d, float(x.rate_hz), every, float(x.offload_gain), rise,
+                                                    float(x.leak))
+            var[i] = src[i] * cache[gi]
+        out["offload_modes"] = n_off
     out["var_m2"] = var
     return out
 
