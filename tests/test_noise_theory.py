@@ -32,8 +32,9 @@ from ristretto_grid.control.loop import Loop
 from ristretto_grid.instrument import Instrument
 from ristretto_grid.wfs.detector import Detector
 
-BASE = ["fidelity=quick", "atmosphere.enabled=false", "noise.enabled=true", "piaan.enabled=false",
-        "xao.optical_gain=none", "xao.bootstrap_modulation_lod=0", "dm.lodm_enabled=false"]
+BASE0 = ["fidelity=quick", "atmosphere.enabled=false", "noise.enabled=true", "piaan.enabled=false",
+         "xao.optical_gain=none", "xao.bootstrap_modulation_lod=0"]
+BASE = BASE0 + ["dm.lodm_enabled=false"]
 BINS = (1, 11, 101, 401)          # 1-based first modes: 1-10, 11-100, 101-400, 401-1000
 TOL = 0.30
 
@@ -92,8 +93,8 @@ def test_measurement_noise_matches_detector_monte_carlo(sensor):
 
 
 # ------------------------------------------------------------------------------ closed loop
-def _closed_loop(over, monkeypatch):
-    cfg = compose(BASE + list(over))
+def _closed_loop(over, monkeypatch, lodm=False):
+    cfg = compose((BASE0 if lodm else BASE) + list(over))
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
     samples = []
@@ -119,7 +120,9 @@ CASES = {
     "pyramid-goal": (["xao=goal", "xao.bwfs.enabled=false", "duration_s=0.3"], True),          # 4 kHz, d 1, g 1
     "pyramid-baseline": (["xao=baseline", "xao.bwfs.enabled=false", "duration_s=0.4"], False),  # 2 kHz, d 2, g 0.4
     # Zernike B-WFS (925 nm, 1.3e5 ph/ms, gain 0.5) on modes 1-100 after t_switch, pyramid on the rest
-    "zernike-pi8-baseline": (["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.35"], False),
+    # ... with the LODM and its offload (modes 1-20: noise_theory.noise_gain_with_offload); measured
+    # 0.83-1.12 per bin, 1.2-1.6 on modes 1-30 against the plain integrator's noise gain
+    "zernike-pi8-baseline-lodm": (["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.35"], False),
     "zernike-pi2-baseline": (["xao=baseline", "xao.t_switch_s=0.02", "duration_s=0.35",
                               "xao.bwfs.phase_shift_rad=1.5707963267948966"], False),
 }
@@ -128,7 +131,7 @@ CASES = {
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_closed_loop_noise_residual_per_mode(case, monkeypatch):
     over, with_bias = CASES[case]
-    inst, cfg, out, S = _closed_loop(over, monkeypatch)
+    inst, cfg, out, S = _closed_loop(over, monkeypatch, lodm=case.endswith("-lodm"))
     th = nt.instrument_noise_residual(inst, cfg)["var_m2"]
     bias = nt.instrument_nonlinear_bias(inst, cfg, th, n_samples=48) if with_bias else np.zeros_like(th)
     var = S.var(axis=0)
