@@ -73,8 +73,8 @@ def test_measurement_noise_matches_detector_monte_carlo(sensor):
     cfg = compose(BASE + ["xao=baseline"])
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
-    wfs, R, dc = ((inst.rwfs, inst.R_r, c.xao.rwfs.detector) if sensor == "rwfs"
-                  else (inst.bwfs, inst.R_b, c.xao.bwfs.detector))
+    wfs, R, dc = ((inst.rwfs.sensor, inst.rwfs.reconstructor, c.xao.rwfs.detector) if sensor == "rwfs"
+                  else (inst.bwfs.sensor, inst.bwfs.reconstructor, c.xao.bwfs.detector))
     det = Detector.from_config(dc, 1 / 2000.0, np.random.default_rng(3), True, pixels=wfs.valid_index)
     th = nt.wfs_modal_noise_variance_m2(wfs, R, det)
     img = wfs.image(np.zeros(inst.pupil.n_px ** 2), windows_only=True)
@@ -98,15 +98,15 @@ def _closed_loop(over, monkeypatch, lodm=False):
     c = as_structured(cfg)
     inst = Instrument.build(cfg)
     samples = []
-    orig = inst.project_modes_fast
+    orig = inst.projection.coefficients_fast
 
     def record(opd):
         b = orig(opd)
         samples.append(np.array(b, dtype=np.float64))
         return b
 
-    monkeypatch.setattr(inst, "project_modes_fast", record)
-    out = Loop(inst, c, float(c.duration_s)).run()
+    monkeypatch.setattr(inst.projection, "coefficients_fast", record)
+    out = Loop.from_config(inst, c, float(c.duration_s)).run()
     S = np.array(samples)
     # the samples are the loop's own modal projections: the record's mode_residual_var
     np.testing.assert_allclose((S ** 2).mean(axis=0) * 1e18, out["mode_residual_var"], rtol=1e-4)
@@ -160,10 +160,10 @@ def test_bwfs_noise_dominates_low_orders_at_proxima_flux():
     b = th["var_m2"][:100]
     assert 10 < b.mean() / r.mean() < 30
     c = as_structured(cfg)
-    s2_b = nt.modal_sensitivity2(nt.modal_noise_variance_m2(inst.R_b, inst.bwfs.reference, inst.bwfs.valid_index,
-                                                            1e5, 1.0, 0.0), inst.bwfs_wavelength_m, 1e5)
-    s2_r = nt.modal_sensitivity2(nt.modal_noise_variance_m2(inst.R_r, inst.rwfs.reference, inst.rwfs.valid_index,
-                                                            1e5, 1.0, 0.0), inst.rwfs_wavelength_m, 1e5)
+    s2_b = nt.modal_sensitivity2(nt.modal_noise_variance_m2(inst.bwfs.reconstructor, inst.bwfs.sensor.reference, inst.bwfs.sensor.valid_index,
+                                                            1e5, 1.0, 0.0), inst.bwfs.wavelength_m, 1e5)
+    s2_r = nt.modal_sensitivity2(nt.modal_noise_variance_m2(inst.rwfs.reconstructor, inst.rwfs.sensor.reference, inst.rwfs.sensor.valid_index,
+                                                            1e5, 1.0, 0.0), inst.rwfs.wavelength_m, 1e5)
     assert 0.06 < s2_b[:100].mean() < 0.16 and 1.0 < s2_r[:100].mean() < 1.8
     assert c.xao.bwfs.detector.flux_photons_per_ms < c.xao.rwfs.detector.flux_photons_per_ms
 

@@ -204,7 +204,7 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     dt = 1.0 / float(x.rate_hz)
     d = int(x.delay_frames)
     det_r = Detector.from_config(x.rwfs.detector, dt, None, enabled=False)
-    meas_r = wfs_modal_noise_variance_m2(inst.rwfs, inst.R_r, det_r)
+    meas_r = wfs_modal_noise_variance_m2(inst.rwfs.sensor, inst.rwfs.reconstructor, det_r)
     g_r = noise_gain(float(x.gain), d, float(x.leak))
     var = meas_r * g_r
     out = {"meas_rwfs_m2": meas_r, "photons_rwfs": det_r.n_photons, "noise_gain_rwfs": g_r,
@@ -213,7 +213,7 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     if bool(x.bwfs.enabled) and inst.bwfs is not None:
         lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
         det_b = Detector.from_config(x.bwfs.detector, dt, None, enabled=False)
-        meas_b = wfs_modal_noise_variance_m2(inst.bwfs, inst.R_b, det_b)
+        meas_b = wfs_modal_noise_variance_m2(inst.bwfs.sensor, inst.bwfs.reconstructor, det_b)
         g_b = noise_gain(float(x.bwfs.gain), d, float(x.leak))
         var[lo:hi] = meas_b * g_b
         out.update({"meas_bwfs_m2": meas_b, "photons_bwfs": det_b.n_photons, "noise_gain_bwfs": g_b,
@@ -275,10 +275,10 @@ def instrument_nonlinear_bias(inst: Any, cfg: Any, var_m2: np.ndarray, n_samples
     from ..config import as_structured
 
     x = as_structured(cfg).xao
-    bias = nonlinear_bias_m(inst.rwfs, inst.R_r, inst.modes, var_m2, n_samples, np.random.default_rng(seed))
+    bias = nonlinear_bias_m(inst.rwfs.sensor, inst.rwfs.reconstructor, inst.modes, var_m2, n_samples, np.random.default_rng(seed))
     if bool(x.bwfs.enabled) and inst.bwfs is not None:
         lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
-        bias[lo:hi] = nonlinear_bias_m(inst.bwfs, inst.R_b, inst.modes, var_m2, n_samples,
+        bias[lo:hi] = nonlinear_bias_m(inst.bwfs.sensor, inst.bwfs.reconstructor, inst.modes, var_m2, n_samples,
                                        np.random.default_rng(seed + 1), rows=slice(lo, hi))
     return bias
 
@@ -314,7 +314,7 @@ def photons_for_low_order_rms(inst: Any, cfg: Any, target_rms_m: float = 10e-9, 
     from ..config import as_structured
 
     x = as_structured(cfg).xao
-    wfs, R, dc = (inst.rwfs, inst.R_r, x.rwfs.detector) if sensor == "rwfs" else (inst.bwfs, inst.R_b, x.bwfs.detector)
+    wfs, R, dc = (inst.rwfs.sensor, inst.rwfs.reconstructor, x.rwfs.detector) if sensor == "rwfs" else (inst.bwfs.sensor, inst.bwfs.reconstructor, x.bwfs.detector)
     F = float(dc.excess_noise_factor if excess_noise_factor is None else excess_noise_factor)
     ro = float(dc.read_noise_e if read_noise_e is None else read_noise_e)
     g = float((x.gain if sensor == "rwfs" else x.bwfs.gain) if gain is None else gain)
