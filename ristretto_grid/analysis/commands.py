@@ -55,7 +55,7 @@ def add_parsers(sub: Any) -> None:
                     "seed=1,2,3 for the seeds)")
     bu.add_argument("--out", help="folder for budget.md, budget.png, budget.json (default <store>-budget)")
     bu.add_argument("--no-fourier", action="store_true", help="leave out the Fourier model's terms")
-    bu.add_argument("--no-progress", action="store_true")
+    bu.add_argument("--no-progress", action="store_true", help="no progress bar (progress lines when stderr is not a terminal)")
     bu.set_defaults(func=budget_main)
 
 
