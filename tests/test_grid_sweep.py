@@ -287,3 +287,48 @@ def test_sigkill_of_the_client_leaves_no_run_process_behind(tmp_path):
             return True
         return False
     _wait_for(gone, timeout=20)
+
+
+def test_a_run_over_the_memory_limit_is_stored_failed_and_the_worker_takes_the_next_run(fake_dir, tmp_path,
+                                                                                          monkeypatch):
+    """cluster.memory_limit bounds each run's process (the child of the worker, where the
+    simulation lives): the p10 runs grow to 2 GiB, over the 300 MB limit, and are killed and
+    stored failed ("memory limit"), not retried; the single worker is not restarted and
+    computes the p90 runs after them."""
+    monkeypatch.setenv("RISTRETTO_FAKE_ALLOC_MB", "2048")
+    store = tmp_path / "m.zarr"
+    t0 = time.time()
+    res = Sweep(["grid=smoke", RUNNER + "allocate_on_p10", "cluster.memory_limit=300MB", "cluster.n_workers=1",
+                 f"store={store}"]).run()
+    assert time.time() - t0 < 60
+    assert res.stored == 4 and res.retries == 0 and res.counts["failed"] == 2 and res.counts["ok"] == 2, res
+    ds = open_store(store)
+    cond = list(ds["condition"].values)
+    for i, c in enumerate(cond):
+        if c == "p10":
+            assert ds["status"].values[i] == "failed"
+            reason = str(ds["reason"].values[i])
+            assert reason.startswith("memory limit: the run process used "), reason
+            used_mib = float(reason.split("used ")[1].split(" MiB")[0])
+            # killed soon after crossing 286 MiB (300 MB): well before the 2 GiB it asked for
+            assert 286 < used_mib < 1024, reason
+            assert "cluster.memory_limit=300MB (286 MiB)" in reason
+            assert ds["attempts"].values[i] == 1
+        else:
+            assert ds["status"].values[i] == "ok"
+    # one worker address for all four runs: never restarted (a restarted worker gets a new port)
+    assert len(set(ds["worker"].values)) == 1, ds["worker"].values
+    assert markers(fake_dir) == {p: 1 for p in ds["run"].values}     # each run started once
+
+
+def test_memory_limit_values_parse_or_fail_before_anything_runs():
+    from ristretto_grid.config import ConfigError
+
+    assert gexec.parse_memory_limit("2GB") == 2_000_000_000
+    assert gexec.parse_memory_limit("512MiB") == 512 * 2**20
+    assert gexec.parse_memory_limit("auto", worker_limit=123_000) == 123_000
+    assert gexec.parse_memory_limit("auto") is None and gexec.parse_memory_limit("none") is None
+    assert gexec.parse_memory_limit(None) is None and gexec.parse_memory_limit(0) is None
+    assert 0 < gexec.parse_memory_limit(0.25) < gexec._total_memory() / 3
+    with pytest.raises(ConfigError, match="cluster.memory_limit='lots'"):
+        Sweep(["grid=smoke", RUNNER + "fake_simulate", "cluster.memory_limit=lots"])

@@ -23,7 +23,20 @@ its worker dies), so killing a worker or the whole sweep leaves nothing running.
 Outcomes of a task (``result["outcome"]``): ``returned`` (a record; its own status may be
 ok/diverged/failed), ``raised`` (the runner raised: stored failed, not retried),
 ``crashed`` (the child process died, e.g. ``os._exit`` or a segfault: retried by the
-client up to ``cluster.max_attempts``), ``timeout`` (``cluster.run_timeout_s`` exceeded).
+client up to ``cluster.max_attempts``), ``timeout`` (``cluster.run_timeout_s`` exceeded),
+``memory`` (the run process went over ``cluster.memory_limit`` and was killed: stored failed
+with the reason "memory limit ...", not retried; the worker lives on and takes the next run).
+
+Memory limit
+------------
+``cluster.memory_limit`` bounds the resident memory (RSS) of each run's process (with its
+children), where the simulation lives, not that of the Dask worker (which Dask's own memory
+monitor watches and which stays ~100 MB).  The worker thread that waits for the run samples
+it every ``MEMORY_POLL_S`` and kills the run process when it is over, so a run can exceed
+the limit by what it allocates in that time.  Values: ``auto`` (the Dask worker's own memory
+limit: ``dask worker --memory-limit``, by default the host's memory divided by its workers;
+``cluster.slurm.memory`` for SLURM jobs), a size (``2GB``, ``1500MiB``, bytes), a fraction
+of the host's memory (``0.25``), or ``none``.  It does not apply with ``isolation=none``.
 
 Clusters (``cluster.kind``): ``local`` (an embedded LocalCluster with one single-threaded
 worker process per core), ``address`` (join a running scheduler), ``slurm``
@@ -46,6 +59,12 @@ from ..config import ConfigError
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
+MEMORY_POLL_S = 0.2        # how often a run's resident memory is sampled (when limited)
+
+
+class ClusterStartError(RuntimeError):
+    """The cluster never gave the sweep a worker (no ``sbatch``, jobs refused or never
+    started within ``cluster.slurm.wait_s``, scheduler unreachable): the CLI exits 4."""
 
 
 # --------------------------------------------------------------------------- helpers
@@ -88,6 +107,78 @@ def task_env(cluster: Mapping[str, Any]) -> Dict[str, str]:
     elif "RISTRETTO_CACHE" not in env and cluster.get("kind", "local") == "local":
         env["RISTRETTO_CACHE"] = str(Path.home() / ".cache" / "ristretto_grid")
     return env
+
+
+def _total_memory() -> int:
+    import psutil
+
+    return int(psutil.virtual_memory().total)
+
+
+def parse_memory_limit(value: Any, worker_limit: Optional[int] = None) -> Optional[int]:
+    """``cluster.memory_limit`` -> bytes, or None for no limit (ValueError if it does not parse).
+
+    ``auto``: ``worker_limit`` (the Dask worker's memory limit) when known, else none;
+    ``none``/``null``/0: none; a float in (0, 1]: that fraction of this host's memory;
+    an integer: bytes; a string with a unit: ``dask.utils.parse_bytes`` (``2GB``, ``512MiB``)."""
+    if value is None or value is False:
+        return None
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("", "none", "null", "0"):
+            return None
+        if v == "auto":
+            return int(worker_limit) if worker_limit else None
+        try:
+            value = float(v)
+        except ValueError:
+            from dask.utils import parse_bytes
+
+            n = int(parse_bytes(value))
+            if n <= 0:
+                raise ValueError(f"memory limit {value!r} must be > 0")
+            return n
+    f = float(value)
+    if f < 0:
+        raise ValueError(f"memory limit {value!r} must be >= 0")
+    if f == 0:
+        return None
+    if f <= 1:
+        return int(f * _total_memory())
+    return int(f)
+
+
+def _worker_memory_limit() -> Optional[int]:
+    try:
+        from distributed import get_worker
+
+        w = get_worker()
+        lim = getattr(getattr(w, "memory_manager", None), "memory_limit", None)
+        return int(lim) if lim else None
+    except Exception:
+        return None
+
+
+def _tree_rss(pid: int) -> int:
+    """Resident bytes of a process and its descendants (0 if it is gone)."""
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        procs = [p] + p.children(recursive=True)
+    except psutil.Error:
+        return 0
+    total = 0
+    for q in procs:
+        try:
+            total += q.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
+
+
+def _fmt_mb(n: float) -> str:
+    return f"{n / 2**20:.0f} MiB"
 
 
 def _die_with_parent() -> None:
@@ -177,11 +268,22 @@ def _server_main(conn: Any) -> None:
         _send(conn, _call(task))
 
 
-def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> Dict[str, Any]:
-    """Wait for the child's result with the GIL released; crashed/timeout when it does not come."""
+def _wait(conn: Any, proc: Any, timeout: Optional[float],
+          memory_limit: Optional[int] = None, memory_label: str = "") -> Dict[str, Any]:
+    """Wait for the child's result with the GIL released; crashed/timeout when it does not
+    come, memory when the child's resident memory goes over ``memory_limit`` bytes."""
     t0 = time.monotonic()
+    poll_s = MEMORY_POLL_S if memory_limit else 0.5
     while True:
-        if conn.poll(0.5):            # a C wait: the worker's event loop keeps running
+        if memory_limit:
+            rss = _tree_rss(proc.pid)
+            if rss > memory_limit:
+                proc.kill()
+                proc.join(10)
+                return {"outcome": "memory",
+                        "error": f"memory limit: the run process used {_fmt_mb(rss)}, over "
+                                 f"cluster.memory_limit={memory_label} ({_fmt_mb(memory_limit)}), and was killed"}
+        if conn.poll(poll_s):         # a C wait: the worker's event loop keeps running
             try:
                 return conn.recv()
             except (EOFError, OSError):
@@ -230,7 +332,8 @@ class _RunServer:
             self.conn.send(task)
         except (OSError, EOFError):
             return {"outcome": "crashed", "error": "run process died before the run started"}
-        return _wait(self.conn, self.proc, task.get("timeout_s"))
+        return _wait(self.conn, self.proc, task.get("timeout_s"), task.get("memory_limit_bytes"),
+                     str(task.get("memory_limit")))
 
     def close(self) -> None:
         try:
@@ -256,7 +359,7 @@ def _run_on_server(task: Mapping[str, Any]) -> Dict[str, Any]:
                 srv.close()
             srv = _SERVERS[key] = _RunServer(list(task.get("preload") or []))
     result = srv.run(task)
-    if result.get("outcome") in ("crashed", "timeout"):
+    if result.get("outcome") in ("crashed", "timeout", "memory"):
         with _SERVERS_LOCK:
             _SERVERS.pop(key, None)
         srv.close()
@@ -273,7 +376,8 @@ def _run_in_child(task: Mapping[str, Any]) -> Dict[str, Any]:
     proc.start()
     send.close()
     try:
-        result = _wait(recv, proc, task.get("timeout_s"))
+        result = _wait(recv, proc, task.get("timeout_s"), task.get("memory_limit_bytes"),
+                       str(task.get("memory_limit")))
     finally:
         recv.close()
     proc.join(30)
@@ -297,6 +401,8 @@ def execute(task: Dict[str, Any]) -> Dict[str, Any]:
     except Exception:
         worker = ""
     isolation = task.get("isolation") or "forkserver"
+    if task.get("kind") == "run" and isolation != "none":
+        task = dict(task, memory_limit_bytes=parse_memory_limit(task.get("memory_limit"), _worker_memory_limit()))
     if isolation == "none":
         result = _call(task)
     elif isolation == "spawn":
@@ -325,6 +431,11 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
         raise ConfigError("cluster.max_attempts must be >= 1")
     if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
         raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
+    try:
+        parse_memory_limit(cluster.get("memory_limit"))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"cluster.memory_limit={cluster.get('memory_limit')!r}: a size (2GB, 512MiB), a "
+                          f"fraction of the host's memory (0.25), auto or none ({exc})") from None
     if ":" not in str(cluster.get("runner", "")):
         raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
 
@@ -338,7 +449,7 @@ def local_cluster(cluster: Mapping[str, Any]):
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
                           "distributed.worker.daemon": False}):
         return LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                            memory_limit=cluster.get("memory_limit") or "auto",
+                            memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
                             dashboard_address=cluster.get("dashboard_address") or ":0",
                             silence_logs=logging.ERROR)
 

@@ -153,6 +153,7 @@ class Sweep:
         return {"kind": kind, "function": function, "config": point.config, "run_id": point.run_id,
                 "attempt": attempt, "env": dict(env), "isolation": c["isolation"],
                 "timeout_s": c.get("run_timeout_s") if kind == "run" else None,
+                "memory_limit": c.get("memory_limit") if kind == "run" else None,
                 "preload": ["ristretto_grid.grid.executor", runner_module]}
 
     def _record_of(self, store: Store, point: Point, res: Mapping[str, Any], attempt: int):
@@ -164,7 +165,7 @@ class Sweep:
             if why is None:
                 return rec
             return _failed_record(rrec.STATUS_FAILED, f"invalid record: {why}", wl)
-        if outcome == "raised":
+        if outcome in ("raised", "memory"):     # deterministic: not retried
             return _failed_record(rrec.STATUS_FAILED, str(res.get("error")), wl)
         extra = f" (attempt {attempt} of {self.plan.cluster['max_attempts']})"
         return _failed_record(rrec.STATUS_FAILED, str(res.get("error")) + extra, wl)

@@ -13,6 +13,7 @@ Environment (read on the worker; the sweep forwards every ``RISTRETTO_*`` variab
                            pre-warm, ``exited-<run_id>`` for :func:`exit_once`
 ``RISTRETTO_FAKE_SLEEP_S`` seconds each run sleeps (GIL released), default 0
 ``RISTRETTO_FAKE_GIL_S``   seconds :func:`hold_gil` holds the GIL, default 8
+``RISTRETTO_FAKE_ALLOC_MB`` MiB :func:`allocate_on_p10` allocates (and touches), default 2048
 """
 from __future__ import annotations
 
@@ -129,6 +130,23 @@ def exit_always(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.Da
     if config["condition"]["name"] == "p10":
         _marker("run", run_id(config))
         os._exit(13)
+    return fake_simulate(config, progress)
+
+
+def allocate_on_p10(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.Dataset:
+    """For condition p10: allocates and touches RISTRETTO_FAKE_ALLOC_MB MiB (default 2048) in
+    32 MiB steps, 10 ms apart (as a simulation whose arrays grow), keeps it for 5 s, then as
+    :func:`fake_simulate`; other conditions as :func:`fake_simulate`."""
+    if config["condition"]["name"] == "p10":
+        _marker("run", run_id(config))
+        total = int(float(os.environ.get("RISTRETTO_FAKE_ALLOC_MB", "2048")) * 2**20)
+        step = 32 * 2**20
+        held = []
+        while sum(a.nbytes for a in held) < total:
+            held.append(np.ones(step // 8))       # np.ones writes every page: resident
+            time.sleep(0.01)
+        time.sleep(5.0)
+        del held
     return fake_simulate(config, progress)
 
 
