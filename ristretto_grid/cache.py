@@ -1,9 +1,13 @@
 """On-disk cache of expensive, deterministic artefacts (KL basis, interaction matrices).
 
 Artefacts are ``.npz`` files named by a hash of everything they depend on, under
-``$RISTRETTO_CACHE`` (default ``~/.cache/ristretto_grid``). Writes are atomic (temporary
-file + rename), so concurrent workers computing the same artefact never read a partial
-file; the worst case is that two of them compute it once each.
+``$RISTRETTO_CACHE`` (default ``~/.cache/ristretto_grid``). Writes are atomic (a temporary
+file in the same folder, flushed to disk, then renamed over the name), so concurrent workers
+computing the same artefact, on one host or on several sharing the folder, never read a
+partial file and leave one complete entry (the last rename wins; all are identical, the
+build being deterministic); the worst case is that each of them computes it once. A writer
+killed mid-write leaves only its ``*.tmp.npz``, never a truncated entry. Entries are
+readable by the group and others as the umask allows (a cache shared between users).
 """
 from __future__ import annotations
 
@@ -25,6 +29,17 @@ def cache_dir() -> Path:
     return d
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux /proc; else the usual 022)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
+
+
 def key_of(kind: str, inputs: Dict[str, Any]) -> str:
     """Hash of the inputs of an artefact (JSON-canonical), prefixed by its kind."""
     blob = json.dumps({"kind": kind, "v": CACHE_VERSION, **inputs}, sort_keys=True, default=float)
@@ -44,10 +59,13 @@ def cached_arrays(kind: str, inputs: Dict[str, Any], build: Callable[[], Dict[st
         except Exception:  # corrupt file: rebuild it
             path.unlink(missing_ok=True)
     arrays = build()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp.npz")
     try:
-        np.savez(tmp, **arrays)
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())   # mkstemp's 0600 would hide it from other users
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
