@@ -235,6 +235,7 @@ class SlurmConfig:
     log_directory: Optional[str] = None
     interface: Optional[str] = None
     python: Optional[str] = None
+    wait_s: float = 900.0                # no worker joined after this long: the sweep fails (exit 4)
 
 
 @dataclass
@@ -243,7 +244,7 @@ class ClusterConfig:
     kind: str = "local"                  # local | address | slurm
     n_workers: Optional[int] = None      # local: null = one per core; slurm: number of jobs
     address: Optional[str] = None        # kind=address: tcp://HOST:PORT of a running scheduler
-    memory_limit: str = "auto"           # local: per worker
+    memory_limit: str = "auto"           # resident memory of each run's process: auto (the worker's) | 2GB | 0.25 | none
     dashboard_address: Optional[str] = None   # local: e.g. ":8787" (null: no dashboard)
     runner: str = "ristretto_grid.simulate:simulate"   # module:function(config dict) -> record
     prepare: str = "auto"                # auto: <runner module>:prepare_instrument if it exists | none | module:function

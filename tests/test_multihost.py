@@ -210,9 +210,9 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     hosts.start("sched", "scheduler", [dask, "scheduler"], env)
     for role in ("wa", "wb"):
         hosts.start(role, f"worker-{role}", [dask, "worker", sched, "--nworkers", "1", "--nthreads", "1"], env)
-    # the client: 8 real runs (smoke x 2 seeds, quick, 0.03 s); prepare=none so that the first
+    # the client: 6 real runs (smoke with 3 conditions, quick, 0.03 s); prepare=none so that the first
     # run of each host builds the missing calibrations at the same time in the shared cache
-    sweep = [sys.executable, "-m", "ristretto_grid.cli", "sweep", "grid=smoke", "seed=1,2", "fidelity=quick",
+    sweep = [sys.executable, "-m", "ristretto_grid.cli", "sweep", "grid=smoke", "condition=p10,p50,p90", "fidelity=quick",
              "cluster=address", f"cluster.address={sched}", "cluster.prepare=none",
              f"store={store}", "--no-progress"]
     client = hosts.start("client", "client", sweep, env)
@@ -240,21 +240,21 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     summary = [ln for ln in out.splitlines() if " runs stored in " in ln][-1]
     stored = int(summary.split()[0])
     # every run stored exactly once, all ok, none missing
-    assert n == 8 and len(set(run_ids)) == 8 and status == ["ok"] * 8, (status, out)
-    assert stored == 8, summary
+    assert n == 6 and len(set(run_ids)) == 6 and status == ["ok"] * 6, (status, out)
+    assert stored == 6, summary
     duplicated = stored - len(set(run_ids))
     # the runs of the dead host that were in flight were computed again, on host wa
     assert in_flight and not (in_flight & done_before)
     wa = f"tcp://{hosts.addr('wa')}:"
     assert all(workers[run_ids.index(r)].startswith(wa) for r in in_flight), (in_flight, run_ids, workers)
     by_host = {h: sum(w.startswith(f"tcp://{hosts.addr(h)}:") for w in workers) for h in ("wa", "wb")}
-    assert by_host["wa"] + by_host["wb"] == 8 and by_host["wb"] >= 1
+    assert by_host["wa"] + by_host["wb"] == 6 and by_host["wb"] >= 1
     # the store is consistent: finite numbers, every run done, the lock released
     assert np.isfinite(ds["rho_star"].values).all() and np.isfinite(ds["strehl"].values).all()
-    assert len(_done(store)) == 8 and not lock_path(store).exists()
+    assert len(_done(store)) == 6 and not lock_path(store).exists()
     status_cmd = subprocess.run([sys.executable, "-m", "ristretto_grid.cli", "status", str(store)],
                                 capture_output=True, text=True, env=env, timeout=120)
-    assert "8/8 done: 8 ok" in status_cmd.stdout and "none running" in status_cmd.stdout, status_cmd.stdout
+    assert "6/6 done: 6 ok" in status_cmd.stdout and "none running" in status_cmd.stdout, status_cmd.stdout
     # the calibrations both hosts built at the same time: one valid file per artefact
     files = sorted(p.name for p in cache.iterdir())
     assert not [f for f in files if "tmp" in f], files

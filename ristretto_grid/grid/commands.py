@@ -140,6 +140,7 @@ def status_text(path: Any) -> str:
 
 # --------------------------------------------------------------------------- commands
 def sweep_main(args: argparse.Namespace) -> int:
+    from .executor import ClusterStartError
     from .sweeper import Sweep
 
     progress = not getattr(args, "no_progress", False) and sys.stderr.isatty()
@@ -162,6 +163,9 @@ def sweep_main(args: argparse.Namespace) -> int:
     except StoreLocked as exc:
         print(f"ristretto-grid: {exc}", file=sys.stderr)
         return 3
+    except ClusterStartError as exc:      # the cluster never gave a worker: nothing computed
+        print(f"ristretto-grid: {exc}", file=sys.stderr)
+        return 4
     finally:
         signal.signal(signal.SIGTERM, old)
     from .store import _str_list, open_store

@@ -431,6 +431,9 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
         raise ConfigError("cluster.max_attempts must be >= 1")
     if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
         raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
+    wait_s = (cluster.get("slurm") or {}).get("wait_s")
+    if kind == "slurm" and wait_s is not None and float(wait_s) <= 0:
+        raise ConfigError("cluster.slurm.wait_s must be > 0 s")
     try:
         parse_memory_limit(cluster.get("memory_limit"))
     except (ValueError, TypeError) as exc:
@@ -480,6 +483,116 @@ def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] =
     return SLURMCluster(**kwargs)
 
 
+class _SubmitErrors(logging.Filter):
+    """Catches what dask-jobqueue logs when a job submission fails.
+
+    ``SpecCluster`` submits jobs in background tasks: a failing ``sbatch`` is logged (by
+    tornado, and again by asyncio as "Task exception was never retrieved") with its
+    traceback, once per attempt, for ever.  Installed on those loggers, this keeps the
+    errors (for one clear message) and drops the records after the first of each kind."""
+
+    LOGGERS = ("tornado.application", "asyncio", "distributed.deploy.spec")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.errors: List[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:
+            return True
+        if "_correct_state" not in text and "sbatch" not in text:
+            return True
+        exc = record.exc_info[1] if record.exc_info else None
+        self.errors.append(_submit_error_text(exc) if exc is not None else text.splitlines()[0])
+        return False
+
+    def install(self) -> "_SubmitErrors":
+        for name in self.LOGGERS:
+            logging.getLogger(name).addFilter(self)
+        return self
+
+    def remove(self) -> None:
+        for name in self.LOGGERS:
+            logging.getLogger(name).removeFilter(self)
+
+
+def _submit_error_text(exc: BaseException) -> str:
+    """The useful part of a dask-jobqueue submission error: the command's stderr."""
+    text = str(exc)
+    if "stderr:" in text:
+        err = text.split("stderr:", 1)[1].strip()
+        cmd = text.split("Command:", 1)[1].split("stdout:", 1)[0].strip() if "Command:" in text else ""
+        return f"{err or '(no stderr)'} (exit status of `{cmd.split(' ')[0] or 'sbatch'}` non-zero)"
+    return f"{type(exc).__name__}: {text}"
+
+
+def _squeue_states(job_ids: List[str]) -> str:
+    import subprocess
+
+    if not job_ids:
+        return ""
+    try:
+        r = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T %r"], capture_output=True,
+                           text=True, timeout=10)
+        lines = [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]
+        return "; ".join(lines) if lines else "squeue lists none of them (finished or failed: see their logs)"
+    except Exception as exc:
+        return f"squeue failed: {exc}"
+
+
+def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
+    """Submit ``cluster.n_workers`` SLURM jobs and wait until one worker has joined.
+
+    ClusterStartError, with one message, when ``sbatch`` is missing or refuses the jobs, or
+    when no worker joined within ``cluster.slurm.wait_s`` (the jobs are then cancelled).
+    Returns ``(cluster, client, catcher)``."""
+    import shutil
+
+    from distributed import Client
+
+    s = dict(cfg.get("slurm") or {})
+    wait_s = float(s.get("wait_s") or 900)
+    if shutil.which("sbatch") is None:
+        raise ClusterStartError("cluster=slurm: `sbatch` is not on PATH: no SLURM here (run the sweep on "
+                                "a login node of the cluster, or use cluster=local or cluster=address)")
+    catcher = _SubmitErrors().install()
+    cluster = client = None
+    try:
+        cluster = slurm_cluster(cfg, task_env(cfg))
+        n = int(cfg.get("n_workers") or 1)
+        cluster.scale(jobs=n)
+        client = Client(cluster)
+        t0 = time.monotonic()
+        while True:
+            if client.nthreads():
+                if catcher.errors:
+                    log(f"cluster=slurm: some worker jobs could not be submitted: {catcher.errors[0]}")
+                return cluster, client, catcher
+            if catcher.errors:
+                raise ClusterStartError(f"cluster=slurm: the batch system refused the worker jobs: "
+                                        f"{catcher.errors[0]}")
+            if time.monotonic() - t0 > wait_s:
+                ids = [str(j.job_id) for j in cluster.workers.values() if getattr(j, "job_id", None)]
+                raise ClusterStartError(
+                    f"cluster=slurm: no worker joined within cluster.slurm.wait_s={wait_s:g} s "
+                    f"({len(ids)} of {n} jobs submitted{': ' + ', '.join(ids) if ids else ''}; "
+                    f"{_squeue_states(ids) or 'none queued'}); they were cancelled. Raise "
+                    "cluster.slurm.wait_s for a busy queue, or check cluster.slurm (queue, account, "
+                    "memory, walltime) and the job logs (cluster.slurm.log_directory)")
+            time.sleep(0.5)
+    except BaseException:
+        for obj in (client, cluster):
+            try:
+                if obj is not None:
+                    obj.close(timeout=20)
+            except Exception:
+                pass
+        catcher.remove()
+        raise
+
+
 def _shell_quote(v: str) -> str:
     import shlex
 
@@ -498,6 +611,7 @@ class Executor:
         self.log = log or (lambda s: None)
         self._slots = 1
         self._slots_t = 0.0
+        self._catcher: Optional[_SubmitErrors] = None
 
     def __enter__(self) -> "Executor":
         from distributed import Client
@@ -508,11 +622,13 @@ class Executor:
                 self.cluster = local_cluster(self.cfg)
                 self.client = Client(self.cluster)
             elif kind == "address":
-                self.client = Client(self.cfg["address"], timeout="30s")
+                try:
+                    self.client = Client(self.cfg["address"], timeout="30s")
+                except OSError as exc:
+                    raise ClusterStartError(f"cluster=address: cannot reach the scheduler at "
+                                            f"{self.cfg['address']} ({exc})") from None
             else:
-                self.cluster = slurm_cluster(self.cfg, task_env(self.cfg))
-                self.cluster.scale(jobs=int(self.cfg.get("n_workers") or 1))
-                self.client = Client(self.cluster)
+                self.cluster, self.client, self._catcher = start_slurm(self.cfg, self.log)
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -531,6 +647,9 @@ class Executor:
             except Exception:
                 pass
             self.cluster = None
+        if self._catcher is not None:
+            self._catcher.remove()
+            self._catcher = None
 
     def slots(self) -> int:
         """Runs that may be in flight: one per worker (re-read every 2 s)."""
