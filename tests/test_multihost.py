@@ -220,13 +220,18 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     assert client.poll() is None, (tmp_path / "client.log").read_text()
     # the runs in flight on host wb, then SIGKILL of every process of wb (nanny, worker,
     # fork server, run process) at once
-    watch = subprocess.run(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", WATCH, sched,
-                            hosts.addr("wb")], env=env, capture_output=True, text=True, timeout=300)
-    assert watch.returncode == 0 and watch.stdout.strip(), watch.stderr
-    in_flight = {k.split("-")[1] for k in json.loads(watch.stdout.strip().splitlines()[-1])}
-    done_before = set(_done(store))
-    killed = hosts.kill_host("wb")
-    t_kill = time.time() - t0
+    watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", WATCH, sched,
+                              hosts.addr("wb")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = watch.stdout.readline()            # the watcher gives up after 240 s
+        killed = hosts.kill_host("wb")            # at once, while wb computes those runs
+        t_kill = time.time() - t0
+        done_before = set(_done(store))
+        assert line.strip(), watch.communicate(timeout=60)[1]
+    finally:
+        watch.kill()
+        watch.wait(30)
+    in_flight = {k.split("-")[1] for k in json.loads(line)} - done_before
     assert len(killed) >= 3 and not hosts.pids("wb")          # nanny, worker, its run processes
     rc = client.wait(300)
     out = (tmp_path / "client.log").read_text()
@@ -244,7 +249,7 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     assert stored == 6, summary
     duplicated = stored - len(set(run_ids))
     # the runs of the dead host that were in flight were computed again, on host wa
-    assert in_flight and not (in_flight & done_before)
+    assert in_flight, f"wb's runs were stored before it was killed: {line}"
     wa = f"tcp://{hosts.addr('wa')}:"
     assert all(workers[run_ids.index(r)].startswith(wa) for r in in_flight), (in_flight, run_ids, workers)
     by_host = {h: sum(w.startswith(f"tcp://{hosts.addr(h)}:") for w in workers) for h in ("wa", "wb")}
