@@ -30,7 +30,7 @@ with the reason "memory limit ...", not retried; the worker lives on and takes t
 Memory limit
 ------------
 ``cluster.memory_limit`` bounds the resident memory (RSS) of each run's process (with its
-children), where the simulation lives, not that of the Dask worker (which Dask's own memory
+children, re-listed every 5 s), where the simulation lives, not that of the Dask worker (which Dask's own memory
 monitor watches and which stays ~100 MB).  The worker thread that waits for the run samples
 it every ``MEMORY_POLL_S`` and kills the run process when it is over, so a run can exceed
 the limit by what it allocates in that time.  Values: ``auto`` (the Dask worker's own memory
@@ -159,13 +159,22 @@ def _worker_memory_limit() -> Optional[int]:
         return None
 
 
-def _tree_rss(pid: int) -> int:
-    """Resident bytes of a process and its descendants (0 if it is gone)."""
+def _children(pid: int) -> List[Any]:
+    """The descendants of a process (psutil scans every process: done every few seconds only)."""
     import psutil
 
     try:
-        p = psutil.Process(pid)
-        procs = [p] + p.children(recursive=True)
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.Error:
+        return []
+
+
+def _tree_rss(pid: int, children: Optional[List[Any]] = None) -> int:
+    """Resident bytes of a process and of ``children`` (0 if it is gone)."""
+    import psutil
+
+    try:
+        procs = [psutil.Process(pid)] + list(children or [])
     except psutil.Error:
         return 0
     total = 0
@@ -274,9 +283,13 @@ def _wait(conn: Any, proc: Any, timeout: Optional[float],
     come, memory when the child's resident memory goes over ``memory_limit`` bytes."""
     t0 = time.monotonic()
     poll_s = MEMORY_POLL_S if memory_limit else 0.5
+    kids: List[Any] = []
+    kids_t = -1e9
     while True:
         if memory_limit:
-            rss = _tree_rss(proc.pid)
+            if time.monotonic() - kids_t > 5.0:
+                kids, kids_t = _children(proc.pid), time.monotonic()
+            rss = _tree_rss(proc.pid, kids)
             if rss > memory_limit:
                 proc.kill()
                 proc.join(10)
