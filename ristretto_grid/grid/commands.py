@@ -171,6 +171,7 @@ def _interrupted_text(path: Any, ids: set) -> str:
 
 
 def sweep_main(args: argparse.Namespace) -> int:
+    from .executor import ClusterStartError
     from .sweeper import Sweep
 
     progress = not getattr(args, "no_progress", False) and sys.stderr.isatty()
@@ -202,6 +203,9 @@ def sweep_main(args: argparse.Namespace) -> int:
         _quiet_shutdown()
         print(_interrupted_text(sw.store_path, ids), file=sys.stderr)
         return 130
+    except ClusterStartError as exc:      # the cluster never gave a worker: nothing computed
+        print(f"ristretto-grid: {exc}", file=sys.stderr)
+        return 4
     finally:
         signal.signal(signal.SIGTERM, old)
     from .store import _str_list, open_store

@@ -24,7 +24,20 @@ A task is a :class:`Task` and comes back as a :class:`TaskResult` (dataclasses, 
 Outcomes of a task (``TaskResult.outcome``): ``returned`` (a record; its own status may be
 ok/diverged/failed), ``raised`` (the runner raised: stored failed, not retried),
 ``crashed`` (the child process died, e.g. ``os._exit`` or a segfault: retried by the
-client up to ``cluster.max_attempts``), ``timeout`` (``cluster.run_timeout_s`` exceeded).
+client up to ``cluster.max_attempts``), ``timeout`` (``cluster.run_timeout_s`` exceeded),
+``memory`` (the run process went over ``cluster.memory_limit`` and was killed: stored failed
+with the reason "memory limit ...", not retried; the worker lives on and takes the next run).
+
+Memory limit
+------------
+``cluster.memory_limit`` bounds the resident memory (RSS) of each run's process (with its
+children, re-listed every 5 s), where the simulation lives, not that of the Dask worker (which Dask's own memory
+monitor watches and which stays ~100 MB).  The worker thread that waits for the run samples
+it every ``MEMORY_POLL_S`` and kills the run process when it is over, so a run can exceed
+the limit by what it allocates in that time.  Values: ``auto`` (the Dask worker's own memory
+limit: ``dask worker --memory-limit``, by default the host's memory divided by its workers;
+``cluster.slurm.memory`` for SLURM jobs), a size (``2GB``, ``1500MiB``, bytes), a fraction
+of the host's memory (``0.25``), or ``none``.  It does not apply with ``isolation=none``.
 
 Clusters (``cluster.kind``): ``local`` (an embedded LocalCluster with one single-threaded
 worker process per core), ``address`` (join a running scheduler), ``slurm``
@@ -40,6 +53,7 @@ import socket
 import threading
 import time
 import traceback
+import dataclasses
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional
@@ -48,11 +62,17 @@ from ..config import ConfigError
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
+MEMORY_POLL_S = 0.2        # how often a run's resident memory is sampled (when limited)
+
+
+class ClusterStartError(RuntimeError):
+    """The cluster never gave the sweep a worker (no ``sbatch``, jobs refused or never
+    started within ``cluster.slurm.wait_s``, scheduler unreachable): the CLI exits 4."""
 
 log = logging.getLogger(__name__)
 
 #: What can become of a task (see the module docstring).
-OUTCOMES = ("returned", "raised", "crashed", "timeout")
+OUTCOMES = ("returned", "raised", "crashed", "timeout", "memory")
 
 
 # --------------------------------------------------------------------------- tasks and results
@@ -67,6 +87,8 @@ class Task:
     env: Dict[str, str] = field(default_factory=dict)    # environment variables set for the run
     isolation: str = "forkserver"               # forkserver | spawn | none (cluster.isolation)
     timeout_s: Optional[float] = None           # cluster.run_timeout_s (runs only)
+    memory_limit: Optional[str] = None          # cluster.memory_limit (runs only): auto | size | fraction | none
+    memory_limit_bytes: Optional[int] = None    # resolved on the worker (parse_memory_limit)
     preload: List[str] = field(default_factory=list)     # modules the fork server imports once
 
 
@@ -128,6 +150,87 @@ def task_env(cluster: Mapping[str, Any]) -> Dict[str, str]:
     elif "RISTRETTO_CACHE" not in env and cluster.get("kind", "local") == "local":
         env["RISTRETTO_CACHE"] = str(Path.home() / ".cache" / "ristretto_grid")
     return env
+
+
+def _total_memory() -> int:
+    import psutil
+
+    return int(psutil.virtual_memory().total)
+
+
+def parse_memory_limit(value: Any, worker_limit: Optional[int] = None) -> Optional[int]:
+    """``cluster.memory_limit`` -> bytes, or None for no limit (ValueError if it does not parse).
+
+    ``auto``: ``worker_limit`` (the Dask worker's memory limit) when known, else none;
+    ``none``/``null``/0: none; a float in (0, 1]: that fraction of this host's memory;
+    an integer: bytes; a string with a unit: ``dask.utils.parse_bytes`` (``2GB``, ``512MiB``)."""
+    if value is None or value is False:
+        return None
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("", "none", "null", "0"):
+            return None
+        if v == "auto":
+            return int(worker_limit) if worker_limit else None
+        try:
+            value = float(v)
+        except ValueError:
+            from dask.utils import parse_bytes
+
+            n = int(parse_bytes(value))
+            if n <= 0:
+                raise ValueError(f"memory limit {value!r} must be > 0")
+            return n
+    f = float(value)
+    if f < 0:
+        raise ValueError(f"memory limit {value!r} must be >= 0")
+    if f == 0:
+        return None
+    if f <= 1:
+        return int(f * _total_memory())
+    return int(f)
+
+
+def _worker_memory_limit() -> Optional[int]:
+    try:
+        from distributed import get_worker
+
+        w = get_worker()
+        lim = getattr(getattr(w, "memory_manager", None), "memory_limit", None)
+        return int(lim) if lim else None
+    except Exception:
+        return None
+
+
+def _children(pid: int) -> List[Any]:
+    """The descendants of a process (psutil scans every process: done every few seconds only)."""
+    import psutil
+
+    try:
+        return psutil.Process(pid).children(recursive=True)
+    except psutil.Error:
+        return []
+
+
+def _tree_rss(pid: int, children: Optional[List[Any]] = None) -> int:
+    """Resident bytes of a process and of ``children`` (0 if it is gone)."""
+    import psutil
+
+    try:
+        procs = [psutil.Process(pid)] + list(children or [])
+    except psutil.Error:
+        return 0
+    total = 0
+    for q in procs:
+        try:
+            total += q.memory_info().rss
+        except psutil.Error:
+            pass
+    return total
+
+
+def _fmt_mb(n: float) -> str:
+    return f"{n / 2**20:.0f} MiB"
 
 
 def _die_with_parent() -> None:
@@ -236,11 +339,26 @@ def _server_main(conn: Any) -> None:
         _send(conn, _call(task))
 
 
-def _wait(conn: Any, proc: Any, timeout: Optional[float]) -> TaskResult:
-    """Wait for the child's result with the GIL released; crashed/timeout when it does not come."""
+def _wait(conn: Any, proc: Any, timeout: Optional[float],
+          memory_limit: Optional[int] = None, memory_label: str = "") -> TaskResult:
+    """Wait for the child's result with the GIL released; crashed/timeout when it does not
+    come, memory when the child's resident memory goes over ``memory_limit`` bytes."""
     t0 = time.monotonic()
+    poll_s = MEMORY_POLL_S if memory_limit else 0.5
+    kids: List[Any] = []
+    kids_t = -1e9
     while True:
-        if conn.poll(0.5):            # a C wait: the worker's event loop keeps running
+        if memory_limit:
+            if time.monotonic() - kids_t > 5.0:
+                kids, kids_t = _children(proc.pid), time.monotonic()
+            rss = _tree_rss(proc.pid, kids)
+            if rss > memory_limit:
+                proc.kill()
+                proc.join(10)
+                return TaskResult("memory", error=f"memory limit: the run process used {_fmt_mb(rss)}, over "
+                                                  f"cluster.memory_limit={memory_label} ({_fmt_mb(memory_limit)}), "
+                                                  "and was killed")
+        if conn.poll(poll_s):         # a C wait: the worker's event loop keeps running
             try:
                 return conn.recv()
             except (EOFError, OSError):
@@ -347,7 +465,7 @@ class _RunServer:
             self.conn.send(task)
         except (OSError, EOFError):
             return TaskResult("crashed", error="run process died before the run started")
-        return _wait(self.conn, self.proc, task.timeout_s)
+        return _wait(self.conn, self.proc, task.timeout_s, task.memory_limit_bytes, str(task.memory_limit))
 
     def close(self) -> None:
         try:
@@ -381,7 +499,7 @@ def _run_on_server(task: Task) -> TaskResult:
                 _SERVERS.pop(key, None)
                 return TaskResult("raised", error=str(exc), traceback=traceback.format_exc(limit=10))
     result = srv.run(task)
-    if result.outcome in ("crashed", "timeout"):
+    if result.outcome in ("crashed", "timeout", "memory"):
         with _SERVERS_LOCK:
             _SERVERS.pop(key, None)
         srv.close()
@@ -398,7 +516,7 @@ def _run_in_child(task: Task) -> TaskResult:
     proc.start()
     send.close()
     try:
-        result = _wait(recv, proc, task.timeout_s)
+        result = _wait(recv, proc, task.timeout_s, task.memory_limit_bytes, str(task.memory_limit))
     finally:
         recv.close()
     proc.join(30)
@@ -426,6 +544,9 @@ def execute(task: Task) -> TaskResult:
     start_iso, t0 = now_iso(), time.time()
     worker = _worker_address()
     isolation = task.isolation or "forkserver"
+    if task.kind == "run" and isolation != "none":
+        task = dataclasses.replace(task, memory_limit_bytes=parse_memory_limit(task.memory_limit,
+                                                                               _worker_memory_limit()))
     if isolation == "none":
         result = _call(task)
     elif isolation == "spawn":
@@ -452,6 +573,14 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
         raise ConfigError("cluster.max_attempts must be >= 1")
     if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
         raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
+    wait_s = (cluster.get("slurm") or {}).get("wait_s")
+    if kind == "slurm" and wait_s is not None and float(wait_s) <= 0:
+        raise ConfigError("cluster.slurm.wait_s must be > 0 s")
+    try:
+        parse_memory_limit(cluster.get("memory_limit"))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"cluster.memory_limit={cluster.get('memory_limit')!r}: a size (2GB, 512MiB), a "
+                          f"fraction of the host's memory (0.25), auto or none ({exc})") from None
     if ":" not in str(cluster.get("runner", "")):
         raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
 
@@ -502,7 +631,7 @@ def local_cluster(cluster: Mapping[str, Any]):
                           "distributed.worker.daemon": False}):
         with _SigintHeld() as held:
             lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                              memory_limit=cluster.get("memory_limit") or "auto",
+                              memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
                               dashboard_address=cluster.get("dashboard_address") or ":0",
                               silence_logs=logging.ERROR)
     if held.interrupted:
@@ -555,6 +684,116 @@ def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] =
     return SLURMCluster(**kwargs)
 
 
+class _SubmitErrors(logging.Filter):
+    """Catches what dask-jobqueue logs when a job submission fails.
+
+    ``SpecCluster`` submits jobs in background tasks: a failing ``sbatch`` is logged (by
+    tornado, and again by asyncio as "Task exception was never retrieved") with its
+    traceback, once per attempt, for ever.  Installed on those loggers, this keeps the
+    errors (for one clear message) and drops the records after the first of each kind."""
+
+    LOGGERS = ("tornado.application", "asyncio", "distributed.deploy.spec")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.errors: List[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:
+            return True
+        if "_correct_state" not in text and "sbatch" not in text:
+            return True
+        exc = record.exc_info[1] if record.exc_info else None
+        self.errors.append(_submit_error_text(exc) if exc is not None else text.splitlines()[0])
+        return False
+
+    def install(self) -> "_SubmitErrors":
+        for name in self.LOGGERS:
+            logging.getLogger(name).addFilter(self)
+        return self
+
+    def remove(self) -> None:
+        for name in self.LOGGERS:
+            logging.getLogger(name).removeFilter(self)
+
+
+def _submit_error_text(exc: BaseException) -> str:
+    """The useful part of a dask-jobqueue submission error: the command's stderr."""
+    text = str(exc)
+    if "stderr:" in text:
+        err = text.split("stderr:", 1)[1].strip()
+        cmd = text.split("Command:", 1)[1].split("stdout:", 1)[0].strip() if "Command:" in text else ""
+        return f"{err or '(no stderr)'} (exit status of `{cmd.split(' ')[0] or 'sbatch'}` non-zero)"
+    return f"{type(exc).__name__}: {text}"
+
+
+def _squeue_states(job_ids: List[str]) -> str:
+    import subprocess
+
+    if not job_ids:
+        return ""
+    try:
+        r = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T %r"], capture_output=True,
+                           text=True, timeout=10)
+        lines = [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]
+        return "; ".join(lines) if lines else "squeue lists none of them (finished or failed: see their logs)"
+    except Exception as exc:
+        return f"squeue failed: {exc}"
+
+
+def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
+    """Submit ``cluster.n_workers`` SLURM jobs and wait until one worker has joined.
+
+    ClusterStartError, with one message, when ``sbatch`` is missing or refuses the jobs, or
+    when no worker joined within ``cluster.slurm.wait_s`` (the jobs are then cancelled).
+    Returns ``(cluster, client, catcher)``."""
+    import shutil
+
+    from distributed import Client
+
+    s = dict(cfg.get("slurm") or {})
+    wait_s = float(s.get("wait_s") or 900)
+    if shutil.which("sbatch") is None:
+        raise ClusterStartError("cluster=slurm: `sbatch` is not on PATH: no SLURM here (run the sweep on "
+                                "a login node of the cluster, or use cluster=local or cluster=address)")
+    catcher = _SubmitErrors().install()
+    cluster = client = None
+    try:
+        cluster = slurm_cluster(cfg, task_env(cfg))
+        n = int(cfg.get("n_workers") or 1)
+        cluster.scale(jobs=n)
+        client = Client(cluster)
+        t0 = time.monotonic()
+        while True:
+            if client.nthreads():
+                if catcher.errors:
+                    log(f"cluster=slurm: some worker jobs could not be submitted: {catcher.errors[0]}")
+                return cluster, client, catcher
+            if catcher.errors:
+                raise ClusterStartError(f"cluster=slurm: the batch system refused the worker jobs: "
+                                        f"{catcher.errors[0]}")
+            if time.monotonic() - t0 > wait_s:
+                ids = [str(j.job_id) for j in cluster.workers.values() if getattr(j, "job_id", None)]
+                raise ClusterStartError(
+                    f"cluster=slurm: no worker joined within cluster.slurm.wait_s={wait_s:g} s "
+                    f"({len(ids)} of {n} jobs submitted{': ' + ', '.join(ids) if ids else ''}; "
+                    f"{_squeue_states(ids) or 'none queued'}); they were cancelled. Raise "
+                    "cluster.slurm.wait_s for a busy queue, or check cluster.slurm (queue, account, "
+                    "memory, walltime) and the job logs (cluster.slurm.log_directory)")
+            time.sleep(0.5)
+    except BaseException:
+        for obj in (client, cluster):
+            try:
+                if obj is not None:
+                    obj.close(timeout=20)
+            except Exception:
+                pass
+        catcher.remove()
+        raise
+
+
 def _shell_quote(v: str) -> str:
     import shlex
 
@@ -573,6 +812,7 @@ class Executor:
         self.log = log or (lambda s: None)
         self._slots = 1
         self._slots_t = 0.0
+        self._catcher: Optional[_SubmitErrors] = None
 
     def __enter__(self) -> "Executor":
         from distributed import Client
@@ -583,11 +823,13 @@ class Executor:
                 self.cluster = local_cluster(self.cfg)
                 self.client = Client(self.cluster)
             elif kind == "address":
-                self.client = Client(self.cfg["address"], timeout="30s")
+                try:
+                    self.client = Client(self.cfg["address"], timeout="30s")
+                except OSError as exc:
+                    raise ClusterStartError(f"cluster=address: cannot reach the scheduler at "
+                                            f"{self.cfg['address']} ({exc})") from None
             else:
-                self.cluster = slurm_cluster(self.cfg, task_env(self.cfg))
-                self.cluster.scale(jobs=int(self.cfg.get("n_workers") or 1))
-                self.client = Client(self.cluster)
+                self.cluster, self.client, self._catcher = start_slurm(self.cfg, self.log)
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -609,6 +851,9 @@ class Executor:
             except Exception as exc:
                 log.warning("closing the Dask cluster: %s: %s", type(exc).__name__, exc)
             self.cluster = None
+        if self._catcher is not None:
+            self._catcher.remove()
+            self._catcher = None
 
     def slots(self) -> int:
         """Runs that may be in flight: one per worker (re-read every 2 s)."""

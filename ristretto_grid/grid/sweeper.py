@@ -167,6 +167,7 @@ class Sweep:
         return Task(kind=kind, function=function, config=point.config, run_id=point.run_id,
                     attempt=attempt, env=dict(env), isolation=c["isolation"],
                     timeout_s=c.get("run_timeout_s") if kind == "run" else None,
+                    memory_limit=c.get("memory_limit") if kind == "run" else None,
                     preload=["ristretto_grid.grid.executor", runner_module])
 
     def _record_of(self, store: Store, point: Point, res: TaskResult, attempt: int):
@@ -176,7 +177,7 @@ class Sweep:
             if why is None:
                 return res.record
             return _failed_record(rrec.STATUS_FAILED, f"invalid record: {why}", wl)
-        if res.outcome == "raised":
+        if res.outcome in ("raised", "memory"):     # deterministic: not retried
             return _failed_record(rrec.STATUS_FAILED, res.error, wl)
         if res.outcome == "timeout":   # not retried: the same run would time out again
             return _failed_record(rrec.STATUS_FAILED, res.error + "; not retried (sweep --retry-failed "
