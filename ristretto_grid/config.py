@@ -456,9 +456,28 @@ def schema_keys() -> List[str]:
     return list(_schema_keys())
 
 
+def _dataclass_leaves(cls: Any, prefix: str = "") -> List[str]:
+    """Dotted leaf keys of a schema dataclass, descending into (Optional) dataclass fields
+    whose default is None (``atmosphere.wind_reference.heights_m``)."""
+    import dataclasses
+    import typing
+
+    out: List[str] = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        args = [a for a in typing.get_args(t) if a is not type(None)] if typing.get_origin(t) is typing.Union else [t]
+        sub = next((a for a in args if dataclasses.is_dataclass(a)), None)
+        if sub is not None:
+            out += _dataclass_leaves(sub, f"{prefix}{f.name}.")
+        else:
+            out.append(prefix + f.name)
+    return out
+
+
 @functools.lru_cache(maxsize=1)
 def _schema_keys() -> tuple:
-    leaves = flatten(OmegaConf.to_container(OmegaConf.structured(RunConfig)))
+    leaves = list(flatten(OmegaConf.to_container(OmegaConf.structured(RunConfig)))) + _dataclass_leaves(RunConfig)
     keys = set(leaves)
     for k in leaves:
         parts = k.split(".")
