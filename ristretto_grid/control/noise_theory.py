@@ -218,9 +218,9 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
         var[lo:hi] = meas_b * g_b
         out.update({"meas_bwfs_m2": meas_b, "photons_bwfs": det_b.n_photons, "noise_gain_bwfs": g_b,
                     "bwfs_modes": slice(lo, hi)})
-    if getattr(inst, "has_lodm", False) and getattr(inst, "n_offload", 0):
+    if inst.offload is not None and inst.offload.n_modes:
         # the offloaded modes: the HODM -> LODM offload is a second integrator (perfect LODM fit)
-        n_off = int(inst.n_offload)
+        n_off = int(inst.offload.n_modes)
         every = max(1, int(round(float(x.rate_hz) / float(x.offload_rate_hz))))
         rise = float(c.dm.lodm_rise_time_s)
         g_of = np.full(n_off, float(x.gain))
