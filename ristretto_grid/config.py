@@ -165,6 +165,19 @@ class XaoConfig:
     divergence_time_s: float = 0.01      # ... for longer than this
     rwfs: RWFSConfig = field(default_factory=RWFSConfig)
     bwfs: BWFSConfig = field(default_factory=BWFSConfig)
+    # ---- control laws (issue 12; control/modal_gains.py, control/predictor.py, fourier/control.py)
+    gain_mode: str = "fixed"             # fixed | optimized (per-mode gains from POL telemetry, Gendron & Lena 1994)
+    gain_update_s: float = 0.1           # optimized gains: re-optimised every this [s] ...
+    gain_window_s: float = 0.1           # ... on the latest this [s] of steady-state POL telemetry
+    gain_margin: float = 2.0             # optimized gains <= g_max(delay) / gain_margin (2 = 6 dB gain margin)
+    control_settle_s: float = 0.02       # steady loop for this [s] before telemetry is recorded
+    controller: str = "integrator"       # integrator | predictive (per-mode POL predictor, integrator fall-back)
+    predictor_order: int = 6             # AR order p of the per-mode d-step POL predictor
+    predictor_window_s: float = 0.1      # training window [s]
+    predictor_update_s: float = 0.05     # re-fit every this [s]
+    predictor_regularisation: float = 1e-6   # ridge, relative to the mean regressor power
+    predictor_guard_ratio: float = 1.2   # hand a mode back when its prediction error > this x the integrator's
+    predictor_guard_tau_s: float = 0.01  # time constant of the guard's running mean [s]
 
 
 @dataclass
@@ -422,6 +435,19 @@ def validate(cfg: Any) -> None:
     check("xao.bootstrap_s", x["bootstrap_s"] >= 0, "must be >= 0 s")
     check("xao.rwfs_min_optical_gain", 0 <= x["rwfs_min_optical_gain"] < 2, "dimensionless, 0 (off) to < 2")
     check("xao.optical_gain", x["optical_gain"] in ("none", "convolutional"), "one of none, convolutional")
+    check("xao.gain_mode", x["gain_mode"] in ("fixed", "optimized"), "one of fixed, optimized")
+    check("xao.controller", x["controller"] in ("integrator", "predictive"), "one of integrator, predictive")
+    check("xao.gain_update_s", x["gain_update_s"] > 0, "must be > 0 s")
+    check("xao.gain_window_s", x["gain_window_s"] * x["rate_hz"] >= 32, "window must hold >= 32 frames")
+    check("xao.gain_margin", x["gain_margin"] >= 1, "gain margin factor must be >= 1 (1 = stability limit)")
+    check("xao.control_settle_s", x["control_settle_s"] >= 0, "must be >= 0 s")
+    check("xao.predictor_order", 1 <= x["predictor_order"] <= 64, "AR order 1..64")
+    check("xao.predictor_window_s", x["predictor_window_s"] * x["rate_hz"]
+          >= 3 * x["predictor_order"] + x["delay_frames"] + 16, "window too short for the predictor order")
+    check("xao.predictor_update_s", x["predictor_update_s"] > 0, "must be > 0 s")
+    check("xao.predictor_regularisation", x["predictor_regularisation"] >= 0, "must be >= 0")
+    check("xao.predictor_guard_ratio", x["predictor_guard_ratio"] > 0, "must be > 0")
+    check("xao.predictor_guard_tau_s", x["predictor_guard_tau_s"] > 0, "must be > 0 s")
     b = x["bwfs"]
     check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= f["n_modes"],
           "B-WFS modes must lie within 1..fidelity.n_modes")

@@ -1,0 +1,361 @@
+"""Optimized modal gains of the integrator (Gendron & Lena 1994), from pseudo-open-loop telemetry.
+
+Loop convention (as :mod:`ristretto_grid.control.loop`): one frame = one sample at ``rate_hz``;
+the modal state ``a_k = (1 - leak) a_{k-1} + g m_k`` computed from the measurement of frame k
+acts from frame ``k + d`` (``d = delay_frames >= 1``): ``applied_k = a_{k-d}`` and the
+measured residual is ``m_k = phi_k - applied_k + n_k``. With ``z = exp(2 pi i f / rate)``:
+
+    C(z) = g / (1 - (1 - leak) z^-1)                       (integrator)
+    E(z) = 1 / (1 + C(z) z^-d)                            (rejection: residual / turbulence)
+    H(z) = 1 - E(z) = C z^-d / (1 + C z^-d)               (noise -> correction)
+
+(identical to :class:`ristretto_grid.fourier.terms.Controller`). The true residual is
+``E phi - H n``, so for a turbulence PSD ``S(f)`` and white measurement noise of variance
+``sigma^2`` per frame the residual variance of a mode is
+
+    sigma_res^2(g) = int_0^{rate/2} |E(f, g)|^2 S(f) df + sigma^2 <|H|^2>(g),
+
+``<|H|^2>`` the noise gain (sum of the squared impulse response of H, exact here, not a grid
+sum). Stability: the poles are the roots of ``z^d - (1 - leak) z^(d-1) + g``; without leak the
+loop is stable for ``0 < g < g_max(d) = 2 sin(pi / (2 (2d - 1)))`` (2 at d = 1, 1 at d = 2,
+0.618 at d = 3; :func:`max_stable_gain` computes it numerically and the tests check the closed
+form).
+
+Estimation from telemetry
+-------------------------
+The pseudo-open-loop (POL) signal ``pol_k = m_k + applied_k = phi_k + n_k`` is the turbulence
+plus the white measurement noise, whatever the loop did. Per mode:
+
+1. one-sided Welch PSD of the POL (Hann window, ``nperseg = min(256, T // 2)`` frames, 50 %
+   overlap, mean removed per segment);
+2. the noise level is the mean of the PSD over the top ``noise_band`` of the band (default the
+   upper 30 % below Nyquist, where the turbulence of every controlled mode has fallen by orders
+   of magnitude at >= 1 kHz frame rates): ``N0`` [m^2/Hz], ``sigma^2 = N0 rate / 2``;
+3. ``S(f) = max(PSD(f) - N0, 0)``;
+4. the gain minimising ``sigma_res^2(g)`` over a geometric grid of ``n_grid`` gains from
+   ``1e-3 g_cap`` to ``g_cap = g_max(d, leak) / gain_margin`` (``gain_margin = 2`` is the
+   classical 6 dB gain margin; at d = 1 the cap is the fixed default 1.0, at d = 2 it is 0.5
+   against the fixed 0.4).
+
+The grid search is one (n_modes, n_freq) x (n_freq, n_grid) product: ~ms for 1200 modes.
+
+Public API
+----------
+``max_stable_gain(delay_frames, leak=0)``                   -> float
+``rejection(f_over_rate, gain, delay_frames, leak=0)``      -> complex E (broadcast)
+``noise_gain(gain, delay_frames, leak=0)``                  -> <|H|^2>
+``pol_psd(pol_m, rate_hz)``                                 -> (f_hz, psd (n_modes, n_f))
+``noise_from_plateau(f_hz, psd, rate_hz)``                  -> N0 per mode [m^2/Hz]
+``residual_variance(f_hz, psd_turb, noise_var, gains, ...)`` -> (n_modes, n_gains)
+``optimize_gains(pol_m, rate_hz, delay_frames, ...)``       -> :class:`GainOptimization`
+``GainOptimizer``                                           the per-loop object: telemetry + update schedule
+``OptimizedGainController(ModalIntegrator)``                 the controller of ``xao.gain_mode=optimized``
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from .controllers import ModalIntegrator
+from .telemetry import PolTelemetry
+
+
+# ------------------------------------------------------------------ loop transfer functions
+def _poly(gain: float, delay_frames: int, leak: float) -> np.ndarray:
+    d = int(delay_frames)
+    p = np.zeros(d + 1)
+    p[0] = 1.0
+    p[1] -= (1.0 - leak)
+    p[d] += gain
+    return p
+
+
+def is_stable(gain: float, delay_frames: int, leak: float = 0.0) -> bool:
+    """All closed-loop poles (roots of ``z^d - (1-leak) z^(d-1) + g``) strictly inside |z| = 1."""
+    if gain <= 0:
+        return gain == 0 and leak > 0
+    return bool(np.max(np.abs(np.roots(_poly(gain, delay_frames, leak)))) < 1.0 - 1e-12)
+
+
+@lru_cache(maxsize=64)
+def max_stable_gain(delay_frames: int, leak: float = 0.0) -> float:
+    """Largest integrator gain with a stable loop for a ``delay_frames`` delay (bisection on
+    the pole radius, 1e-10 absolute); ``2 sin(pi / (2 (2d - 1)))`` without leak."""
+    d = int(delay_frames)
+    if d < 1:
+        raise ValueError(f"delay_frames={delay_frames}: must be >= 1")
+    lo, hi = 0.0, 2.0 + 2.0 * leak + 1e-9
+    while is_stable(hi, d, leak):     # pragma: no cover - only for large leaks
+        hi *= 2
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if is_stable(mid, d, leak):
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-10:
+            break
+    return lo
+
+
+def rejection(f_over_rate: Any, gain: Any, delay_frames: int, leak: float = 0.0) -> np.ndarray:
+    """Rejection ``E = (1 - (1-leak) z^-1) / (1 - (1-leak) z^-1 + g z^-d)``, ``z = exp(2 pi i f/rate)``.
+
+    ``f_over_rate`` and ``gain`` broadcast against each other.
+    """
+    x = np.asarray(f_over_rate, dtype=float)
+    g = np.asarray(gain, dtype=float)
+    zinv = np.exp(-2j * np.pi * x)
+    num = 1.0 - (1.0 - leak) * zinv
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / (num + g * zinv ** int(delay_frames))
+
+
+def noise_gain(gain: float, delay_frames: int, leak: float = 0.0) -> float:
+    """``<|H|^2>`` = sum of the squared impulse response of ``H`` (inf for an unstable loop).
+
+    Exact: ``D^2 + C W C^T`` with ``W`` the solution of the discrete Lyapunov equation
+    ``W = A W A^T + B B^T`` of a state-space form of ``H`` (``g/(2-g)`` at d = 1 without leak).
+    """
+    from scipy import linalg
+
+    if gain <= 0:
+        return 0.0
+    if not is_stable(gain, delay_frames, leak):
+        return float("inf")
+    d = int(delay_frames)
+    a = _poly(gain, d, leak)                 # 1 + a_1 z^-1 + ... + a_d z^-d
+    A = np.zeros((d, d))                     # controllable canonical form, strictly proper H
+    A[0] = -a[1:]
+    A[1:, :-1] = np.eye(d - 1)
+    B = np.zeros((d, 1))
+    B[0, 0] = 1.0
+    C = np.zeros((1, d))
+    C[0, d - 1] = gain
+    W = linalg.solve_discrete_lyapunov(A, B @ B.T)
+    return float((C @ W @ C.T)[0, 0])
+
+
+def gain_grid(delay_frames: int, leak: float = 0.0, gain_margin: float = 2.0, n_grid: int = 96,
+              min_fraction: float = 1e-3) -> np.ndarray:
+    """Geometric grid of candidate gains from ``min_fraction g_cap`` to ``g_cap = g_max / gain_margin``."""
+    if gain_margin < 1.0:
+        raise ValueError(f"gain_margin={gain_margin}: must be >= 1 (1 = at the stability limit)")
+    g_cap = max_stable_gain(int(delay_frames), float(leak)) / float(gain_margin)
+    if gain_margin == 1.0:
+        g_cap *= 1.0 - 1e-6
+    return np.geomspace(min_fraction * g_cap, g_cap, int(n_grid))
+
+
+@lru_cache(maxsize=64)
+def _noise_gains(delay_frames: int, leak: float, grid: Tuple[float, ...]) -> np.ndarray:
+    return np.array([noise_gain(g, delay_frames, leak) for g in grid])
+
+
+# ------------------------------------------------------------------ telemetry -> PSD -> gains
+def pol_psd(pol_m: np.ndarray, rate_hz: float, nperseg: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """One-sided Welch PSD [m^2/Hz] of the POL series ``pol_m`` (n_frames, n_modes).
+
+    Returns ``(f_hz (n_f,), psd (n_modes, n_f))``; Hann window, 50 % overlap, mean removed per
+    segment (the same numbers as ``scipy.signal.welch(..., detrend="constant")``, ~5x faster
+    on (400, 1200) telemetry).
+    """
+    x = np.asarray(pol_m, dtype=float)
+    if x.ndim != 2:
+        raise ValueError(f"pol_m of shape {x.shape}: expected (n_frames, n_modes)")
+    t = x.shape[0]
+    if t < 16:
+        raise ValueError(f"{t} frames of telemetry: at least 16 needed for a PSD")
+    nps = int(nperseg or min(256, t // 2))
+    step = nps - nps // 2
+    n_seg = (t - nps) // step + 1
+    win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(nps) / nps)      # periodic Hann (scipy's)
+    xt = np.ascontiguousarray(x.T)                                   # (M, T)
+    segs = np.lib.stride_tricks.sliding_window_view(xt, nps, axis=1)[:, ::step][:, :n_seg]   # (M, S, nps)
+    segs = segs - segs.mean(axis=2, keepdims=True)
+    spec = np.fft.rfft(segs * win, axis=2)
+    p = np.mean(spec.real ** 2 + spec.imag ** 2, axis=1) / (float(rate_hz) * np.sum(win ** 2))
+    p[:, 1:] *= 2.0
+    if nps % 2 == 0:
+        p[:, -1] *= 0.5
+    return np.fft.rfftfreq(nps, 1.0 / float(rate_hz)), p
+
+
+def noise_from_plateau(f_hz: np.ndarray, psd: np.ndarray, rate_hz: float, noise_band: float = 0.3) -> np.ndarray:
+    """White-noise level ``N0`` [m^2/Hz] per mode: mean of the one-sided PSD over
+    ``(1 - noise_band) rate/2 <= f < rate/2`` (the Nyquist bin excluded). ``sigma^2 = N0 rate/2``."""
+    nyq = 0.5 * float(rate_hz)
+    sel = (f_hz >= (1.0 - noise_band) * nyq) & (f_hz < nyq * (1 - 1e-9))
+    if not np.any(sel):
+        raise ValueError("no frequency bin in the noise band: telemetry too short")
+    return np.mean(psd[:, sel], axis=1)
+
+
+def _trapezoid_weights(f_hz: np.ndarray) -> np.ndarray:
+    w = np.full(f_hz.size, f_hz[1] - f_hz[0])
+    w[0] *= 0.5
+    w[-1] *= 0.5
+    return w
+
+
+def residual_variance(f_hz: np.ndarray, psd_turb: np.ndarray, noise_var: np.ndarray, gains: np.ndarray,
+                      rate_hz: float, delay_frames: int, leak: float = 0.0) -> np.ndarray:
+    """``sigma_res^2`` [m^2] (n_modes, n_gains): servo from the turbulence PSD on the Welch grid
+    (trapezoid in f) plus ``noise_var x <|H|^2>`` (exact noise gain)."""
+    gains = np.asarray(gains, dtype=float)
+    e2 = np.abs(rejection(f_hz[:, None] / float(rate_hz), gains[None, :], delay_frames, leak)) ** 2   # (n_f, n_g)
+    servo = (psd_turb * _trapezoid_weights(f_hz)[None, :]) @ e2
+    ng = _noise_gains(int(delay_frames), float(leak), tuple(float(g) for g in gains))
+    return servo + np.asarray(noise_var, dtype=float)[:, None] * ng[None, :]
+
+
+@dataclass
+class GainOptimization:
+    """Result of one gain optimisation (per mode)."""
+
+    gains: np.ndarray              # (n_modes,) optimal gain within the bound
+    noise_var_m2: np.ndarray       # (n_modes,) measurement-noise variance per frame [m^2]
+    turb_var_m2: np.ndarray        # (n_modes,) turbulence (POL minus noise) variance [m^2]
+    residual_var_m2: np.ndarray    # (n_modes,) predicted residual variance at the optimal gain [m^2]
+    gain_cap: float                # the stability bound used (g_max / gain_margin)
+    f_hz: np.ndarray
+    psd_turb: np.ndarray           # (n_modes, n_f) [m^2/Hz]
+
+    def residual_at(self, gains: np.ndarray, rate_hz: float, delay_frames: int, leak: float = 0.0) -> np.ndarray:
+        """Predicted residual variance [m^2] per mode at other gains (n_modes,)."""
+        return residual_at_gains(self.f_hz, self.psd_turb, self.noise_var_m2, gains, rate_hz, delay_frames, leak)
+
+
+def residual_at_gains(f_hz: np.ndarray, psd_turb: np.ndarray, noise_var: np.ndarray, gains: Any,
+                      rate_hz: float, delay_frames: int, leak: float = 0.0) -> np.ndarray:
+    """``sigma_res^2`` [m^2] of each mode at its own gain ``gains`` (n_modes,) (or one scalar)."""
+    g = np.broadcast_to(np.asarray(gains, dtype=float), (psd_turb.shape[0],))
+    e2 = np.abs(rejection(f_hz[:, None] / float(rate_hz), g[None, :], delay_frames, leak)) ** 2
+    servo = np.einsum("mf,fm->m", psd_turb * _trapezoid_weights(f_hz)[None, :], e2)
+    uniq, inv = np.unique(g, return_inverse=True)
+    ng = np.array([noise_gain(float(v), delay_frames, leak) for v in uniq])[inv]
+    return servo + np.asarray(noise_var, dtype=float) * ng
+
+
+def pol_statistics(pol_m: np.ndarray, rate_hz: float, noise_band: float = 0.3,
+                   nperseg: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(f_hz, psd_turb (n_modes, n_f) [m^2/Hz], noise_var_m2 (n_modes,))`` of a POL series:
+    steps 1-3 of the module docstring."""
+    f, p = pol_psd(pol_m, rate_hz, nperseg)
+    n0 = noise_from_plateau(f, p, rate_hz, noise_band)
+    return f, np.maximum(p - n0[:, None], 0.0), n0 * 0.5 * float(rate_hz)
+
+
+def optimize_gains(pol_m: np.ndarray, rate_hz: float, delay_frames: int, leak: float = 0.0,
+                   gain_margin: float = 2.0, n_grid: int = 96, noise_band: float = 0.3,
+                   nperseg: Optional[int] = None) -> GainOptimization:
+    """Per-mode gains minimising the residual variance, from a POL series (n_frames, n_modes) [m].
+
+    See the module docstring for the estimator. Modes whose POL is identically zero get the
+    smallest gain of the grid.
+    """
+    f, turb, noise_var = pol_statistics(pol_m, rate_hz, noise_band, nperseg)
+    grid = gain_grid(delay_frames, leak, gain_margin, n_grid)
+    cost = residual_variance(f, turb, noise_var, grid, rate_hz, delay_frames, leak)
+    i = np.argmin(cost, axis=1)
+    return GainOptimization(gains=grid[i], noise_var_m2=noise_var, turb_var_m2=turb @ _trapezoid_weights(f),
+                            residual_var_m2=cost[np.arange(cost.shape[0]), i], gain_cap=float(grid[-1]),
+                            f_hz=f, psd_turb=turb)
+
+
+# ------------------------------------------------------------------ the loop's object
+class GainOptimizer:
+    """Buffers POL telemetry in steady state and re-optimises the gains every ``update_s``.
+
+    Used by :class:`OptimizedGainController` (and by the predictive controller's fallback
+    integrator). :meth:`observe` is called once per frame with the POL and the frame's
+    ``gain_scale`` / ``b_active``; it returns a :class:`GainOptimization` on the frames where
+    an update happened (else ``None``). First update: once the loop has been steady (every
+    ``gain_scale`` 0 or 1, same controlled modes, same ``b_active``) for ``settle_s`` plus a full
+    ``window_s`` of telemetry; then every ``update_s`` on the latest ``window_s``.
+    """
+
+    def __init__(self, n_modes: int, rate_hz: float, delay_frames: int, leak: float = 0.0,
+                 update_s: float = 0.1, window_s: float = 0.1, settle_s: float = 0.02, gain_margin: float = 2.0,
+                 n_grid: int = 96):
+        self.rate_hz = float(rate_hz)
+        self.delay_frames = int(delay_frames)
+        self.leak = float(leak)
+        self.gain_margin = float(gain_margin)
+        self.n_grid = int(n_grid)
+        self.update_frames = max(1, int(round(update_s * rate_hz)))
+        self.telemetry = PolTelemetry(n_modes, max(32, int(round(window_s * rate_hz))),
+                                      int(round(settle_s * rate_hz)))
+        self.last: Optional[GainOptimization] = None
+        self.n_updates = 0
+        self._countdown: Optional[int] = None
+
+    @property
+    def gain_cap(self) -> float:
+        return max_stable_gain(self.delay_frames, self.leak) / self.gain_margin
+
+    def reset(self) -> None:
+        self.telemetry.restart()
+        self._countdown = None
+
+    def observe(self, pol_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> Optional[GainOptimization]:
+        if self.telemetry.push(pol_m, gain_scale, b_active):
+            self._countdown = None               # telemetry restarted
+        if not self.telemetry.full:
+            return None
+        if self._countdown is None:
+            self._countdown = 0                  # first full window: update now
+        if self._countdown > 0:
+            self._countdown -= 1
+            return None
+        self._countdown = self.update_frames - 1
+        self.last = optimize_gains(self.telemetry.series(), self.rate_hz, self.delay_frames, self.leak,
+                                   self.gain_margin, self.n_grid)
+        self.n_updates += 1
+        return self.last
+
+
+class OptimizedGainController(ModalIntegrator):
+    """``xao.gain_mode=optimized``: today's integrator whose per-mode gains are re-optimised
+    from its own POL telemetry (:class:`GainOptimizer`). Before the B-WFS hand-over the update
+    writes ``gains`` on every mode; after it, ``gains_b`` on modes ``b_lo:b_hi`` and ``gains`` on
+    the others (each WFS keeps its own optimised gains). Modes with ``gain_scale = 0`` keep
+    their gains. The initial gains are the fixed ones."""
+
+    def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
+                 b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
+                 update_s: float = 0.1, window_s: float = 0.1, settle_s: float = 0.02, gain_margin: float = 2.0):
+        super().__init__(n_modes, delay_frames, gains, gains_b, b_range, leak)
+        self.optimizer = GainOptimizer(n_modes, rate_hz, delay_frames, leak, update_s, window_s, settle_s,
+                                       gain_margin)
+        self.fixed_gains = self.gains.copy()
+        self.fixed_gains_b = self.gains_b.copy()
+
+    def reset(self) -> None:
+        super().reset()
+        self.optimizer.reset()
+
+    def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
+        pol = measurement_m + self.applied_m()
+        res = self.optimizer.observe(pol, gain_scale, b_active)
+        if res is not None:
+            apply_optimized_gains(self, res.gains, gain_scale, b_active)
+        super().step(measurement_m, gain_scale, b_active)
+
+
+def apply_optimized_gains(ctrl: Any, new_gains: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
+    """Write per-mode ``new_gains`` into ``ctrl.gains`` / ``ctrl.gains_b`` (see
+    :class:`OptimizedGainController`)."""
+    on = np.asarray(gain_scale) > 0
+    lo, hi = ctrl.b_lo, ctrl.b_hi
+    if b_active and hi > lo:
+        sel_r = on.copy()
+        sel_r[lo:hi] = False
+        ctrl.gains[sel_r] = new_gains[sel_r]
+        sb = on[lo:hi]
+        ctrl.gains_b[sb] = new_gains[lo:hi][sb]
+    else:
+        ctrl.gains[on] = new_gains[on]

@@ -1,0 +1,264 @@
+"""Predictive modal control: a per-mode linear predictor of the pseudo-open-loop signal (issue 12).
+
+Estimator
+---------
+Per mode, a direct ``d``-step-ahead linear predictor of order ``p`` of the POL signal
+(``pol_k = measurement_m(k) + applied_m(k)``, turbulence + measurement noise; ``d`` =
+``delay_frames``, the command written at frame k acts during frame k + d):
+
+    pol_hat_{k+d} = sum_{j=0}^{p-1} w_j pol_{k-j}
+
+learned by ridge-regularised least squares on the latest ``window_s`` of POL telemetry recorded
+in steady state (:class:`~ristretto_grid.control.telemetry.PolTelemetry`):
+``w = (X^T X + lambda tr(X^T X)/p I)^-1 X^T y`` with ``lambda = regularisation`` (relative to
+the mean regressor power). Because the target's noise is independent of the regressors, least
+squares on noisy POL is the Wiener (minimum mean-square) predictor of the *turbulence* from noisy
+past data: it averages the noise as well as it extrapolates, per mode. Solved for all modes at
+once (batched p x p systems); the per-frame prediction is one (p, n_modes) multiply-and-sum.
+This is the per-mode (diagonal) case of the data-driven predictors of Guyon & Males (2017); the
+spatial cross-terms of their EOF filter are left out (cost, and the KL modes of one frozen
+layer are nearly uncorrelated at equal time).
+
+Training window and update rate
+-------------------------------
+``window_s`` (default 0.1 s: 400 frames at 4 kHz, 200 at 2 kHz) of steady-state telemetry, the
+first fit as soon as the window is full after ``settle_s`` (default 0.02 s) of steady loop, then
+every ``update_s`` (default 0.05 s) on the latest window. Validation: the first 80 % of the
+window fits, the last 20 % validates; a mode is handed to the predictor only if its validation
+POL-domain error ``e_val^2`` is below the POL-domain error the integrator is expected to leave
+at its current gain (``sigma_res^2(g) + sigma_n^2``, from the POL PSD as in
+:mod:`.modal_gains`); then the fit is repeated on the whole window.
+
+Control law and guard
+---------------------
+For a predicted mode the command state is the prediction itself, ``a_k = pol_hat_{k+d}`` (it
+enters the same delay line and acts at k + d); the other modes run the integrator
+``a <- (1 - leak) a + g gain_scale m`` (the fall-back law, bump-less: the integrator continues
+from the last predicted command). The guard tracks, per predicted mode, an exponential running
+mean (time constant ``guard_tau_s``) of the squared prediction error ``(pol_k - pol_hat_k)^2``
+and hands the mode back to the integrator as soon as it exceeds ``guard_ratio`` times the
+integrator's expected POL-domain error (or is not finite); the mode stays on the integrator
+until the next fit re-qualifies it. A frame that is not steady (bootstrap ramp, a change of the
+controlled modes) or :meth:`reset` (loss of lock) hands every mode back to the integrator and
+restarts the telemetry. At the B-WFS hand-over the predictor keeps running (guarded) and the
+telemetry restarts, so the next fit uses the new sensor's noise.
+
+Cost per frame (measured, ``tests/test_control_laws.py::test_predictor_cost``): a few
+(p, n_modes) and (n_modes,) vector operations, ~0.03-0.06 ms at 1200 modes, p = 6 on one core;
+a fit (every ``update_s``) is ~10-30 ms at 1200 modes, 400 frames, p = 6.
+
+Public API
+----------
+``fit_predictor(pol_m, order, delay_frames, regularisation)`` -> weights (order, n_modes)
+``predict(weights, history)``                                 -> (n_modes,)
+``PredictiveController(Controller)``                          ``xao.controller=predictive``
+"""
+from __future__ import annotations
+
+from typing import Any, Optional, Tuple
+
+import numpy as np
+
+from .controllers import Controller
+from .modal_gains import GainOptimizer, apply_optimized_gains, max_stable_gain, pol_statistics, residual_at_gains
+from .telemetry import PolTelemetry
+
+
+def lag_products(pol_m: np.ndarray, order: int, delay_frames: int, start: int = 0,
+                 stop: Optional[int] = None) -> np.ndarray:
+    """Sums of lagged products ``S[m, a, b] = sum_i v_a(t_i) v_b(t_i)`` (n_modes, order+1, order+1)
+    over the regression pairs ``i`` in ``[start, stop)``: ``v_j(t) = pol_{t-j}`` (j < order)
+    and ``v_order(t) = pol_{t+d}`` (the target). Pair i has ``t_i = order - 1 + i``."""
+    x = np.ascontiguousarray(np.asarray(pol_m, dtype=float).T)      # (M, T)
+    t = x.shape[1]
+    n_pairs = t - order - delay_frames + 1
+    stop = n_pairs if stop is None else min(int(stop), n_pairs)
+    if stop - start < 1:
+        raise ValueError("no regression pair in the range")
+    t0 = order - 1 + start
+    n = stop - start
+    cols = [x[:, t0 - j: t0 - j + n] for j in range(order)] + [x[:, t0 + delay_frames: t0 + delay_frames + n]]
+    out = np.empty((x.shape[0], order + 1, order + 1))
+    for a in range(order + 1):
+        for b in range(a, order + 1):
+            v = np.einsum("mi,mi->m", cols[a], cols[b])
+            out[:, a, b] = v
+            out[:, b, a] = v
+    return out
+
+
+def solve_predictor(S: np.ndarray, regularisation: float) -> np.ndarray:
+    """Ridge solution (n_modes, order) from lag products ``S`` (see :func:`lag_products`)."""
+    p = S.shape[1] - 1
+    G = S[:, :p, :p]
+    b = S[:, :p, p]
+    tr = np.trace(G, axis1=1, axis2=2) / p
+    lam = regularisation * np.where(tr > 0, tr, 1.0)
+    G = G + lam[:, None, None] * np.eye(p)[None]
+    return np.linalg.solve(G, b[:, :, None])[:, :, 0]
+
+
+def prediction_error2(S: np.ndarray, w: np.ndarray, n_pairs: int) -> np.ndarray:
+    """Mean square prediction error of weights ``w`` (n_modes, order) on the pairs of ``S``."""
+    p = S.shape[1] - 1
+    G, b, yy = S[:, :p, :p], S[:, :p, p], S[:, p, p]
+    quad = np.einsum("mi,mij,mj->m", w, G, w)
+    return (yy - 2 * np.einsum("mi,mi->m", w, b) + quad) / max(1, n_pairs)
+
+
+def fit_predictor(pol_m: np.ndarray, order: int, delay_frames: int, regularisation: float = 1e-6) -> np.ndarray:
+    """Ridge least-squares ``delay_frames``-step predictor of each mode's POL series
+    ``pol_m`` (n_frames, n_modes). Returns weights (order, n_modes): row j multiplies
+    ``pol_{k-j}``."""
+    t = np.asarray(pol_m).shape[0]
+    if t - order - delay_frames + 1 < 2 * order:
+        raise ValueError(f"{t} frames of telemetry: too few for an order-{order} predictor over "
+                         f"{delay_frames} frames (need >= {3 * order + delay_frames - 1})")
+    S = lag_products(pol_m, int(order), int(delay_frames))
+    return np.ascontiguousarray(solve_predictor(S, float(regularisation)).T)
+
+
+def predict(weights: np.ndarray, history: np.ndarray) -> np.ndarray:
+    """``sum_j w_j pol_{k-j}``: ``history`` (order, n_modes), row 0 the newest."""
+    return np.einsum("jm,jm->m", weights, history)
+
+
+class PredictiveController(Controller):
+    """``xao.controller=predictive``: per-mode POL predictor with an integrator fall-back
+    (module docstring). ``optimize_fallback_gains=True`` (``xao.gain_mode=optimized``) also
+    optimises the fall-back integrator's gains from the same telemetry.
+
+    Diagnostics: ``predicted`` (n_modes,) bool, the modes on the predictor now; ``n_fits``;
+    ``n_guard_trips`` (mode hand-backs by the guard); ``weights`` (order, n_modes).
+    """
+
+    def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
+                 b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
+                 order: int = 6, window_s: float = 0.1, update_s: float = 0.05, settle_s: float = 0.02,
+                 regularisation: float = 1e-6, guard_ratio: float = 1.2, guard_tau_s: float = 0.01,
+                 optimize_fallback_gains: bool = False, gain_update_s: float = 0.1, gain_margin: float = 2.0):
+        super().__init__(n_modes, delay_frames, gains, gains_b, b_range, leak)
+        if order < 1:
+            raise ValueError(f"predictor order={order}: must be >= 1")
+        if guard_ratio <= 0:
+            raise ValueError(f"guard_ratio={guard_ratio}: must be > 0")
+        self.rate_hz = float(rate_hz)
+        self.order = int(order)
+        self.regularisation = float(regularisation)
+        self.guard_ratio = float(guard_ratio)
+        self.guard_alpha = min(1.0, 1.0 / max(1.0, guard_tau_s * rate_hz))
+        self.update_frames = max(1, int(round(update_s * rate_hz)))
+        self.gain_margin = float(gain_margin)
+        win = max(int(round(window_s * rate_hz)), 3 * self.order + self.delay_frames + 16)
+        self.telemetry = PolTelemetry(n_modes, win, int(round(settle_s * rate_hz)))
+        self.gain_optimizer = (GainOptimizer(n_modes, rate_hz, delay_frames, leak, gain_update_s, window_s,
+                                             settle_s, gain_margin) if optimize_fallback_gains else None)
+        self.weights = np.zeros((self.order, self.n_modes))
+        self.predicted = np.zeros(self.n_modes, dtype=bool)
+        self._a = np.zeros(self.n_modes)
+        self._hist = np.zeros((self.order, self.n_modes))          # POL, row 0 newest
+        self._pred_ring = np.zeros((self.delay_frames, self.n_modes))   # predictions of frames k..k+d-1
+        self._e2 = np.zeros(self.n_modes)
+        self._thr = np.full(self.n_modes, np.inf)
+        self._countdown: Optional[int] = None
+        self._guard_hold = 0
+        self.n_fits = 0
+        self.n_guard_trips = 0
+        self.last_fit: dict = {}
+
+    # ------------------------------------------------------------------ interface
+    def reset(self) -> None:
+        self._a[:] = 0.0
+        self._ring[:] = 0.0
+        self._ptr = 0
+        self._hist[:] = 0.0
+        self._pred_ring[:] = 0.0
+        self._handback_all()
+        self.telemetry.restart()
+        self._countdown = None
+        if self.gain_optimizer is not None:
+            self.gain_optimizer.reset()
+
+    def state_m(self) -> np.ndarray:
+        return self._a
+
+    def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
+        applied = self._ring[self._ptr]
+        pol = measurement_m + applied
+        self._hist[1:] = self._hist[:-1]
+        self._hist[0] = pol
+        if self.telemetry.push(pol, gain_scale, b_active):
+            self._countdown = None
+            if not bool(np.all((gain_scale == 0.0) | (gain_scale == 1.0))):
+                self._handback_all()
+        if self.gain_optimizer is not None:
+            res = self.gain_optimizer.observe(pol, gain_scale, b_active)
+            if res is not None:
+                apply_optimized_gains(self, res.gains, gain_scale, b_active)
+
+        # fall-back integrator on every mode (overwritten on the predicted ones)
+        if self.leak:
+            self._a *= (1.0 - self.leak)
+        self._a += self.effective_gains(b_active) * gain_scale * measurement_m
+
+        if self.predicted.any():
+            # guard: error of the prediction made d frames ago for this frame (not during the
+            # first d frames after a fit, whose in-flight predictions came from other weights)
+            if self._guard_hold > 0:
+                self._guard_hold -= 1
+            else:
+                err = pol - self._pred_ring[self._ptr]
+                self._e2 += self.guard_alpha * (err * err - self._e2)
+                bad = self.predicted & ~(self._e2 <= self._thr)         # also trips on NaN
+                if bad.any():
+                    self.predicted &= ~bad
+                    self.n_guard_trips += int(bad.sum())
+            on = self.predicted & (gain_scale > 0)
+            pred = predict(self.weights, self._hist)
+            self._pred_ring[self._ptr] = pred
+            self._a[on] = pred[on]
+        self._push(self._a)
+
+        if self.telemetry.full:
+            if self._countdown is None:
+                self._countdown = 0
+            if self._countdown > 0:
+                self._countdown -= 1
+            else:
+                self._countdown = self.update_frames - 1
+                self._fit(b_active)
+
+    # ------------------------------------------------------------------ training
+    def _handback_all(self) -> None:
+        self.predicted[:] = False
+        self._thr[:] = np.inf
+        self._e2[:] = 0.0
+
+    def _fit(self, b_active: bool) -> None:
+        pol = self.telemetry.series()
+        ctl = self.telemetry.controlled
+        p, d = self.order, self.delay_frames
+        n_pairs = pol.shape[0] - p - d + 1
+        n_fit = int(0.8 * n_pairs)
+        S_fit = lag_products(pol, p, d, 0, n_fit)
+        S_val = lag_products(pol, p, d, n_fit, n_pairs)
+        w_fit = solve_predictor(S_fit, self.regularisation)
+        e_val2 = prediction_error2(S_val, w_fit, n_pairs - n_fit)
+        w_all = solve_predictor(S_fit + S_val, self.regularisation)
+        # the integrator's expected POL-domain error at its current gains
+        f, turb, noise_var = pol_statistics(pol, self.rate_hz)
+        g_max = max_stable_gain(d, self.leak) * (1 - 1e-6)
+        g = np.clip(self.effective_gains(b_active), 1e-9, g_max)
+        e_int2 = residual_at_gains(f, turb, noise_var, g, self.rate_hz, d, self.leak) + noise_var
+        ok = np.isfinite(e_val2) & (e_val2 < e_int2) & np.all(np.isfinite(w_all), axis=1)
+        if ctl is not None:
+            ok &= ctl
+        newly = ok & ~self.predicted
+        self.weights = np.ascontiguousarray(w_all.T)
+        self.predicted = ok
+        self._thr = np.where(ok, self.guard_ratio * e_int2, np.inf)
+        self._e2 = np.where(newly, e_val2, self._e2)
+        self._guard_hold = d
+        self.n_fits += 1
+        self.last_fit = {"e_val2_m2": e_val2, "e_int2_m2": e_int2, "noise_var_m2": noise_var,
+                         "n_predicted": int(ok.sum())}

@@ -1,0 +1,83 @@
+"""Pseudo-open-loop (POL) telemetry buffer of the adaptive control laws (issue 12).
+
+The POL of frame k is ``measurement_m(k) + applied_m(k)`` (turbulence plus measurement noise,
+whatever the loop does), per mode [m OPD RMS]. :class:`PolTelemetry` keeps the latest
+``window_frames`` frames of it, recorded only while the loop is *steady*: every ``gain_scale``
+is 0 or 1 (no bootstrap ramp), the set of controlled modes (``gain_scale > 0``) and
+``b_active`` are unchanged, for at least ``settle_frames`` frames. Any change (ramp, loss of
+lock, B-WFS hand-over, a call of :meth:`restart`) empties the buffer and restarts the settling
+count, so the statistics never mix two loop configurations (a different WFS on a mode changes
+its noise).
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+
+class PolTelemetry:
+    """Ring buffer of the last ``window_frames`` POL vectors recorded in steady state."""
+
+    def __init__(self, n_modes: int, window_frames: int, settle_frames: int = 0):
+        if window_frames < 2:
+            raise ValueError(f"window_frames={window_frames}: must be >= 2")
+        self.n_modes = int(n_modes)
+        self.window_frames = int(window_frames)
+        self.settle_frames = max(0, int(settle_frames))
+        self._buf = np.zeros((self.window_frames, self.n_modes))
+        self._mask: Optional[np.ndarray] = None
+        self._b: Optional[bool] = None
+        self.restart()
+
+    def restart(self) -> None:
+        """Empty the buffer and restart the settling count."""
+        self._n = 0
+        self._w = 0
+        self._settled = 0
+        self._mask = None
+
+    @property
+    def count(self) -> int:
+        """Frames recorded since the last restart (may exceed ``window_frames``)."""
+        return self._n
+
+    @property
+    def full(self) -> bool:
+        return self._n >= self.window_frames
+
+    @property
+    def controlled(self) -> Optional[np.ndarray]:
+        """Boolean mask of the modes controlled during the recording (None before any)."""
+        return self._mask
+
+    def push(self, pol_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> bool:
+        """Record one frame; returns True when this frame restarted the buffer."""
+        gs = np.asarray(gain_scale)
+        steady = bool(np.all((gs == 0.0) | (gs == 1.0)))
+        if not steady:
+            was = self._n > 0 or self._settled > 0
+            self.restart()
+            return was
+        on = gs > 0
+        restarted = False
+        if self._mask is None or self._b != bool(b_active) or not np.array_equal(on, self._mask):
+            restarted = self._n > 0 or self._settled > 0
+            self.restart()
+            self._mask = on
+            self._b = bool(b_active)
+        self._settled += 1
+        if self._settled <= self.settle_frames:
+            return restarted
+        self._buf[self._w] = pol_m
+        self._w = (self._w + 1) % self.window_frames
+        self._n += 1
+        return restarted
+
+    def series(self, n_frames: Optional[int] = None) -> np.ndarray:
+        """The latest ``n_frames`` (default: all held, at most ``window_frames``) POL vectors in
+        time order, shape (n, n_modes) (a copy)."""
+        held = min(self._n, self.window_frames)
+        n = held if n_frames is None else min(int(n_frames), held)
+        idx = (self._w - n + np.arange(n)) % self.window_frames
+        return self._buf[idx]
