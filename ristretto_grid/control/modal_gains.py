@@ -323,7 +323,9 @@ class OptimizedGainController(ModalIntegrator):
     from its own POL telemetry (:class:`GainOptimizer`). Before the B-WFS hand-over the update
     writes ``gains`` on every mode; after it, ``gains_b`` on modes ``b_lo:b_hi`` and ``gains`` on
     the others (each WFS keeps its own optimised gains). Modes with ``gain_scale = 0`` keep
-    their gains. The initial gains are the fixed ones."""
+    their gains. The initial gains are the fixed ones, clipped to the bound
+    ``g_max(d) / gain_margin`` (unchanged for the grid's settings: 1.0 at d = 1, 0.4 and the
+    B-WFS 0.5 at d = 2)."""
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
@@ -333,6 +335,9 @@ class OptimizedGainController(ModalIntegrator):
                                        gain_margin)
         self.fixed_gains = self.gains.copy()
         self.fixed_gains_b = self.gains_b.copy()
+        cap = self.optimizer.gain_cap                 # never start above the bound either
+        for g in (self.gains, self.gains_b):
+            g[g > cap * (1 + 1e-8)] = cap
 
     def reset(self) -> None:
         super().reset()
