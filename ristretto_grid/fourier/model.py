@@ -51,6 +51,7 @@ import xarray as xr
 
 from .. import record
 from ..optics.pupil import VLT_DIAMETER_M, VLT_OBSTRUCTION_M, make_pupil
+from . import control as fcontrol
 from . import inputs, psd, terms
 from .coupling import CoherenceCoupling, from_piaan
 
@@ -178,6 +179,8 @@ class FourierModel:
 
     # ------------------------------------------------------------------ evaluation
     def stable(self) -> Tuple[bool, str]:
+        if fcontrol.is_adaptive(self.c):      # bounded optimized gains / delay-free bound: stable
+            return True, ""
         bad = []
         for name, ctl, on in (("xao", self.ctrl_r, True), ("xao.bwfs", self.ctrl_b, self.bwfs_on)):
             if on and not ctl.is_stable:
@@ -197,6 +200,7 @@ class FourierModel:
         groups = [(rd, self.wfs_r, self.ctrl_r)]
         if self.bwfs_on and np.any(bd):
             groups.append((bd, self.wfs_b, self.ctrl_b))
+        groups = fcontrol.expand_groups(self, groups, w_open)   # optimized gains / predictor (issue 12)
         shape = (nw,) + g.k.shape
         out = {name: np.zeros(shape) for name in TERMS}
         out["fitting"][:] = terms.fitting_psd(w_open, controlled)
@@ -273,6 +277,8 @@ class FourierModel:
             "coupling_model": cpl.description if cpl is not None else "none (piaan.enabled=false)",
             "eval_s": time.perf_counter() - t0,
         }
+        if fcontrol.is_adaptive(self.c):
+            info.update(fcontrol.control_info(self))
         return FourierResult(
             wavelengths_m=lam, terms_psd=tps, tail_variance_m2=float(tail),
             wfe_terms_nm={k: to_nm(v) for k, v in var.items()}, wfe_nm=to_nm(var_tot),
