@@ -174,7 +174,7 @@ class XaoConfig:
     controller: str = "integrator"       # integrator | predictive (per-mode POL predictor, integrator fall-back)
     predictor_order: int = 6             # AR order p of the per-mode d-step POL predictor
     predictor_window_s: float = 0.1      # training window [s]
-    predictor_update_s: float = 0.05     # re-fit every this [s]
+    predictor_update_s: float = 0.1      # re-fit every this [s]
     predictor_regularisation: float = 1e-6   # ridge, relative to the mean regressor power
     predictor_guard_ratio: float = 1.2   # hand a mode back when its prediction error > this x the integrator's
     predictor_guard_tau_s: float = 0.01  # time constant of the guard's running mean [s]

@@ -249,21 +249,147 @@ def pol_statistics(pol_m: np.ndarray, rate_hz: float, noise_band: float = 0.3,
     return f, np.maximum(p - n0[:, None], 0.0), n0 * 0.5 * float(rate_hz)
 
 
+def emulate_residual_var(pol_m: np.ndarray, gains: np.ndarray, delay_frames: int, leak: float = 0.0,
+                         skip: int = 0) -> np.ndarray:
+    """Mean square *measured* residual of the integrator replayed on a POL series.
+
+    ``pol_m`` (T, n_modes); ``gains`` (n_modes,) or (G, n_modes) (G candidate gains per mode).
+    Replays ``m_k = pol_k - a_{k-d}``, ``a_k = (1-leak) a_{k-1} + g m_k`` from a state equal to
+    the window's mean POL (an offset of the starting state would bias the choice against low
+    gains, whose transient outlasts the window), and returns ``mean_{k >= skip} m_k^2`` (same shape as
+    ``gains``). For a linear loop ``m = E (phi + n)`` and the true residual is ``E phi - H n``,
+    whose variance is exactly this minus ``sigma_n^2`` (``<|E|^2> = 1 + <|H|^2>`` for d >= 1):
+    minimising it over g minimises the true residual, with no PSD resolution limit.
+    """
+    x = np.asarray(pol_m)
+    dt = np.float32 if x.dtype == np.float32 else np.float64
+    x = x.astype(dt, copy=False)
+    g = np.asarray(gains).astype(dt)
+    t = x.shape[0]
+    d = int(delay_frames)
+    a = np.broadcast_to(x.mean(axis=0), g.shape).astype(dt)
+    ring = np.broadcast_to(a, (d,) + g.shape).copy()
+    acc = np.zeros(g.shape, dtype=np.float64)
+    e = np.empty(g.shape, dtype=dt)
+    keep = dt(1.0 - float(leak))
+    for k in range(t):
+        np.subtract(x[k], ring[k % d], out=e)
+        if k >= skip:
+            acc += e * e
+        if leak:
+            a *= keep
+        e *= g
+        a += e
+        ring[k % d] = a
+    return acc / max(1, t - skip)
+
+
+def _tapered_periodogram(pol_m: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares line removed, Hann-tapered full-window periodogram ``p`` (n_modes, n_f),
+    normalised so that ``p @ |E|^2`` is the mean square of ``E x`` for a stationary ``x``;
+    the frequencies ``f / rate`` and the slopes ``s`` (n_modes,) [m / frame] of the line."""
+    x = np.ascontiguousarray(np.asarray(pol_m, dtype=float).T)     # (M, T)
+    t = x.shape[1]
+    u = np.arange(t) - 0.5 * (t - 1)
+    slope = x @ u / np.sum(u * u)
+    xd = x - x.mean(axis=1, keepdims=True) - slope[:, None] * u[None, :]
+    han = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(t) + 0.5) / t)
+    spec = np.fft.rfft(xd * han[None, :], axis=1)
+    p = spec.real ** 2 + spec.imag ** 2
+    w = np.full(p.shape[1], 2.0)
+    w[0] = 1.0
+    if t % 2 == 0:
+        w[-1] = 1.0
+    p *= w[None, :] / (t * np.sum(han * han))
+    return p, np.fft.rfftfreq(t), slope
+
+
+def rejection2(f_over_rate: np.ndarray, gain: Any, delay_frames: int, leak: float = 0.0) -> np.ndarray:
+    """``|E|^2`` in real arithmetic (broadcast like :func:`rejection`): with ``N = 1 - (1-leak)
+    z^-1`` and ``Z = z^-d``, ``|E|^2 = |N|^2 / (|N|^2 + 2 g Re(N conj Z) + g^2)``."""
+    w = 2 * np.pi * np.asarray(f_over_rate, dtype=float)
+    c = 1.0 - leak
+    n2 = 1.0 + c * c - 2.0 * c * np.cos(w)
+    d = int(delay_frames)
+    cross = np.cos(d * w) - c * np.cos((d - 1) * w)          # Re(N conj Z)
+    g = np.asarray(gain, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return n2 / (n2 + 2.0 * g * cross + g * g)
+
+
+def _plateau_variance(p: np.ndarray, fr: np.ndarray, noise_band: float = 0.3) -> np.ndarray:
+    """White-noise variance per frame from the top ``noise_band`` of a periodogram ``p`` of
+    :func:`_tapered_periodogram` (a white sequence of variance sigma^2 has ``p = 2 sigma^2 / T``
+    per one-sided bin; the Nyquist bin excluded)."""
+    t = 2 * (p.shape[1] - 1) if fr[-1] == 0.5 else 2 * p.shape[1] - 1
+    sel = (fr >= (1.0 - noise_band) * 0.5) & (fr < 0.5 * (1 - 1e-9))
+    return np.mean(p[:, sel], axis=1) * t / 2.0
+
+
+def replay_cost(pol_m: np.ndarray, gains: np.ndarray, delay_frames: int, leak: float = 0.0,
+                per_mode: bool = False) -> np.ndarray:
+    """Mean square *measured* residual ``<|E_g pol|^2>`` of the integrator replayed on a POL
+    window (n_frames, n_modes), in the frequency domain.
+
+    The window's least-squares line (slope ``s`` per frame) is removed; the rest goes through
+    ``|E_g(f)|^2`` on the Hann-tapered periodogram of the *whole* window (resolution rate/T, no
+    segment averaging, no per-segment mean removal); the line adds its steady-state error
+    ``(s / g)^2`` (a leak-free integrator at any delay; approximate with a leak).
+    ``gains`` (n_gains,) -> (n_modes, n_gains); with ``per_mode=True`` one gain per mode
+    (n_modes,) -> (n_modes,). Checked against the loop run on the whole series (tests).
+    """
+    p, fr, slope = _tapered_periodogram(pol_m)
+    g = np.asarray(gains, dtype=float)
+    if per_mode:
+        e2 = rejection2(fr[None, :], g[:, None], delay_frames, leak)
+        return np.sum(p * e2, axis=1) + (slope / g) ** 2
+    e2 = rejection2(fr[:, None], g[None, :], delay_frames, leak)     # (F, G)
+    return p @ e2 + (slope[:, None] / g[None, :]) ** 2
+
+
 def optimize_gains(pol_m: np.ndarray, rate_hz: float, delay_frames: int, leak: float = 0.0,
                    gain_margin: float = 2.0, n_grid: int = 96, noise_band: float = 0.3,
-                   nperseg: Optional[int] = None) -> GainOptimization:
+                   nperseg: Optional[int] = None, method: str = "replay") -> GainOptimization:
     """Per-mode gains minimising the residual variance, from a POL series (n_frames, n_modes) [m].
 
-    See the module docstring for the estimator. Modes whose POL is identically zero get the
-    smallest gain of the grid.
+    ``method="replay"`` (default): minimise the measured residual of the loop replayed on the
+    telemetry, ``<|E_g pol|^2> = sigma_res^2(g) + sigma_n^2`` (:func:`replay_cost`), over
+    ``n_grid`` gains up to the bound. ``method="psd"``: the textbook form of the module
+    docstring (Welch PSD minus the noise plateau, times ``|E|^2``, plus ``sigma_n^2 <|H|^2>``).
+    Why replay is the default: on 0.1 s windows the Welch PSD (20 Hz resolution at 2 kHz, mean
+    removed per segment) loses the low-frequency power of the low-order modes, so the PSD form
+    underestimated their servo error and chose too low gains (modal bench, 2 kHz, delay 2,
+    10 nm noise, 24 frozen-flow modes: 67 nm residual on the first mode against 8 nm at the
+    fixed gain 0.4). The replay's choice costs <= 2 % above the best gain of the loop run on
+    the whole series (tests; a time-domain replay, :func:`emulate_residual_var`, was up to 5 %
+    off from its start-up transient and 20x slower). Both use the noise plateau of the Welch PSD
+    for ``noise_var_m2``; ``residual_var_m2`` is the predicted true residual (replay: the cost
+    minus ``sigma_n^2``).
     """
-    f, turb, noise_var = pol_statistics(pol_m, rate_hz, noise_band, nperseg)
     grid = gain_grid(delay_frames, leak, gain_margin, n_grid)
-    cost = residual_variance(f, turb, noise_var, grid, rate_hz, delay_frames, leak)
-    i = np.argmin(cost, axis=1)
-    return GainOptimization(gains=grid[i], noise_var_m2=noise_var, turb_var_m2=turb @ _trapezoid_weights(f),
-                            residual_var_m2=cost[np.arange(cost.shape[0]), i], gain_cap=float(grid[-1]),
-                            f_hz=f, psd_turb=turb)
+    if method == "psd":
+        f, turb, noise_var = pol_statistics(pol_m, rate_hz, noise_band, nperseg)
+        cost = residual_variance(f, turb, noise_var, grid, rate_hz, delay_frames, leak)
+        i = np.argmin(cost, axis=1)
+        res = cost[np.arange(cost.shape[0]), i]
+        turb_var = turb @ _trapezoid_weights(f)
+        psd_turb = turb
+    elif method == "replay":
+        p, fr, slope = _tapered_periodogram(pol_m)
+        noise_var = _plateau_variance(p, fr, noise_band)
+        e2 = rejection2(fr[:, None], grid[None, :], delay_frames, leak)
+        cost = p @ e2 + (slope[:, None] / grid[None, :]) ** 2
+        i = np.argmin(cost, axis=1)
+        res = np.maximum(cost[np.arange(cost.shape[0]), i] - noise_var, 0.0)
+        f = fr * float(rate_hz)
+        # one-sided PSD [m^2/Hz] of the tapered periodogram minus the plateau (diagnostics)
+        t = np.asarray(pol_m).shape[0]
+        psd_turb = np.maximum(p - 2.0 * noise_var[:, None] / t, 0.0) / (f[1] - f[0])
+        turb_var = np.maximum(np.sum(p, axis=1) - noise_var, 0.0) + (slope * t) ** 2 / 12.0
+    else:
+        raise ValueError(f"method={method!r}: one of replay, psd")
+    return GainOptimization(gains=grid[i], noise_var_m2=noise_var, turb_var_m2=turb_var, residual_var_m2=res,
+                            gain_cap=float(grid[-1]), f_hz=f, psd_turb=psd_turb)
 
 
 # ------------------------------------------------------------------ the loop's object

@@ -23,11 +23,11 @@ Training window and update rate
 -------------------------------
 ``window_s`` (default 0.1 s: 400 frames at 4 kHz, 200 at 2 kHz) of steady-state telemetry, the
 first fit as soon as the window is full after ``settle_s`` (default 0.02 s) of steady loop, then
-every ``update_s`` (default 0.05 s) on the latest window. Validation: the first 80 % of the
+every ``update_s`` (default 0.1 s) on the latest window. Validation: the first 80 % of the
 window fits, the last 20 % validates; a mode is handed to the predictor only if its validation
-POL-domain error ``e_val^2`` is below the POL-domain error the integrator is expected to leave
-at its current gain (``sigma_res^2(g) + sigma_n^2``, from the POL PSD as in
-:mod:`.modal_gains`); then the fit is repeated on the whole window.
+POL-domain error ``e_val^2`` (true error + sigma_n^2) is below the integrator's measured
+residual at its current gain replayed on the same window (true residual + sigma_n^2,
+:func:`~.modal_gains.replay_cost`); then the fit is repeated on the whole window.
 
 Control law and guard
 ---------------------
@@ -60,7 +60,8 @@ from typing import Any, Optional, Tuple
 import numpy as np
 
 from .controllers import Controller
-from .modal_gains import GainOptimizer, apply_optimized_gains, max_stable_gain, pol_statistics, residual_at_gains
+from .modal_gains import (GainOptimizer, _plateau_variance, _tapered_periodogram, apply_optimized_gains,
+                          max_stable_gain, rejection2)
 from .telemetry import PolTelemetry
 
 
@@ -118,9 +119,11 @@ def fit_predictor(pol_m: np.ndarray, order: int, delay_frames: int, regularisati
     return np.ascontiguousarray(solve_predictor(S, float(regularisation)).T)
 
 
-def predict(weights: np.ndarray, history: np.ndarray) -> np.ndarray:
-    """``sum_j w_j pol_{k-j}``: ``history`` (order, n_modes), row 0 the newest."""
-    return np.einsum("jm,jm->m", weights, history)
+def predict(weights: np.ndarray, history: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """``sum_j w_j pol_{k-j}``: ``history`` (order, n_modes), row 0 the newest; ``out`` a
+    (order, n_modes) work array."""
+    prod = np.multiply(weights, history, out=out)
+    return np.add.reduce(prod, axis=0)
 
 
 class PredictiveController(Controller):
@@ -134,7 +137,7 @@ class PredictiveController(Controller):
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
-                 order: int = 6, window_s: float = 0.1, update_s: float = 0.05, settle_s: float = 0.02,
+                 order: int = 6, window_s: float = 0.1, update_s: float = 0.1, settle_s: float = 0.02,
                  regularisation: float = 1e-6, guard_ratio: float = 1.2, guard_tau_s: float = 0.01,
                  optimize_fallback_gains: bool = False, gain_update_s: float = 0.1, gain_margin: float = 2.0):
         super().__init__(n_modes, delay_frames, gains, gains_b, b_range, leak)
@@ -157,6 +160,7 @@ class PredictiveController(Controller):
         self.predicted = np.zeros(self.n_modes, dtype=bool)
         self._a = np.zeros(self.n_modes)
         self._hist = np.zeros((self.order, self.n_modes))          # POL, row 0 newest
+        self._work = np.empty((self.order, self.n_modes))
         self._pred_ring = np.zeros((self.delay_frames, self.n_modes))   # predictions of frames k..k+d-1
         self._e2 = np.zeros(self.n_modes)
         self._thr = np.full(self.n_modes, np.inf)
@@ -214,7 +218,7 @@ class PredictiveController(Controller):
                     self.predicted &= ~bad
                     self.n_guard_trips += int(bad.sum())
             on = self.predicted & (gain_scale > 0)
-            pred = predict(self.weights, self._hist)
+            pred = predict(self.weights, self._hist, self._work)
             self._pred_ring[self._ptr] = pred
             self._a[on] = pred[on]
         self._push(self._a)
@@ -245,11 +249,13 @@ class PredictiveController(Controller):
         w_fit = solve_predictor(S_fit, self.regularisation)
         e_val2 = prediction_error2(S_val, w_fit, n_pairs - n_fit)
         w_all = solve_predictor(S_fit + S_val, self.regularisation)
-        # the integrator's expected POL-domain error at its current gains
-        f, turb, noise_var = pol_statistics(pol, self.rate_hz)
+        # the integrator's POL-domain error (its measured residual) at its current gains, from
+        # the loop replayed on the same telemetry
         g_max = max_stable_gain(d, self.leak) * (1 - 1e-6)
         g = np.clip(self.effective_gains(b_active), 1e-9, g_max)
-        e_int2 = residual_at_gains(f, turb, noise_var, g, self.rate_hz, d, self.leak) + noise_var
+        pg, fr, slope = _tapered_periodogram(pol)
+        noise_var = _plateau_variance(pg, fr)
+        e_int2 = np.sum(pg * rejection2(fr[None, :], g[:, None], d, self.leak), axis=1) + (slope / g) ** 2
         ok = np.isfinite(e_val2) & (e_val2 < e_int2) & np.all(np.isfinite(w_all), axis=1)
         if ctl is not None:
             ok &= ctl

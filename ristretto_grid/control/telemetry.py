@@ -25,7 +25,7 @@ class PolTelemetry:
         self.n_modes = int(n_modes)
         self.window_frames = int(window_frames)
         self.settle_frames = max(0, int(settle_frames))
-        self._buf = np.zeros((self.window_frames, self.n_modes))
+        self._buf = np.zeros((self.n_modes, self.window_frames))      # (modes, time): FFT-friendly
         self._mask: Optional[np.ndarray] = None
         self._b: Optional[bool] = None
         self.restart()
@@ -36,6 +36,7 @@ class PolTelemetry:
         self._w = 0
         self._settled = 0
         self._mask = None
+        self._all_on = False
 
     @property
     def count(self) -> int:
@@ -54,30 +55,39 @@ class PolTelemetry:
     def push(self, pol_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> bool:
         """Record one frame; returns True when this frame restarted the buffer."""
         gs = np.asarray(gain_scale)
-        steady = bool(np.all((gs == 0.0) | (gs == 1.0)))
-        if not steady:
-            was = self._n > 0 or self._settled > 0
-            self.restart()
-            return was
-        on = gs > 0
+        if self._all_on and self._b == bool(b_active) and gs.min() == 1.0 and gs.max() == 1.0:
+            on = self._mask                                   # fast path: nothing changed, all on
+        else:
+            steady = bool(np.all((gs == 0.0) | (gs == 1.0)))
+            if not steady:
+                was = self._n > 0 or self._settled > 0
+                self.restart()
+                return was
+            on = gs > 0
         restarted = False
-        if self._mask is None or self._b != bool(b_active) or not np.array_equal(on, self._mask):
+        if self._mask is None or self._b != bool(b_active) or (on is not self._mask and not np.array_equal(on, self._mask)):
             restarted = self._n > 0 or self._settled > 0
             self.restart()
             self._mask = on
+            self._all_on = bool(on.all())
             self._b = bool(b_active)
         self._settled += 1
         if self._settled <= self.settle_frames:
             return restarted
-        self._buf[self._w] = pol_m
+        self._buf[:, self._w] = pol_m
         self._w = (self._w + 1) % self.window_frames
         self._n += 1
         return restarted
 
     def series(self, n_frames: Optional[int] = None) -> np.ndarray:
         """The latest ``n_frames`` (default: all held, at most ``window_frames``) POL vectors in
-        time order, shape (n, n_modes) (a copy)."""
+        time order, shape (n, n_modes) (a copy; the transposed view of a C-contiguous
+        (n_modes, n) array, so ``series().T`` is contiguous along time)."""
         held = min(self._n, self.window_frames)
         n = held if n_frames is None else min(int(n_frames), held)
-        idx = (self._w - n + np.arange(n)) % self.window_frames
-        return self._buf[idx]
+        start = (self._w - n) % self.window_frames
+        if start + n <= self.window_frames:
+            out = self._buf[:, start:start + n].copy()
+        else:
+            out = np.concatenate([self._buf[:, start:], self._buf[:, :start + n - self.window_frames]], axis=1)
+        return out.T
