@@ -278,6 +278,27 @@ def test_predictor_guard_falls_back():
     assert rp.residual_var_m2(3 * n // 4).sum() <= 1.2 * ri.residual_var_m2(3 * n // 4).sum()
 
 
+def test_predictor_with_an_offloading_corrector():
+    # A second corrector (an LODM) holds a step-wise part of the turbulence (half of it,
+    # refreshed every 8 frames). Told the shape it will have when the command acts
+    # (set_external_m(now, future)), the predictor predicts the turbulence and commands the
+    # rest: within 30 % of the residual without that corrector. Told only the current shape, or
+    # nothing, the steps are unpredictable jumps (measured 11.0 and 12.8 nm against 2.5 nm).
+    rate, d, m, n = 2000.0, 2, 8, 2400
+    phi = frozen_flow_modes(m, n, rate, wind_mps=10.0, seed=4)
+    ext = 0.5 * phi[(np.arange(n) // 8) * 8]
+
+    def run(**kw):
+        c = pr.PredictiveController(m, d, 0.4, [], (0, 0), rate_hz=rate)
+        return run_modal_loop(c, phi, **kw).residual_var_m2(n // 2).sum()
+
+    r0 = run()
+    r_told = run(external_m=ext)
+    r_now = run(external_m=ext, tell_future=False)
+    r_blind = run(external_m=ext, tell_external=False)
+    assert r_told <= 1.3 ** 2 * r0 and r_told < r_now < r_blind, np.sqrt([r0, r_told, r_now, r_blind]) * 1e9
+
+
 def test_predictor_reset_and_ramp():
     rate, m = 2000.0, 4
     phi = frozen_flow_modes(m, 800, rate, seed=1)

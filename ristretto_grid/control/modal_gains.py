@@ -464,13 +464,21 @@ class OptimizedGainController(ModalIntegrator):
         cap = self.optimizer.gain_cap                 # never start above the bound either
         for g in (self.gains, self.gains_b):
             g[g > cap * (1 + 1e-8)] = cap
+        self._ext = np.zeros(self.n_modes)
+
+    def set_external_m(self, external_m: np.ndarray, external_future_m: Optional[np.ndarray] = None) -> None:
+        """Optional: the modal shape [m OPD RMS] that other correctors (the LODM's offloaded
+        part, projected on the modes) add during the current frame; it enters the POL
+        (``measurement + applied + external``) from this frame on (kept until set again).
+        ``external_future_m`` is accepted for the predictor's signature and not used."""
+        self._ext[:] = external_m
 
     def reset(self) -> None:
         super().reset()
         self.optimizer.reset()
 
     def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
-        pol = measurement_m + self.applied_m()
+        pol = measurement_m + self.applied_m() + self._ext
         res = self.optimizer.observe(pol, gain_scale, b_active)
         if res is not None:
             apply_optimized_gains(self, res.gains, gain_scale, b_active)

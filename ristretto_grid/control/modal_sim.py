@@ -39,13 +39,17 @@ def run_modal_loop(controller: Any, turbulence_m: np.ndarray, noise_std_m: Any =
                    rng: Optional[np.random.Generator] = None,
                    gain_scale: Optional[Callable[[int], np.ndarray]] = None,
                    b_active: Optional[Callable[[int], bool]] = None,
-                   divergence_m: float = np.inf) -> LoopResult:
+                   divergence_m: float = np.inf, external_m: Optional[np.ndarray] = None,
+                   tell_external: bool = True, tell_future: bool = True) -> LoopResult:
     """Closed loop of ``controller`` on ``turbulence_m`` (n_frames, n_modes) [m].
 
     ``noise_std_m``: scalar or (n_modes,) white measurement noise per frame [m]; ``rng`` its
     generator (required when the noise is not zero). ``gain_scale(k)``/``b_active(k)``: the
     sequencer's per-frame inputs (default all ones / False). A residual RMS over the modes
-    above ``divergence_m`` stops the run (``diverged=True``, the rest NaN).
+    above ``divergence_m`` stops the run (``diverged=True``, the rest NaN). ``external_m``
+    (n_frames, n_modes): a shape added by another corrector (an LODM) in each frame, subtracted
+    from the residual and, with ``tell_external``, passed to ``controller.set_external_m``
+    (with the shape of frame k + d as the future one when ``tell_future``).
     """
     phi = np.asarray(turbulence_m, dtype=float)
     t, m = phi.shape
@@ -59,6 +63,11 @@ def run_modal_loop(controller: Any, turbulence_m: np.ndarray, noise_std_m: Any =
     for k in range(t):
         applied = controller.applied_m()
         r = phi[k] - applied
+        if external_m is not None:
+            r = r - external_m[k]
+            if tell_external:
+                fut = external_m[min(k + controller.delay_frames, t - 1)] if tell_future else None
+                controller.set_external_m(external_m[k], fut)
         res[k] = r
         cmd[k] = applied
         if not np.all(np.isfinite(r)) or np.sqrt(np.mean(r * r)) > divergence_m:

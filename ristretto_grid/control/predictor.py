@@ -161,6 +161,8 @@ class PredictiveController(Controller):
         self._a = np.zeros(self.n_modes)
         self._hist = np.zeros((self.order, self.n_modes))          # POL, row 0 newest
         self._work = np.empty((self.order, self.n_modes))
+        self._ext = np.zeros(self.n_modes)
+        self._ext_future = np.zeros(self.n_modes)
         self._pred_ring = np.zeros((self.delay_frames, self.n_modes))   # predictions of frames k..k+d-1
         self._e2 = np.zeros(self.n_modes)
         self._thr = np.full(self.n_modes, np.inf)
@@ -186,9 +188,23 @@ class PredictiveController(Controller):
     def state_m(self) -> np.ndarray:
         return self._a
 
+    def set_external_m(self, external_m: np.ndarray, external_future_m: Optional[np.ndarray] = None) -> None:
+        """Optional: the modal shape [m OPD RMS] that other correctors (the LODM's offloaded
+        part, projected on the modes) add during the current frame, and (if known) the one they
+        will add when this frame's command acts (frame k + d; default: the current one). Kept
+        until set again. The current one enters the POL (``measurement + applied +
+        external``); a predicted mode's command is the prediction minus the future one (the
+        HODM supplies the rest). Without any call the predictor predicts ``turbulence -
+        external``, which is consistent but sees the offload steps as unpredictable jumps on
+        the offloaded modes (modal bench, steps every 8 frames: 12.8 nm against 2.5 nm without
+        the second corrector; 11.0 nm told the current shape only; told the future one, see
+        tests/test_control_laws.py::test_predictor_with_an_offloading_corrector)."""
+        self._ext[:] = external_m
+        self._ext_future[:] = external_m if external_future_m is None else external_future_m
+
     def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
         applied = self._ring[self._ptr]
-        pol = measurement_m + applied
+        pol = measurement_m + applied + self._ext
         self._hist[1:] = self._hist[:-1]
         self._hist[0] = pol
         if self.telemetry.push(pol, gain_scale, b_active):
@@ -220,7 +236,7 @@ class PredictiveController(Controller):
             on = self.predicted & (gain_scale > 0)
             pred = predict(self.weights, self._hist, self._work)
             self._pred_ring[self._ptr] = pred
-            self._a[on] = pred[on]
+            self._a[on] = pred[on] - self._ext_future[on]
         self._push(self._a)
 
         if self.telemetry.full:
