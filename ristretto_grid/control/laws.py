@@ -69,5 +69,6 @@ def make_law(cfg: Any, n_modes: int, b_range: Tuple[int, int]) -> Controller:
                                     guard_tau_s=float(get("predictor_guard_tau_s")),
                                     optimize_fallback_gains=(mode == "optimized"),
                                     gain_update_s=float(get("gain_update_s")),
+                                    gain_window_s=float(get("gain_window_s")),
                                     gain_margin=float(get("gain_margin")))
     raise ValueError(f"xao.controller={ctl!r}: one of integrator, predictive")

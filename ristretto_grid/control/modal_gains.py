@@ -292,9 +292,11 @@ def _tapered_periodogram(pol_m: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.
     t = x.shape[1]
     u = np.arange(t) - 0.5 * (t - 1)
     slope = x @ u / np.sum(u * u)
-    xd = x - x.mean(axis=1, keepdims=True) - slope[:, None] * u[None, :]
+    mean = x @ np.full(t, 1.0 / t)
     han = 0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(t) + 0.5) / t)
-    spec = np.fft.rfft(xd * han[None, :], axis=1)
+    xd = x * han[None, :]                                              # (x - mean - slope u) han
+    xd -= np.stack([mean, slope], axis=1) @ np.stack([han, u * han])
+    spec = np.fft.rfft(xd, axis=1)
     p = spec.real ** 2 + spec.imag ** 2
     w = np.full(p.shape[1], 2.0)
     w[0] = 1.0

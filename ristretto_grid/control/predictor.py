@@ -16,8 +16,9 @@ squares on noisy POL is the Wiener (minimum mean-square) predictor of the *turbu
 past data: it averages the noise as well as it extrapolates, per mode. Solved for all modes at
 once (batched p x p systems); the per-frame prediction is one (p, n_modes) multiply-and-sum.
 This is the per-mode (diagonal) case of the data-driven predictors of Guyon & Males (2017); the
-spatial cross-terms of their EOF filter are left out (cost, and the KL modes of one frozen
-layer are nearly uncorrelated at equal time).
+cross-mode terms of their EOF filter are left out (cost: p x n_modes instead of p x n_modes^2
+per frame). Frozen flow does couple modes across time lags, so a full EOF filter can predict
+better than this; not done.
 
 Training window and update rate
 -------------------------------
@@ -31,17 +32,23 @@ residual at its current gain replayed on the same window (true residual + sigma_
 
 Control law and guard
 ---------------------
-For a predicted mode the command state is the prediction itself, ``a_k = pol_hat_{k+d}`` (it
-enters the same delay line and acts at k + d); the other modes run the integrator
+For a predicted mode the command state is the prediction itself, ``a_k = pol_hat_{k+d}`` (minus
+the other correctors' future shape, :meth:`PredictiveController.set_external_m`; it enters the
+same delay line and acts at k + d); the other modes run the integrator
 ``a <- (1 - leak) a + g gain_scale m`` (the fall-back law, bump-less: the integrator continues
-from the last predicted command). The guard tracks, per predicted mode, an exponential running
-mean (time constant ``guard_tau_s``) of the squared prediction error ``(pol_k - pol_hat_k)^2``
-and hands the mode back to the integrator as soon as it exceeds ``guard_ratio`` times the
-integrator's expected POL-domain error (or is not finite); the mode stays on the integrator
-until the next fit re-qualifies it. A frame that is not steady (bootstrap ramp, a change of the
-controlled modes) or :meth:`reset` (loss of lock) hands every mode back to the integrator and
-restarts the telemetry. At the B-WFS hand-over the predictor keeps running (guarded) and the
-telemetry restarts, so the next fit uses the new sensor's noise.
+from the last predicted command). The guard runs, per fitted mode, a *shadow integrator* on the
+POL (the integrator's recursion at its current gains, so its error ``e_s`` is what the
+integrator would measure now) and exponential running means (time constant ``guard_tau_s``,
+default 0.01 s) of ``e_s^2`` and of the squared prediction error ``(pol_k - pol_hat_k)^2``
+(both are POL-domain errors: the true residual plus the noise variance, so they compare
+directly). A mode goes back to the integrator as soon as its prediction error exceeds
+``guard_ratio`` (1.2) times the shadow's (or is not finite), and returns to the predictor when
+it is below ``1 / guard_ratio`` times it (hysteresis); counted in ``n_guard_trips`` /
+``n_guard_returns``. A fit re-initialises both running means from the validation error and the
+integrator's replayed error. A frame that is not steady (bootstrap ramp, a change of the
+controlled modes) or :meth:`reset` (loss of lock) hands every mode back to the integrator until
+the next fit and restarts the telemetry. At the B-WFS hand-over the predictor keeps running
+(guarded) and the telemetry restarts, so the next fit uses the new sensor's noise.
 
 Cost per frame (measured, ``tests/test_control_laws.py::test_predictor_cost``): a few
 (p, n_modes) and (n_modes,) vector operations, ~0.03-0.06 ms at 1200 modes, p = 6 on one core;
@@ -131,16 +138,32 @@ class PredictiveController(Controller):
     (module docstring). ``optimize_fallback_gains=True`` (``xao.gain_mode=optimized``) also
     optimises the fall-back integrator's gains from the same telemetry.
 
-    Diagnostics: ``predicted`` (n_modes,) bool, the modes on the predictor now; ``n_fits``;
-    ``n_guard_trips`` (mode hand-backs by the guard); ``weights`` (order, n_modes).
+    Diagnostics: ``predicted`` (n_modes,) bool, the modes on the predictor now; ``qualified``
+    the modes fitted (the guard may hand them over either way); ``n_fits``; ``n_guard_trips`` /
+    ``n_guard_returns`` (mode hand-backs / returns by the guard); ``weights`` (order, n_modes);
+    ``last_fit`` (validation and integrator errors, noise variance per mode [m^2]).
     """
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
                  order: int = 6, window_s: float = 0.1, update_s: float = 0.1, settle_s: float = 0.02,
                  regularisation: float = 1e-6, guard_ratio: float = 1.2, guard_tau_s: float = 0.01,
-                 optimize_fallback_gains: bool = False, gain_update_s: float = 0.1, gain_margin: float = 2.0):
-        super().__init__(n_modes, delay_frames, gains, gains_b, b_range, leak)
+                 optimize_fallback_gains: bool = False, gain_update_s: float = 0.1, gain_window_s: float = 0.1,
+                 gain_margin: float = 2.0):
+        # Self-contained state (only the Controller ABC's names are shared with
+        # control/controllers.py, so this class does not depend on its base's internals).
+        if int(delay_frames) < 1:
+            raise ValueError(f"delay_frames={delay_frames}: must be >= 1 frame")
+        self.n_modes = int(n_modes)
+        self.delay_frames = int(delay_frames)
+        self.b_lo, self.b_hi = int(b_range[0]), int(b_range[1])
+        if not 0 <= self.b_lo <= self.b_hi <= self.n_modes:
+            raise ValueError(f"b_range={b_range}: must satisfy 0 <= b_lo <= b_hi <= n_modes={n_modes}")
+        self.gains = np.broadcast_to(np.asarray(gains, dtype=float), (self.n_modes,)).copy()
+        self.gains_b = np.broadcast_to(np.asarray(gains_b, dtype=float), (self.b_hi - self.b_lo,)).copy()
+        self.leak = float(leak)
+        self._ring = np.zeros((self.delay_frames, self.n_modes))   # delay line: commands in flight
+        self._ptr = 0
         if order < 1:
             raise ValueError(f"predictor order={order}: must be >= 1")
         if guard_ratio <= 0:
@@ -154,7 +177,7 @@ class PredictiveController(Controller):
         self.gain_margin = float(gain_margin)
         win = max(int(round(window_s * rate_hz)), 3 * self.order + self.delay_frames + 16)
         self.telemetry = PolTelemetry(n_modes, win, int(round(settle_s * rate_hz)))
-        self.gain_optimizer = (GainOptimizer(n_modes, rate_hz, delay_frames, leak, gain_update_s, window_s,
+        self.gain_optimizer = (GainOptimizer(n_modes, rate_hz, delay_frames, leak, gain_update_s, gain_window_s,
                                              settle_s, gain_margin) if optimize_fallback_gains else None)
         self.weights = np.zeros((self.order, self.n_modes))
         self.predicted = np.zeros(self.n_modes, dtype=bool)
@@ -164,12 +187,16 @@ class PredictiveController(Controller):
         self._ext = np.zeros(self.n_modes)
         self._ext_future = np.zeros(self.n_modes)
         self._pred_ring = np.zeros((self.delay_frames, self.n_modes))   # predictions of frames k..k+d-1
-        self._e2 = np.zeros(self.n_modes)
-        self._thr = np.full(self.n_modes, np.inf)
+        self.qualified = np.zeros(self.n_modes, dtype=bool)        # fitted, may be predicted
+        self._e2 = np.zeros(self.n_modes)                              # running MS prediction error
+        self._e2_int = np.zeros(self.n_modes)                          # running MS shadow-integrator error
+        self._shadow_a = np.zeros(self.n_modes)
+        self._shadow_ring = np.zeros((self.delay_frames, self.n_modes))
         self._countdown: Optional[int] = None
         self._guard_hold = 0
         self.n_fits = 0
         self.n_guard_trips = 0
+        self.n_guard_returns = 0
         self.last_fit: dict = {}
 
     # ------------------------------------------------------------------ interface
@@ -179,14 +206,28 @@ class PredictiveController(Controller):
         self._ptr = 0
         self._hist[:] = 0.0
         self._pred_ring[:] = 0.0
+        self._shadow_a[:] = 0.0
+        self._shadow_ring[:] = 0.0
         self._handback_all()
         self.telemetry.restart()
         self._countdown = None
         if self.gain_optimizer is not None:
             self.gain_optimizer.reset()
 
+    def applied_m(self) -> np.ndarray:
+        return self._ring[self._ptr]
+
     def state_m(self) -> np.ndarray:
         return self._a
+
+    def effective_gains(self, b_active: bool) -> np.ndarray:
+        """Fall-back integrator gain per mode: ``gains``, ``gains_b`` on ``b_lo:b_hi`` when
+        ``b_active``."""
+        if not b_active or self.b_hi == self.b_lo:
+            return self.gains
+        g = self.gains.copy()
+        g[self.b_lo:self.b_hi] = self.gains_b
+        return g
 
     def set_external_m(self, external_m: np.ndarray, external_future_m: Optional[np.ndarray] = None) -> None:
         """Optional: the modal shape [m OPD RMS] that other correctors (the LODM's offloaded
@@ -203,7 +244,8 @@ class PredictiveController(Controller):
         self._ext_future[:] = external_m if external_future_m is None else external_future_m
 
     def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool) -> None:
-        applied = self._ring[self._ptr]
+        ptr = self._ptr
+        applied = self._ring[ptr]
         pol = measurement_m + applied + self._ext
         self._hist[1:] = self._hist[:-1]
         self._hist[0] = pol
@@ -215,29 +257,47 @@ class PredictiveController(Controller):
             res = self.gain_optimizer.observe(pol, gain_scale, b_active)
             if res is not None:
                 apply_optimized_gains(self, res.gains, gain_scale, b_active)
+        g = self.effective_gains(b_active) * gain_scale
 
         # fall-back integrator on every mode (overwritten on the predicted ones)
         if self.leak:
             self._a *= (1.0 - self.leak)
-        self._a += self.effective_gains(b_active) * gain_scale * measurement_m
+        self._a += g * measurement_m
 
-        if self.predicted.any():
-            # guard: error of the prediction made d frames ago for this frame (not during the
-            # first d frames after a fit, whose in-flight predictions came from other weights)
+        if self.qualified.any():
+            # shadow integrator on the POL: what the integrator would measure now
+            e_s = pol - self._shadow_ring[ptr]
+            if self.leak:
+                self._shadow_a *= (1.0 - self.leak)
+            self._shadow_a += g * e_s
+            self._shadow_ring[ptr] = self._shadow_a
+            # guard: running mean square errors of the prediction made d frames ago for this
+            # frame and of the shadow integrator (not during the d frames after a fit, whose
+            # in-flight predictions came from other weights)
             if self._guard_hold > 0:
                 self._guard_hold -= 1
             else:
-                err = pol - self._pred_ring[self._ptr]
-                self._e2 += self.guard_alpha * (err * err - self._e2)
-                bad = self.predicted & ~(self._e2 <= self._thr)         # also trips on NaN
+                err = pol - self._pred_ring[ptr]
+                al = self.guard_alpha
+                self._e2 += al * (err * err - self._e2)
+                self._e2_int += al * (e_s * e_s - self._e2_int)
+                bad = self.predicted & ~(self._e2 <= self.guard_ratio * self._e2_int)   # also NaN
+                good = self.qualified & ~self.predicted & (self.guard_ratio * self._e2 < self._e2_int)
                 if bad.any():
                     self.predicted &= ~bad
                     self.n_guard_trips += int(bad.sum())
-            on = self.predicted & (gain_scale > 0)
+                if good.any():
+                    self.predicted |= good
+                    self.n_guard_returns += int(good.sum())
             pred = predict(self.weights, self._hist, self._work)
-            self._pred_ring[self._ptr] = pred
+            self._pred_ring[ptr] = pred
+            on = self.predicted & (gain_scale > 0)
             self._a[on] = pred[on] - self._ext_future[on]
-        self._push(self._a)
+        else:
+            self._shadow_ring[ptr] = self._a      # the shadow follows the integrator until a fit
+            self._shadow_a[:] = self._a
+        self._ring[ptr] = self._a
+        self._ptr = (ptr + 1) % self.delay_frames
 
         if self.telemetry.full:
             if self._countdown is None:
@@ -251,8 +311,7 @@ class PredictiveController(Controller):
     # ------------------------------------------------------------------ training
     def _handback_all(self) -> None:
         self.predicted[:] = False
-        self._thr[:] = np.inf
-        self._e2[:] = 0.0
+        self.qualified[:] = False
 
     def _fit(self, b_active: bool) -> None:
         pol = self.telemetry.series()
@@ -272,14 +331,18 @@ class PredictiveController(Controller):
         pg, fr, slope = _tapered_periodogram(pol)
         noise_var = _plateau_variance(pg, fr)
         e_int2 = np.sum(pg * rejection2(fr[None, :], g[:, None], d, self.leak), axis=1) + (slope / g) ** 2
-        ok = np.isfinite(e_val2) & (e_val2 < e_int2) & np.all(np.isfinite(w_all), axis=1)
+        qual = np.isfinite(e_val2) & np.all(np.isfinite(w_all), axis=1)
         if ctl is not None:
-            ok &= ctl
-        newly = ok & ~self.predicted
+            qual &= ctl
+        ok = qual & (e_val2 < e_int2)
+        if not self.qualified.any():               # the shadow starts from the actual commands
+            self._shadow_ring[:] = self._ring
+            self._shadow_a[:] = self._a
         self.weights = np.ascontiguousarray(w_all.T)
+        self.qualified = qual
         self.predicted = ok
-        self._thr = np.where(ok, self.guard_ratio * e_int2, np.inf)
-        self._e2 = np.where(newly, e_val2, self._e2)
+        self._e2 = np.where(qual, e_val2, 0.0)
+        self._e2_int = np.where(qual, e_int2, 0.0)
         self._guard_hold = d
         self.n_fits += 1
         self.last_fit = {"e_val2_m2": e_val2, "e_int2_m2": e_int2, "noise_var_m2": noise_var,
