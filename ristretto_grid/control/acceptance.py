@@ -163,3 +163,31 @@ def modal_runner(n_modes: int = 24, duration_s: float = 0.6, noise_rms_m: float 
                 "controller": ctl}
 
     return run
+
+
+# ---------------------------------------------------------------------- the end-to-end runner
+def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = "gain_rwfs") -> Runner:
+    """A runner on the end-to-end loop (for after the loop split of issue 11 wires
+    :func:`.laws.make_law` in): composes the config from ``base_overrides`` plus the check's
+    overrides (``key=value`` Hydra strings; lists written as ``[a,b]``), runs
+    :func:`ristretto_grid.simulate.simulate` and returns the record's ``status``, ``wfe_nm`` and,
+    if the record has it, the per-mode R-WFS gains ``gains_variable`` (dim ``mode``)."""
+    def fmt(v: Any) -> str:
+        if isinstance(v, (list, tuple)):
+            return "[" + ",".join(fmt(x) for x in v) + "]"
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        return str(v)
+
+    def run(ov: Dict[str, Any]) -> Dict[str, Any]:
+        from ..config import compose
+        from ..simulate import simulate
+
+        cfg = compose(list(base_overrides) + [f"{k}={fmt(v)}" for k, v in ov.items()])
+        ds = simulate(cfg)
+        out: Dict[str, Any] = {"status": str(ds["status"].values), "wfe_nm": float(ds["wfe_nm"].values)}
+        if gains_variable in ds:
+            out["gains"] = np.asarray(ds[gains_variable].values)
+        return out
+
+    return run
