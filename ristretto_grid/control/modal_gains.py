@@ -24,20 +24,28 @@ form).
 Estimation from telemetry
 -------------------------
 The pseudo-open-loop (POL) signal ``pol_k = m_k + applied_k = phi_k + n_k`` is the turbulence
-plus the white measurement noise, whatever the loop did. Per mode:
+plus the white measurement noise, whatever the loop did. The loop's *measured* residual at
+gain g would be ``m = E (phi + n) = E pol``, of variance ``servo(g) + sigma^2 (1 + <|H|^2>)``,
+i.e. exactly ``sigma_res^2(g) + sigma^2`` (``<|E|^2> = 1 + <|H|^2>`` for d >= 1): minimising
+the measured residual replayed on the telemetry minimises the true residual, whatever the
+noise level. Per mode (``optimize_gains``):
 
-1. one-sided Welch PSD of the POL (Hann window, ``nperseg = min(256, T // 2)`` frames, 50 %
-   overlap, mean removed per segment);
-2. the noise level is the mean of the PSD over the top ``noise_band`` of the band (default the
-   upper 30 % below Nyquist, where the turbulence of every controlled mode has fallen by orders
-   of magnitude at >= 1 kHz frame rates): ``N0`` [m^2/Hz], ``sigma^2 = N0 rate / 2``;
-3. ``S(f) = max(PSD(f) - N0, 0)``;
-4. the gain minimising ``sigma_res^2(g)`` over a geometric grid of ``n_grid`` gains from
-   ``1e-3 g_cap`` to ``g_cap = g_max(d, leak) / gain_margin`` (``gain_margin = 2`` is the
-   classical 6 dB gain margin; at d = 1 the cap is the fixed default 1.0, at d = 2 it is 0.5
-   against the fixed 0.4).
+* ``method="replay"`` (default): ``<|E_g pol|^2>`` from the Hann-tapered periodogram of the
+  whole window (least-squares line removed; the line adds its steady-state error ``(s/g)^2``;
+  :func:`replay_cost`), minimised over a geometric grid of ``n_grid`` (96) gains;
+* ``method="psd"`` (the textbook form): one-sided Welch PSD of the POL (Hann, ``nperseg =
+  min(256, T // 2)``, 50 % overlap, mean removed per segment), noise level ``N0`` = mean of the
+  PSD over the top ``noise_band`` (30 %) below Nyquist (where the turbulence of every
+  controlled mode has fallen by orders of magnitude at >= 1 kHz frame rates),
+  ``sigma^2 = N0 rate / 2``, ``S = max(PSD - N0, 0)``, and ``sigma_res^2(g)`` above. On 0.1 s
+  windows the Welch PSD loses the low-frequency power of the low-order modes (see
+  :func:`optimize_gains`), hence the default.
 
-The grid search is one (n_modes, n_freq) x (n_freq, n_grid) product: ~ms for 1200 modes.
+Both search ``1e-3 g_cap .. g_cap``, ``g_cap = g_max(d, leak) / gain_margin`` (``gain_margin =
+2`` is the classical 6 dB gain margin; at d = 1 the cap is the fixed default 1.0, at d = 2 it is
+0.5 against the fixed 0.4), and report the noise variance from the high-frequency plateau
+(``noise_var_m2``) and the predicted true residual (``residual_var_m2``). Cost: one FFT of the
+(n_modes, T) telemetry and a (n_modes, n_f) x (n_f, n_grid) product.
 
 Public API
 ----------
@@ -47,6 +55,8 @@ Public API
 ``pol_psd(pol_m, rate_hz)``                                 -> (f_hz, psd (n_modes, n_f))
 ``noise_from_plateau(f_hz, psd, rate_hz)``                  -> N0 per mode [m^2/Hz]
 ``residual_variance(f_hz, psd_turb, noise_var, gains, ...)`` -> (n_modes, n_gains)
+``replay_cost(pol_m, gains, delay_frames, leak=0)``        -> (n_modes, n_gains) measured residual
+``emulate_residual_var(pol_m, gains, delay_frames, ...)``   time-domain replay (reference)
 ``optimize_gains(pol_m, rate_hz, delay_frames, ...)``       -> :class:`GainOptimization`
 ``GainOptimizer``                                           the per-loop object: telemetry + update schedule
 ``OptimizedGainController(ModalIntegrator)``                 the controller of ``xao.gain_mode=optimized``
