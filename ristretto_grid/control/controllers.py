@@ -38,16 +38,24 @@ class Controller(ABC):
     """Interface of a modal controller with a ``delay_frames`` delay line (module docstring)."""
 
     def __init__(self, n_modes: int, delay_frames: int, gains: np.ndarray, gains_b: Optional[np.ndarray] = None,
-                 b_modes: Optional[slice] = None):
+                 b_modes: Any = None):
         if delay_frames < 1:
             raise ValueError(f"delay_frames={delay_frames}: must be >= 1")
         self.n_modes = int(n_modes)
         self.delay_frames = int(delay_frames)
-        self.gains = np.asarray(gains, dtype=np.float64).copy()
+        g = np.asarray(gains, dtype=np.float64)
+        self.gains = (np.full(self.n_modes, float(g)) if g.ndim == 0 else g.copy())
         if self.gains.shape != (self.n_modes,):
             raise ValueError(f"gains of shape {self.gains.shape} for {self.n_modes} modes")
+        if isinstance(b_modes, tuple):                 # (b_lo, b_hi), empty: no B-WFS
+            b_modes = slice(int(b_modes[0]), int(b_modes[1])) if b_modes[1] > b_modes[0] else None
         self.b_modes = b_modes
-        self.gains_b = None if gains_b is None else np.asarray(gains_b, dtype=np.float64).copy()
+        self.b_lo, self.b_hi = (b_modes.start, b_modes.stop) if b_modes is not None else (0, 0)
+        if b_modes is None:
+            gains_b = None
+        elif gains_b is not None:
+            gains_b = np.broadcast_to(np.asarray(gains_b, dtype=np.float64), (self.b_hi - self.b_lo,))
+        self.gains_b = None if gains_b is None else np.array(gains_b, dtype=np.float64)
         if (self.gains_b is None) != (b_modes is None):
             raise ValueError("gains_b and b_modes go together")
         if b_modes is not None and self.gains_b.shape != (b_modes.stop - b_modes.start,):
@@ -121,9 +129,18 @@ class ModalIntegrator(Controller):
 
 
 def make_controller(cfg: Any, n_modes: int, b_modes: Optional[slice]) -> Controller:
-    """The controller of a run config (``xao.gain``, ``xao.bwfs.gain``, ``xao.leak``,
-    ``xao.delay_frames``); ``b_modes`` is the B-WFS mode range (None: no B-WFS)."""
+    """The controller of a run config: ``xao.controller`` (integrator | predictive) x
+    ``xao.gain_mode`` (fixed | optimized), control/laws.py; the fixed integrator reads
+    ``xao.gain``, ``xao.bwfs.gain``, ``xao.leak``, ``xao.delay_frames``. ``b_modes`` is the
+    B-WFS mode range (None: no B-WFS)."""
     x = cfg.xao
+    if isinstance(b_modes, tuple):
+        b_modes = slice(int(b_modes[0]), int(b_modes[1])) if b_modes[1] > b_modes[0] else None
+    if x.controller != "integrator" or x.gain_mode != "fixed":
+        from .laws import make_law
+
+        b = (0, 0) if b_modes is None else (b_modes.start, b_modes.stop)
+        return make_law(cfg, n_modes, b)
     gains_b = None if b_modes is None else np.full(b_modes.stop - b_modes.start, float(x.bwfs.gain))
     return ModalIntegrator(n_modes, int(x.delay_frames), np.full(n_modes, float(x.gain)), gains_b, b_modes,
                            leak=float(x.leak))
