@@ -48,6 +48,8 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "psf_730": (("psf_y", "psf_x"), "1", "long-exposure PSF at 730 nm, normalised to the peak of the unaberrated PSF"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
+    "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
+    "gain_bwfs": (("mode",), "1", "loop gain of each KL mode on the B-WFS at the end of the run (NaN outside its modes)"),
     "n_dead_actuators": ((), "1", "HODM actuators dead (stuck) in the run; device indices in the record attribute dead_actuators"),
     "n_relocks": ((), "1", "re-acquisitions of the unmodulated pyramid on its modulated bootstrap sensor"),
     "rwfs_modulated_fraction": ((), "1", "fraction of frames the R-WFS ran modulated (bootstrap and re-acquisitions)"),

@@ -108,8 +108,8 @@ def _simulate_e2e(config: Any, cfg: Any, dur: float, wl_sci: list, attrs: Dict[s
     out["reason"] = ""
     out["calibration_s"] = calib_s
     coords = {"time": t_axis}
-    if "mode_residual_var" in out:
-        coords["mode"] = np.arange(1, len(out["mode_residual_var"]) + 1)
+    if "mode_residual_var" in out or "gain_rwfs" in out:
+        coords["mode"] = np.arange(1, inst.n_modes + 1)
     if "psf_730" in out:
         ax = inst.psf.axis_lod
         coords["psf_y"] = ax

@@ -51,15 +51,15 @@ class Controller(ABC):
             b_modes = slice(int(b_modes[0]), int(b_modes[1])) if b_modes[1] > b_modes[0] else None
         self.b_modes = b_modes
         self.b_lo, self.b_hi = (b_modes.start, b_modes.stop) if b_modes is not None else (0, 0)
-        if b_modes is None:
-            gains_b = None
-        elif gains_b is not None:
-            gains_b = np.broadcast_to(np.asarray(gains_b, dtype=np.float64), (self.b_hi - self.b_lo,))
-        self.gains_b = None if gains_b is None else np.array(gains_b, dtype=np.float64)
-        if (self.gains_b is None) != (b_modes is None):
-            raise ValueError("gains_b and b_modes go together")
-        if b_modes is not None and self.gains_b.shape != (b_modes.stop - b_modes.start,):
-            raise ValueError(f"gains_b of shape {self.gains_b.shape} for modes {b_modes}")
+        if b_modes is None:                            # no B-WFS: an empty gains_b
+            self.gains_b = np.zeros(0)
+        else:
+            if gains_b is None:
+                raise ValueError("B-WFS modes need their gains_b")
+            gb = np.asarray(gains_b, dtype=np.float64)
+            self.gains_b = np.full(self.b_hi - self.b_lo, float(gb)) if gb.ndim == 0 else gb.copy()
+            if self.gains_b.shape != (self.b_hi - self.b_lo,):
+                raise ValueError(f"gains_b of shape {self.gains_b.shape} for modes {b_modes}")
         self._ring = np.zeros((self.delay_frames, self.n_modes))   # commands waiting to be applied
         self._k = 0                                                  # frames stepped
 

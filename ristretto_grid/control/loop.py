@@ -410,6 +410,11 @@ class Loop:
         for acc in (stats, psf, couplings):
             if acc is not None:
                 out.update(acc.result())
+        out["gain_rwfs"] = np.array(ctrl.gains, dtype=float)
+        gb = np.full(inst.n_modes, np.nan)
+        if inst.bwfs is not None and len(ctrl.gains_b) == inst.bwfs.n_modes:
+            gb[inst.bwfs.modes] = ctrl.gains_b
+        out["gain_bwfs"] = gb
         out.update({"n_relocks": seq.n_relocks, "t_bwfs_switch_s": seq.t_bwfs_switch_s,
                     "rwfs_modulated_fraction": seq.modulated_fraction, "t_end_s": self.n_frames * self.dt,
                     "t_converged_s": seq.timing.conv_s, "ms_per_frame": 1e3 * wall / self.n_frames,
