@@ -1,7 +1,9 @@
 # Nightly regression grid (pipelines/nightly; compared with results/baselines/nightly.zarr by
-# `ristretto-grid compare`). Small and representative, <= 10 minutes on 2 cores with the real
-# simulator at fidelity=quick: good and bad seeing (p10, p90) x both loop rates (2, 4 kHz) x
-# three loop settings = 12 runs of 0.5 s. Every run crosses t_switch = 0.1 s, so both WFS act
+# `ristretto-grid compare`). Small and representative at fidelity=quick: good and bad seeing
+# (p10, p90) x both loop rates (2, 4 kHz) x three loop settings x 3 seeds = 36 runs of 0.5 s.
+# The seeds make every point a seed ensemble: `compare` judges the ensemble means in combined
+# standard errors (and the tolerance), so a numerics change (another machine, BLAS, numba) that
+# moves single photon-noise realisations is not a regression; `--exact` still checks bits. Every run crosses t_switch = 0.1 s, so both WFS act
 # (the R-WFS alone, then the B-WFS on KL modes 1-100).
 # The third (delay, gain) step, gain 2.5 at 2 frames of delay, is far beyond the stability limit
 # of an integrator with 2 frames of delay (gain < 1): it must diverge, and one that stops
@@ -12,6 +14,7 @@ axes:
   - xao.rate_hz: [2000.0, 4000.0]
   - xao.gain: [1.0, 0.4, 2.5]          # gain first: it tells the three steps apart, so cube()
     xao.delay_frames: [1, 2, 2]         # has the dimension gain (delay_frames a coordinate on it)
+  - seed: [1, 2, 3]
 overrides:
   - fidelity=quick
   - duration_s=0.5
