@@ -72,11 +72,12 @@ def test_store_roundtrip_dims_coords_values_and_strings(plan, tmp_path):
     assert a["grid"]["name"] == "smoke" and a["cube_dims"] == ["condition", "delay_frames", "rate_hz"]
     assert {"numpy", "xarray", "zarr", "dask", "distributed", "hydra-core", "hcipy", "scipy"} <= set(a["package_versions"])
     assert a["code_version"] and isinstance(a["code_dirty"], bool) and a["created"]
-    # chunk size 1 along run for every run variable
+    # format 2: every run variable in chunks of run_chunk runs, in one shard (8 runs < 10,000)
     g = Store.open(path, mode="r")
+    assert g.format == 2 and g.run_chunk == 100 and g.run_shard == 100
     for name, arr in g.arrays().items():
         if arr.metadata.dimension_names[0] == "run":
-            assert arr.chunks[0] == 1, name
+            assert arr.chunks[0] == 100 and arr.shards[0] == 100, name
     # plain xarray reads it too (consolidated metadata is up to date)
     raw = xr.open_zarr(path)
     assert raw.sizes["run"] == 8 and "rho_star" in raw
