@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     st = sub.add_parser("status", help="done / failed / missing runs of a store")
     st.add_argument("store")
+    st.add_argument("--verify", action="store_true",
+                    help="recompute every done run's checksum and list the damaged runs (exit 1 if any)")
     st.set_defaults(func=_grid_command("status_main"))
 
     sh = sub.add_parser("show", help="table of mean rho_star, rho_planet, Strehl per grid point")

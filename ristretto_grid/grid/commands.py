@@ -97,6 +97,24 @@ def _format(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+def verify_text(path: Any) -> tuple:
+    """(text, number of damaged runs) of :meth:`Store.verify` on the store at ``path``."""
+    from .store import Store
+
+    st = Store.open(path, mode="r")
+    check = st.verify()
+    ids = st.run_ids
+    labels = st.strings("label")
+    lines = [f"verify   {check.checked} done runs checked: {len(check.damaged)} damaged"
+             + (f", {check.unverified} without checksum (store format {st.format})" if check.unverified else "")]
+    if check.damaged:
+        lines.append("damaged (recomputed by the next sweep on the store):")
+        lines += [f"  {ids[i]}  {labels[i]}  {why}" for i, why in list(check.damaged.items())[:50]]
+        if len(check.damaged) > 50:
+            lines.append(f"  ... and {len(check.damaged) - 50} more")
+    return "\n".join(lines), len(check.damaged)
+
+
 def status_text(path: Any) -> str:
     from .store import _str_list, open_store
 
@@ -156,12 +174,17 @@ def sweep_main(args: argparse.Namespace) -> int:
     def _term(signum: int, frame: Any) -> None:   # SIGTERM (e.g. a batch system) = Ctrl-C
         raise KeyboardInterrupt
 
+    from .sweeper import StoreWriteError
+
     old = signal.signal(signal.SIGTERM, _term)
     try:
         res = sw.run(progress=progress, log=log)
     except StoreLocked as exc:
         print(f"ristretto-grid: {exc}", file=sys.stderr)
         return 3
+    except StoreWriteError as exc:
+        print(f"ristretto-grid: {exc}", file=sys.stderr)
+        return 4
     finally:
         signal.signal(signal.SIGTERM, old)
     from .store import _str_list, open_store
@@ -178,8 +201,19 @@ def sweep_main(args: argparse.Namespace) -> int:
 
 
 def status_main(args: argparse.Namespace) -> int:
-    print(status_text(args.store))
-    return 0
+    """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs."""
+    try:
+        text = status_text(args.store)
+    except Exception as exc:   # an unreadable chunk of the bookkeeping itself
+        if not getattr(args, "verify", False):
+            raise
+        text = f"store    {args.store}: cannot be read whole ({type(exc).__name__}: {exc})"
+    damaged = 0
+    if getattr(args, "verify", False):
+        vtext, damaged = verify_text(args.store)
+        text += "\n" + vtext
+    print(text)
+    return 1 if damaged else 0
 
 
 def _fourier_compare():
@@ -194,7 +228,14 @@ def show_main(args: argparse.Namespace) -> int:
     from .store import open_store
 
     ds = open_store(args.store)
-    print(results_table(ds))
+    try:
+        table = results_table(ds)
+    except Exception as exc:   # a chunk failing its CRC-32C: never print garbage numbers
+        print(f"ristretto-grid: {args.store} is damaged ({type(exc).__name__}: {exc}); "
+              f"`ristretto-grid status --verify {args.store}` lists the damaged runs and the next "
+              "sweep on the store recomputes them", file=sys.stderr)
+        return 1
+    print(table)
     if getattr(args, "vs_fourier", False):
         compare = _fourier_compare()
         if compare is None:

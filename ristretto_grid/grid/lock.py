@@ -6,6 +6,11 @@ the time it was taken and the command.  A lock is *stale*, and is taken over, wh
 host is this host and its process is gone (or the pid now belongs to another process).
 A lock held from another host is never taken over automatically: the message says who
 holds it and which file to remove once that sweep is known to be dead.
+
+An empty or unreadable lock (not JSON, no pid or host: e.g. created on a full file system,
+whose content could not be written) is stale once it is older than :data:`GRACE_S` (a lock
+being taken right now is empty for the microseconds between its creation and its write).
+A sweep that cannot write its lock removes it and fails with the error.
 """
 from __future__ import annotations
 
@@ -16,6 +21,10 @@ import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, Optional
+
+
+#: Age [s] after which an empty or unreadable lock file is stale.
+GRACE_S = 2.0
 
 
 class StoreLocked(RuntimeError):
@@ -50,18 +59,36 @@ def read_lock(store: Path) -> Optional[Dict[str, Any]]:
     """Contents of the store's lock file, or None when unlocked."""
     p = lock_path(store)
     try:
-        return json.loads(p.read_text() or "{}")
+        text = p.read_text()
+        info = json.loads(text)
+        if not isinstance(info, dict) or not isinstance(info.get("pid"), int) or not info.get("host"):
+            raise ValueError("no pid and host")
+        return info
     except FileNotFoundError:
         return None
-    except (OSError, ValueError):
-        return {"pid": None, "host": None, "unreadable": True}
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        try:
+            age = time.time() - p.stat().st_mtime
+        except OSError:
+            age = 0.0
+        what = "empty" if _size(p) == 0 else "unreadable"
+        return {"pid": None, "host": None, "unreadable": True, "what": what, "age_s": age,
+                "path": str(p)}
+
+
+def _size(p: Path) -> int:
+    try:
+        return p.stat().st_size
+    except OSError:
+        return -1
 
 
 def is_stale(info: Dict[str, Any]) -> bool:
-    """True when the lock's process is known to be dead (same host only)."""
+    """True when the lock's process is known to be dead (same host only), or the lock file
+    is empty or unreadable and older than :data:`GRACE_S`."""
     if info.get("unreadable"):
-        # A lock being written right now is unreadable for a moment; an old one is stale.
-        return False
+        # A lock being written right now is empty for a moment; an older one is stale.
+        return float(info.get("age_s", 0.0)) > GRACE_S
     if info.get("host") != socket.gethostname():
         return False
     pid = info.get("pid")
@@ -72,6 +99,8 @@ def is_stale(info: Dict[str, Any]) -> bool:
 
 
 def describe(info: Dict[str, Any]) -> str:
+    if info.get("unreadable"):
+        return f"an {info.get('what', 'unreadable')} lock file {info.get('path', '')} ({info.get('age_s', 0):.0f} s old)"
     when = info.get("time_iso", "?")
     return f"pid {info.get('pid')} on {info.get('host')} since {when} ({info.get('command', '')})"
 
@@ -101,10 +130,6 @@ class StoreLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 info = read_lock(self.store) or {}
-                if info.get("unreadable"):
-                    age = time.time() - self.path.stat().st_mtime if self.path.exists() else 0
-                    if age > 60:
-                        info = {**info, "pid": None, "host": socket.gethostname(), "unreadable": False}
                 if not is_stale(info):
                     raise StoreLocked(
                         f"store {self.store} is being written by another sweep: {describe(info)}. "
@@ -116,10 +141,16 @@ class StoreLock:
                 except FileNotFoundError:
                     continue
                 try:
-                    moved = json.loads(grave.read_text() or "{}")
-                except (OSError, ValueError):
-                    moved = info
-                if moved.get("pid") != info.get("pid") or moved.get("time") != info.get("time"):
+                    moved: Optional[Dict[str, Any]] = json.loads(grave.read_text())
+                    if not isinstance(moved, dict) or not isinstance(moved.get("pid"), int):
+                        moved = None
+                except (OSError, ValueError, UnicodeDecodeError):
+                    moved = None
+                if info.get("unreadable"):
+                    conflict = moved is not None      # what we moved is a valid (new) lock
+                else:
+                    conflict = moved is None or moved.get("pid") != info.get("pid") or moved.get("time") != info.get("time")
+                if conflict:
                     # Someone else took the stale lock between our read and our rename: put back.
                     try:
                         os.link(grave, self.path)
@@ -130,10 +161,18 @@ class StoreLock:
                 grave.unlink(missing_ok=True)
                 self.taken_over = info
                 continue
-            with os.fdopen(fd, "w") as f:
-                f.write(self._content())
-                f.flush()
-                os.fsync(f.fileno())
+            try:
+                with os.fdopen(fd, "w") as f:
+                    f.write(self._content())
+                    f.flush()
+                    os.fsync(f.fileno())
+            except OSError:
+                # e.g. ENOSPC: never leave an empty lock behind
+                try:
+                    self.path.unlink()
+                except OSError:
+                    pass
+                raise
             self._held = True
             return self
         raise StoreLocked(f"could not take the lock {self.path} (contended)")

@@ -3,19 +3,30 @@
 The code version is ``git describe --always --dirty`` of the checkout the package runs from
 (``dirty`` true when it has uncommitted changes), or the installed package version when it
 is not a git checkout.
+
+:func:`threadpools` lists the BLAS / LAPACK / OpenMP libraries numpy and scipy run on (build,
+version, architecture, threading layer) and their thread counts (``threadpoolctl``): what
+decides whether two machines give bit-identical results.  The store keeps the creating
+client's at ``threadpools`` and each sweep's (client and every worker) in ``history``.
 """
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import socket
 import subprocess
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
-from typing import Dict, Tuple
+from typing import Any, Dict, List, Tuple
 
 PACKAGES = ("numpy", "scipy", "hcipy", "numba", "dask", "distributed", "dask-jobqueue",
-            "xarray", "zarr", "numcodecs", "hydra-core", "omegaconf", "ristretto-grid")
+            "xarray", "zarr", "numcodecs", "hydra-core", "omegaconf", "threadpoolctl", "ristretto-grid")
+#: Environment variables that set thread counts (recorded with the thread pools).
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+              "NUMBA_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+_POOL_KEYS = ("user_api", "internal_api", "prefix", "version", "architecture", "threading_layer",
+              "num_threads", "filepath")
 
 
 def now_iso() -> str:
@@ -53,7 +64,28 @@ def package_versions() -> Dict[str, str]:
     return out
 
 
+def threadpools() -> List[Dict[str, Any]]:
+    """BLAS/LAPACK/OpenMP libraries loaded by numpy and scipy.linalg, with their build and
+    thread count (``threadpoolctl.threadpool_info()``), plus the thread environment variables
+    (one entry ``{"user_api": "env", ...}``). ``[{"user_api": "unknown", "error": ...}]``
+    when threadpoolctl is not installed."""
+    import numpy  # noqa: F401  - load the BLAS the runs use before asking
+    try:
+        import scipy.linalg  # noqa: F401
+    except ImportError:   # pragma: no cover - scipy is a dependency
+        pass
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError as exc:   # pragma: no cover
+        return [{"user_api": "unknown", "error": f"threadpoolctl not installed ({exc})"}]
+    pools = [{k: (str(v) if v is not None and not isinstance(v, (int, float, str, bool)) else v)
+              for k, v in info.items() if k in _POOL_KEYS} for info in threadpool_info()]
+    env = {k: os.environ[k] for k in THREAD_ENV if k in os.environ}
+    pools.append({"user_api": "env", "cpu_count": os.cpu_count(), **env})
+    return pools
+
+
 def provenance() -> Dict[str, object]:
     v, dirty = code_version()
     return {"code_version": v, "code_dirty": dirty, "package_versions": package_versions(),
-            "host": socket.gethostname(), "time": now_iso()}
+            "threadpools": threadpools(), "host": socket.gethostname(), "time": now_iso()}

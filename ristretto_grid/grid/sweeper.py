@@ -11,11 +11,19 @@
 4. one calibration pre-warm per distinct instrument (``prepare_instrument`` of the runner's
    module, when it exists) runs before the runs that use it, so that two workers never
    build the same calibration at once;
-5. runs are submitted one per worker (``slots``), and every finished run is written to the
-   store by this client as soon as it arrives, its ``status`` last.  A run that raises or
-   diverges is stored with its reason; a run whose process (or worker) died is retried up
-   to ``cluster.max_attempts`` times, then stored failed.  Ctrl-C or SIGKILL of the client
-   loses no stored run: the next sweep recomputes only the runs without a status.
+5. runs are submitted one per worker (``slots``), and finished runs are written to the
+   store by this client in batches (:meth:`~.store.Store.write_runs`, at most
+   :data:`BATCH_RUNS` runs or :data:`BATCH_S` seconds after the first of the batch
+   finished), their ``status`` last.  A run that raises or diverges is stored with its
+   reason; a run whose process (or worker) died is retried up to ``cluster.max_attempts``
+   times, then stored failed.  Ctrl-C writes the finished runs, then stops; SIGKILL of the
+   client loses no stored run (at most the last batch of finished runs, not stored yet):
+   the next sweep recomputes only the runs without a status;
+6. on resume, every stored run is verified against its checksum first
+   (:meth:`~.store.Store.verify`): a damaged run is marked not done and recomputed;
+7. a write that fails with an ``OSError`` (a full disk, a read-only file system) stops the
+   sweep with :class:`StoreWriteError`: the runs of that batch stay not done (never
+   ``failed``) and the same command resumes them once the store can be written.
 """
 from __future__ import annotations
 
@@ -37,10 +45,32 @@ from .provenance import code_version, provenance
 from .store import DONE_STATUSES, Store, load_config_yaml
 
 RESULTS_DIR = Path("results")
+#: A batch of finished runs is written when it has this many runs ...
+BATCH_RUNS = 64
+#: ... or this many seconds after its first run finished.
+BATCH_S = 1.0
 
 
 class GridMismatch(ConfigError):
     """The store holds a different grid (and --extend was not given)."""
+
+
+class StoreWriteError(RuntimeError):
+    """The store could not be written (``OSError``: full disk, read-only, ...); nothing stored
+    is lost and the runs not written are not done (the same command resumes them)."""
+
+    def __init__(self, store: Path, exc: OSError, not_written: int = 0) -> None:
+        import errno as _errno
+
+        code = _errno.errorcode.get(exc.errno, "") if exc.errno else ""
+        what = f"{exc.strerror or exc}" + (f" ({code})" if code else "")
+        lost = (f"; {not_written} finished run(s) could not be stored and are not done" if not_written else "")
+        super().__init__(f"cannot write the store {store}: {what}{lost}. The runs stored before are "
+                         "intact; free space (or fix the file system) and run the same command again "
+                         "to compute the runs that are not done")
+        self.store = Path(store)
+        self.errno = exc.errno
+        self.not_written = not_written
 
 
 @dataclass
@@ -51,6 +81,7 @@ class SweepResult:
     stored: int = 0
     counts: Dict[str, int] = field(default_factory=lambda: {s: 0 for s in rrec.STATUSES})
     retries: int = 0
+    damaged: int = 0
     prepared: int = 0
     wall_s: float = 0.0
     interrupted: bool = False
@@ -111,12 +142,12 @@ def describe_difference(store: Store, plan: Plan, new: Sequence[Point]) -> str:
     if not diffs:
         # Same definition, different identities: the resolved configs changed (code defaults
         # or conf/ files). Show it on one point that exists in both under the same label.
-        labels = dict(zip(store.run_ids, [str(x) for x in store.group["label"][:]]))
+        labels = dict(zip(store.run_ids, store.strings("label")))
         by_label = {lab: rid for rid, lab in labels.items()}
         for p in new:
             if p.label in by_label:
                 i = store.run_ids.index(by_label[p.label])
-                old_cfg = physics_dict(load_config_yaml(str(store.group["config_yaml"][i])))
+                old_cfg = physics_dict(load_config_yaml(store.strings("config_yaml")[i]))
                 a, b = flatten(old_cfg), flatten(physics_dict(p.config))
                 changed = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
                 shown = ", ".join(f"{k}: stored {a.get(k)!r}, now {b.get(k)!r}" for k in changed[:5])
@@ -184,35 +215,60 @@ class Sweep:
 
         prov = provenance()
         command = "ristretto-grid sweep " + " ".join(self.overrides)
-        with StoreLock(path, command) as lock:
+        try:
+            lock = StoreLock(path, command).acquire()
+        except OSError as exc:
+            raise StoreWriteError(path, exc) from exc
+        try:
             if lock.taken_over:
                 log(f"took over the stale lock of a dead sweep ({describe(lock.taken_over)})")
-            if Store.exists(path):
-                store = Store.open(path)
-                stored = set(store.run_ids)
-                new = [p for p in plan.points if p.run_id not in stored]
-                if new and not self.extend:
-                    raise GridMismatch(describe_difference(store, plan, new))
-                if new:
-                    store.add_points(new, plan, command)
-                    log(f"extending {path} with {len(new)} runs")
-            else:
-                store = Store.create(path, plan, prov, command)
+            try:
+                store = self._open_store(path, plan, prov, command, res, log)
+            except OSError as exc:
+                raise StoreWriteError(path, exc) from exc
             index = {rid: i for i, rid in enumerate(store.run_ids)}
             statuses = store.statuses()
             todo = [p for p in plan.points if statuses[index[p.run_id]] not in DONE_STATUSES]
             res.already_done = len(plan.points) - len(todo)
-            store.log_command({"time": prov["time"], "command": command, "code_version": prov["code_version"],
-                               "host": prov["host"], "pid": os.getpid(), "planned": len(plan.points),
-                               "to_compute": len(todo)})
+            try:
+                store.log_command({"time": prov["time"], "command": command, "code_version": prov["code_version"],
+                                   "host": prov["host"], "pid": os.getpid(), "planned": len(plan.points),
+                                   "to_compute": len(todo), "threadpools": prov.get("threadpools")})
+            except OSError as exc:
+                raise StoreWriteError(path, exc) from exc
             if plan.duplicates:
                 log(f"{plan.duplicates} grid points have the same run identity as another one: computed once")
             if res.already_done:
                 log(f"{res.already_done} of {len(plan.points)} runs already in {path}: skipped")
             if todo:
                 self._compute(store, index, todo, res, client, progress, log)
+        finally:
+            lock.release()
         res.wall_s = time.time() - t_start
         return res
+
+    def _open_store(self, path: Path, plan: Plan, prov: Mapping[str, Any], command: str,
+                    res: SweepResult, log: Callable[[str], None]) -> Store:
+        """Open (verify, extend) or create the sweep's store."""
+        if not Store.exists(path):
+            return Store.create(path, plan, prov, command)
+        store = Store.open(path)
+        stored = set(store.run_ids)
+        new = [p for p in plan.points if p.run_id not in stored]
+        if new and not self.extend:
+            raise GridMismatch(describe_difference(store, plan, new))
+        check = store.verify()
+        if check.damaged:
+            ids = store.run_ids
+            res.damaged = len(check.damaged)
+            first = next(iter(check.damaged.items()))
+            log(f"{len(check.damaged)} stored run(s) failed their integrity check and are recomputed "
+                f"(e.g. {ids[first[0]]}: {first[1]})")
+            store.invalidate(check.damaged)
+        if new:
+            store.add_points(new, plan, command)
+            log(f"extending {path} with {len(new)} runs")
+        return store
 
     def _compute(self, store: Store, index: Dict[str, int], todo: List[Point], res: SweepResult,
                  client: Any, progress: bool, log: Callable[[str], None]) -> None:
@@ -229,8 +285,37 @@ class Sweep:
         prep_futs: Dict[Any, str] = {}
         inflight: Dict[Any, tuple] = {}
         bar = _bar(len(todo), store.path.name, progress)
+        batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
+        batch_t0 = [0.0]
+
+        def flush() -> None:
+            """Write the batch (status last); an OSError stops the sweep (runs stay not done)."""
+            if not batch:
+                return
+            items = [(index[p.run_id], rec, meta) for p, rec, meta in batch]
+            try:
+                statuses = store.write_runs(items)
+            except OSError as exc:
+                n_lost = len(batch)
+                batch.clear()
+                raise StoreWriteError(store.path, exc, n_lost) from exc
+            for (p, rec, meta), status in zip(batch, statuses):
+                res.stored += 1
+                res.counts[status] = res.counts.get(status, 0) + 1
+                if status != rrec.STATUS_OK:
+                    reason = str(rec["reason"].values) if "reason" in rec else ""
+                    log(f"run {p.run_id} ({p.label}): {status}: {reason[:200]}")
+            bar.update(len(batch))
+            batch.clear()
+
         with Executor(c, client=client, log=log) as ex:
             try:
+                pools = _worker_threadpools(ex.client)
+                if pools:
+                    try:
+                        store.update_last_command(worker_threadpools=pools)
+                    except OSError as exc:
+                        raise StoreWriteError(store.path, exc) from exc
                 if prepare:
                     first = {}
                     for p in todo:
@@ -241,7 +326,11 @@ class Sweep:
                     log(f"calibrating {len(first)} instrument(s) before their runs ({prepare})")
                 else:
                     ready = {p.instrument_id for p in todo}
-                while pending or inflight or prep_futs:
+                while pending or inflight or prep_futs or batch:
+                    if batch and (len(batch) >= BATCH_RUNS or time.monotonic() - batch_t0[0] >= BATCH_S
+                                  or not (pending or inflight or prep_futs)):
+                        flush()
+                        continue
                     slots = ex.slots()
                     while pending and len(inflight) + len(prep_futs) < slots:
                         p = next((q for q in pending if q.instrument_id in ready), None)
@@ -254,8 +343,11 @@ class Sweep:
                         inflight[f] = (p, a)
                     _postfix(bar, res, len(inflight), len(prep_futs))
                     futs = list(inflight) + list(prep_futs)
+                    if not futs:
+                        continue
+                    wait_s = 1.0 if not batch else max(0.0, BATCH_S - (time.monotonic() - batch_t0[0]))
                     try:
-                        done, _ = wait(futs, timeout=1.0, return_when="FIRST_COMPLETED")
+                        done, _ = wait(futs, timeout=wait_s, return_when="FIRST_COMPLETED")
                     except TimeoutError:
                         continue
                     for f in done:
@@ -281,21 +373,22 @@ class Sweep:
                                 "start_time": out.get("start_time", ""), "end_time": out.get("end_time", ""),
                                 "run_wall_s": out.get("wall_s", float("nan")), "attempts": a,
                                 "traceback": out.get("traceback", ""), "code_version": version}
-                        try:
-                            status = store.write_run(index[p.run_id], rec, meta)
-                        except Exception as exc:   # a record the store cannot hold
-                            wl = [float(w) for w in p.config["piaan"]["wavelengths_m"]]
-                            rec = _failed_record(rrec.STATUS_FAILED,
-                                                 f"could not store the record: {type(exc).__name__}: {exc}", wl)
-                            status = store.write_run(index[p.run_id], rec, meta)
-                        res.stored += 1
-                        res.counts[status] = res.counts.get(status, 0) + 1
-                        if status != rrec.STATUS_OK:
-                            reason = str(rec["reason"].values) if "reason" in rec else ""
-                            log(f"run {p.run_id} ({p.label}): {status}: {reason[:200]}")
-                        bar.update(1)
+                        if not batch:
+                            batch_t0[0] = time.monotonic()
+                        # a record the store cannot hold is stored failed by write_runs
+                        batch.append((p, rec, meta))
             except KeyboardInterrupt:
                 res.interrupted = True
+                try:
+                    ex.client.cancel(list(inflight) + list(prep_futs))
+                except Exception:
+                    pass
+                try:
+                    flush()            # the runs that finished are kept
+                except BaseException:
+                    pass
+                raise
+            except StoreWriteError:
                 try:
                     ex.client.cancel(list(inflight) + list(prep_futs))
                 except Exception:
@@ -304,6 +397,16 @@ class Sweep:
             finally:
                 _postfix(bar, res, 0, 0)
                 bar.close()
+
+
+def _worker_threadpools(client: Any) -> Dict[str, Any]:
+    """BLAS/LAPACK builds and thread counts of every worker ({} when they cannot be asked)."""
+    try:
+        from .provenance import threadpools
+
+        return dict(client.run(threadpools, wait=True))
+    except Exception:
+        return {}
 
 
 def _key(kind: str, ident: str, attempt: int) -> str:
