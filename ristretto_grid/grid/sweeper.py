@@ -47,8 +47,13 @@ from .store import DONE_STATUSES, Store, load_config_yaml
 RESULTS_DIR = Path("results")
 #: A batch of finished runs is written when it has this many runs ...
 BATCH_RUNS = 64
-#: ... or this many seconds after its first run finished.
+#: ... or when its first run finished this many seconds ago (at most) ...
 BATCH_S = 1.0
+#: ... or this many times the duration of the previous write (at least BATCH_MIN_S): a batch
+#: waits long only when writing is expensive (large stores), so the client spends at most
+#: about 1/(1 + BATCH_WRITE_FACTOR) of its time writing while a finished run waits ~4 writes.
+BATCH_WRITE_FACTOR = 4.0
+BATCH_MIN_S = 0.05
 
 
 class GridMismatch(ConfigError):
@@ -287,14 +292,22 @@ class Sweep:
         bar = _bar(len(todo), store.path.name, progress)
         batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
         batch_t0 = [0.0]
+        write_s = [0.0]                # duration of the last write
+
+        def batch_wait() -> float:
+            """Seconds the current batch may still wait before it is written."""
+            limit = min(BATCH_S, max(BATCH_MIN_S, BATCH_WRITE_FACTOR * write_s[0]))
+            return limit - (time.monotonic() - batch_t0[0])
 
         def flush() -> None:
             """Write the batch (status last); an OSError stops the sweep (runs stay not done)."""
             if not batch:
                 return
             items = [(index[p.run_id], rec, meta) for p, rec, meta in batch]
+            t0 = time.monotonic()
             try:
                 statuses = store.write_runs(items)
+                write_s[0] = time.monotonic() - t0
             except OSError as exc:
                 n_lost = len(batch)
                 batch.clear()
@@ -327,7 +340,7 @@ class Sweep:
                 else:
                     ready = {p.instrument_id for p in todo}
                 while pending or inflight or prep_futs or batch:
-                    if batch and (len(batch) >= BATCH_RUNS or time.monotonic() - batch_t0[0] >= BATCH_S
+                    if batch and (len(batch) >= BATCH_RUNS or batch_wait() <= 0
                                   or not (pending or inflight or prep_futs)):
                         flush()
                         continue
@@ -345,7 +358,7 @@ class Sweep:
                     futs = list(inflight) + list(prep_futs)
                     if not futs:
                         continue
-                    wait_s = 1.0 if not batch else max(0.0, BATCH_S - (time.monotonic() - batch_t0[0]))
+                    wait_s = 1.0 if not batch else max(0.0, batch_wait())
                     try:
                         done, _ = wait(futs, timeout=wait_s, return_when="FIRST_COMPLETED")
                     except TimeoutError:
