@@ -175,9 +175,20 @@ class _Composer:
     def __init__(self) -> None:
         self._groups = set(_group_names())
         self._bases: Dict[Tuple[str, ...], Any] = {}
+        self._parsed: Dict[str, Any] = {}
+        self._plain: Dict[Tuple[str, ...], Any] = {}
+        self._typed: Dict[Tuple[Tuple[str, ...], str], Any] = {}
+
+    def _parse(self, overrides: List[str]) -> list:
+        """Parsed overrides, each string parsed once (a 10,000-point sweep repeats them)."""
+        missing = [s for s in overrides if s not in self._parsed]
+        if missing:
+            for s, ov in zip(missing, parse_overrides(missing)):
+                self._parsed[s] = ov
+        return [self._parsed[s] for s in overrides]
 
     def compose(self, overrides: List[str]) -> Dict[str, Any]:
-        parsed = parse_overrides(overrides)
+        parsed = self._parse(overrides)
         group_ovs, value_ovs = [], []
         fast = True
         for s, ov in zip(overrides, parsed):
@@ -203,12 +214,99 @@ class _Composer:
         base = self._bases[group_ovs]
         if isinstance(base, Exception):
             raise base
+        plain = self._fast_plain(group_ovs, base, value_ovs)
+        if plain is not None:
+            rconfig.validate(plain)
+            return plain
         cfg = copy.deepcopy(base)
         for ov in value_ovs:     # as hydra's ConfigLoaderImpl._apply_overrides_to_config
             OmegaConf.update(cfg, ov.key_or_group, ov.value(), merge=True)
         plain = rconfig.to_plain(cfg)
         rconfig.validate(plain)
         return plain
+
+
+    def _fast_plain(self, group_ovs: Tuple[str, ...], base: Any, value_ovs: list) -> Optional[Dict[str, Any]]:
+        """The point as a plain copy of the composed base with each override's value set,
+        when every override sets an existing scalar leaf of a base without interpolations:
+        the value each override string gives (typed and checked by OmegaConf against the
+        schema, once per distinct string) is what ``OmegaConf.update`` on a copy would set.
+        None when that does not hold (the caller composes the slow way)."""
+        if group_ovs not in self._plain:
+            scratch = copy.deepcopy(base)
+            plain = rconfig.to_plain(base)
+            self._plain[group_ovs] = (plain, scratch, not _has_interpolation(base))
+        plain, scratch, exact = self._plain[group_ovs]
+        if not exact:
+            return None
+        values = []
+        for ov in value_ovs:
+            key = (group_ovs, ov.input_line or f"{ov.key_or_group}={ov.value()}")
+            if key not in self._typed:
+                self._typed[key] = _typed_value(scratch, ov)
+            v = self._typed[key]
+            if v is _SLOW:
+                return None
+            values.append((ov.key_or_group, v))
+        out = _copy_plain(plain)
+        for path, v in values:
+            node = out
+            *head, last = path.split(".")
+            for part in head:
+                node = node[part]
+            node[last] = v
+        return out
+
+
+_SLOW = object()
+
+
+def _has_interpolation(cfg: Any) -> bool:
+    from omegaconf import DictConfig, ListConfig
+
+    if isinstance(cfg, DictConfig):
+        keys: list = list(cfg.keys())
+    elif isinstance(cfg, ListConfig):
+        keys = list(range(len(cfg)))
+    else:
+        return False
+    for k in keys:
+        if OmegaConf.is_interpolation(cfg, k):
+            return True
+        node = cfg._get_node(k)
+        if isinstance(node, (DictConfig, ListConfig)) and _has_interpolation(node):
+            return True
+    return False
+
+
+def _typed_value(scratch: Any, ov: Any) -> Any:
+    """The plain value ``OmegaConf.update(cfg, key, value, merge=True)`` sets at an existing
+    scalar leaf (raising as it does for a bad value), or _SLOW for anything else."""
+    from omegaconf import DictConfig, ListConfig
+
+    key = ov.key_or_group
+    parent_path, _, last = key.rpartition(".")
+    parent = OmegaConf.select(scratch, parent_path) if parent_path else scratch
+    if not isinstance(parent, DictConfig) or last not in parent:
+        return _SLOW
+    if isinstance(parent._get_node(last), (DictConfig, ListConfig)):
+        return _SLOW
+    value = ov.value()
+    if isinstance(value, (dict, list)):
+        return _SLOW
+    OmegaConf.update(scratch, key, value, merge=True)
+    out = OmegaConf.select(scratch, key)
+    if isinstance(out, (DictConfig, ListConfig)):
+        return _SLOW
+    return out
+
+
+def _copy_plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _copy_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_copy_plain(v) for v in obj]
+    return obj
 
 
 # --------------------------------------------------------------------------- axes
