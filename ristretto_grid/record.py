@@ -63,12 +63,13 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
 COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "fiber": (("fiber",), "1", "fiber index (0 central, 1-6 outer)"),
     "fiber_is_central": (("fiber",), "1", "true for the central (on-star) fiber"),
-    "fiber_angle_deg": (("fiber",), "deg", "position angle of the fiber on the sky"),
+    "fiber_angle_deg": (("fiber",), "degree", "position angle of the fiber on the sky"),
     "wavelength": (("wavelength",), "m", "science wavelength"),
     "time": (("time",), "s", "simulated time"),
     "mode": (("mode",), "1", "KL mode index (1-based)"),
-    "psf_y": (("psf_y",), "lambda/D", "PSF coordinate at 730 nm"),
-    "psf_x": (("psf_x",), "lambda/D", "PSF coordinate at 730 nm"),
+    # units "1": lambda/D is not a unit CF tools (UDUNITS) accept; the long_name says it
+    "psf_y": (("psf_y",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
+    "psf_x": (("psf_x",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
 }
 
 #: Variables every record has (the rest are optional extras of the e2e model).

@@ -183,3 +183,302 @@ def test_float32_variables_roundtrip_with_nan_padding(plan, tmp_path):
     assert ds["psf_730"].dtype == np.float32
     np.testing.assert_array_equal(ds["psf_730"].values[0], r["psf_730"].values)
     assert np.isnan(ds["psf_730"].values[1]).all()          # a run not written yet: NaN
+
+
+# --------------------------------------------------------------------------- format 2 (issues 15, 16)
+def _full_store(path, plan, run_chunk=None, n=None):
+    st = Store.create(path, plan, provenance(), run_chunk=run_chunk)
+    pts = plan.points[:n] if n else plan.points
+    st.write_runs([(i, fake_record(p.config), _meta(i)) for i, p in enumerate(pts)])
+    return st
+
+
+def test_plain_xarray_opens_filters_and_groups_a_store(tmp_path):
+    # issue 16 item 7: only xarray + zarr, not open_store
+    plan = expand(["grid=smoke", "seed=1,2"])
+    path = tmp_path / "s.zarr"
+    st = _full_store(path, plan)
+    st.write_status(3, "")                       # one run not done
+    recs = [fake_record(p.config) for p in plan.points]
+    ds = xr.open_dataset(path, engine="zarr")
+    assert ds["status"].dtype == object and ds["config_yaml"].dtype == object
+    ok = ds.where(ds.status == "ok", drop=True)
+    assert ok.sizes["run"] == 7 and set(ok.status.values) == {"ok"}
+    means = ok.rho_star_mean.groupby("condition").mean()
+    for cond in ("p10", "p90"):
+        want = np.mean([float(r["rho_star_mean"]) for i, (p, r) in enumerate(zip(plan.points, recs))
+                        if i != 3 and p.coords["condition"] == cond])
+        assert float(means.sel(condition=cond)) == pytest.approx(want, rel=1e-12)
+    # the record dimensions have their coordinates (one rate: all runs agree)
+    for dim in ("time", "mode", "psf_y", "psf_x"):
+        assert dim in ds.coords and ds[dim].dims == (dim,), dim
+        np.testing.assert_array_equal(ds[dim].values, recs[0][dim].values)
+    for name in ("condition", "seeing_arcsec", "gain", "seed", "fiber_angle_deg"):
+        assert name in ds.coords, name
+    # open_zarr (dask): filter with a computed condition, group, and the same numbers
+    dz = xr.open_zarr(path)
+    okz = dz.where((dz.status == "ok").compute(), drop=True)
+    np.testing.assert_array_equal(okz.rho_star.values, ok.rho_star.values)
+    assert okz.rho_star_mean.groupby("condition").mean().values == pytest.approx(means.values, rel=1e-12)
+
+
+def test_differing_record_axes_become_a_sample_index_with_exact_per_run_values(plan, tmp_path):
+    # two rates: the runs' time axes differ; time is the sample index, run_time exact
+    path = tmp_path / "s.zarr"
+    _full_store(path, plan)
+    ds = xr.open_dataset(path, engine="zarr")
+    n_t = ds.sizes["time"]
+    np.testing.assert_array_equal(ds["time"].values, np.arange(n_t))
+    assert "sample index" in ds["time"].attrs["long_name"] and ds["time"].attrs["units"] == "1"
+    assert "run_time" in ds.coords
+    for i, p in enumerate(plan.points):
+        t = fake_record(p.config)["time"].values
+        np.testing.assert_array_equal(ds["run_time"].values[i, : len(t)], t)
+    np.testing.assert_array_equal(ds["mode"].values, np.arange(1, 51))     # mode still common
+
+
+#: UDUNITS-2 unit strings (what CF tools accept) the store uses.
+UDUNITS = {"1", "s", "m", "Hz", "arcsec", "m s-1", "degree", "nm", "rad", "ms"}
+
+
+def test_cf_attributes_on_every_swept_coordinate(tmp_path):
+    # issue 16 item 8
+    plan = expand(["grid=smoke", "airmass=1.0,2.0", "xao.rate_hz=2000.0,4000.0", "xao.leak=0.0,0.01",
+                   "condition.wind_mps=10.0,20.0"])
+    path = tmp_path / "s.zarr"
+    _full_store(path, plan, n=2)
+    ds = xr.open_dataset(path, engine="zarr")
+    want = {"seeing_arcsec": "arcsec", "airmass": "1", "rate_hz": "Hz", "gain": "1", "delay_frames": "1",
+            "wind_mps": "m s-1", "duration_s": "s", "seed": "1", "xao_leak": "1"}
+    for name, units in want.items():
+        assert ds[name].attrs["units"] == units, name
+        assert len(ds[name].attrs["long_name"]) > 5, name
+    for name in ds.attrs["run_coords"]:
+        assert ds[name].attrs.get("long_name"), name
+        if ds[name].dtype.kind != "O":
+            assert ds[name].attrs["units"] in UDUNITS, (name, ds[name].attrs["units"])
+    for name in ("psf_y", "psf_x", "fiber_angle_deg", "wavelength", "time", "mode"):
+        assert ds[name].attrs["units"] in UDUNITS, name
+    assert "lambda/D" in ds["psf_y"].attrs["long_name"] and ds["psf_y"].attrs["units"] == "1"
+
+
+def test_thread_pools_are_in_the_provenance(tmp_path):
+    # issue 16 item 9
+    prov = provenance()
+    blas = [p for p in prov["threadpools"] if p.get("user_api") == "blas"]
+    assert blas and all(isinstance(p["num_threads"], int) and p["num_threads"] >= 1 for p in blas)
+    assert all(p.get("internal_api") and p.get("version") for p in blas)
+    plan = expand(["grid=smoke"])
+    st = Store.create(tmp_path / "s.zarr", plan, prov)
+    assert st.attrs["threadpools"] == json.loads(json.dumps(prov["threadpools"]))
+
+
+def _shard(path, name):
+    files = sorted(p for p in (path / name / "c").rglob("*") if p.is_file())
+    assert len(files) == 1, files
+    return files[0]
+
+
+def test_damaged_runs_are_found_by_their_checksums(tmp_path, capsys):
+    # issue 16 item 11: overwrite 8 bytes of a chunk; delete a chunk
+    import argparse
+
+    from ristretto_grid.grid.commands import show_main, status_main
+
+    plan = expand(["grid=smoke", "seed=1,2"])
+    path = tmp_path / "s.zarr"
+    _full_store(path, plan, run_chunk=2)
+    assert Store.open(path, mode="r").verify().damaged == {}
+    assert status_main(argparse.Namespace(store=str(path), verify=True)) == 0
+    assert "8 done runs checked: 0 damaged" in capsys.readouterr().out
+    # 8 bytes of the first chunk (runs 0 and 1) of rho_star_mean's shard: a CRC-32C error
+    f = _shard(path, "rho_star_mean")
+    with open(f, "r+b") as fh:
+        fh.write(b"\xff" * 8)
+    check = Store.open(path, mode="r").verify()
+    assert sorted(check.damaged) == [0, 1] and "rho_star_mean" in check.damaged[0]
+    assert status_main(argparse.Namespace(store=str(path), verify=True)) == 1
+    out = capsys.readouterr().out
+    assert "2 damaged" in out and plan.points[0].run_id in out
+    # show refuses to print numbers it cannot trust, in one line
+    assert show_main(argparse.Namespace(store=str(path), vs_fourier=False)) == 1
+    err = capsys.readouterr().err
+    assert "damaged" in err and "--verify" in err and len(err.strip().splitlines()) == 1
+    # a deleted shard: its runs read as NaN, which their checksums catch
+    _shard(path, "rho_star").unlink()
+    check = Store.open(path, mode="r").verify()
+    assert sorted(check.damaged) == list(range(8))
+    assert "differ from their checksum" in check.damaged[5]
+    # rewriting the damaged runs makes the store whole again
+    st = Store.open(path)
+    st.invalidate(check.damaged)
+    assert st.statuses() == [""] * 8
+    st.write_runs([(i, fake_record(p.config), _meta(i)) for i, p in enumerate(plan.points)])
+    assert Store.open(path, mode="r").verify().damaged == {}
+    ds = open_store(path)
+    np.testing.assert_array_equal(ds["rho_star"].values[3], fake_record(plan.points[3].config)["rho_star"].values)
+
+
+def test_a_failed_run_of_nan_and_a_grown_dimension_keep_their_checksums(plan, tmp_path):
+    path = tmp_path / "s.zarr"
+    st = Store.create(path, plan, provenance())
+    wl = plan.points[0].config["piaan"]["wavelengths_m"]
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        failed = rrec.failed_record("failed", "boom", wl)
+    st.write_runs([(0, failed, _meta(0))])
+    # a longer record (rate 4000 Hz: 2x the time samples) grows time after run 0 and 1 exist
+    short = [i for i, p in enumerate(plan.points) if p.config["xao"]["rate_hz"] == 2000.0]
+    long_ = [i for i, p in enumerate(plan.points) if p.config["xao"]["rate_hz"] == 4000.0]
+    st.write_runs([(short[1], fake_record(plan.points[short[1]].config), _meta(1))])
+    st.write_runs([(long_[0], fake_record(plan.points[long_[0]].config), _meta(2))])
+    check = Store.open(path, mode="r").verify()
+    assert check.checked == 3 and check.damaged == {}
+
+
+def test_batches_with_gaps_and_any_order(plan, tmp_path):
+    path = tmp_path / "s.zarr"
+    st = Store.create(path, plan, provenance())
+    order = [5, 1, 2, 7]
+    out = st.write_runs([(i, fake_record(plan.points[i].config), _meta(i)) for i in order])
+    assert out == ["ok"] * 4
+    ds = open_store(path)
+    assert [s == "ok" for s in ds["status"].values] == [i in order for i in range(8)]
+    for i in order:
+        np.testing.assert_array_equal(ds["rho_star"].values[i], fake_record(plan.points[i].config)["rho_star"].values)
+        assert ds["run_wall_s"].values[i] == 1.5 + i
+    # a record the store cannot hold is stored failed with the reason, the batch goes on
+    bad = fake_record(plan.points[0].config)
+    bad["rho_star"] = bad["rho_star"].rename(fiber="fibre")
+    st = Store.open(path)
+    assert st.write_runs([(0, bad, _meta(0)), (3, fake_record(plan.points[3].config), _meta(3))]) == ["failed", "ok"]
+    assert "could not store the record" in open_store(path)["reason"].values[0]
+
+
+def test_long_strings_widen_their_array(plan, tmp_path):
+    path = tmp_path / "s.zarr"
+    st = Store.create(path, plan, provenance())
+    width = st.arrays()["traceback"].dtype.itemsize
+    tb = "Traceback (most recent call last):\n" + "  é ünïcode line\n" * 300
+    st.write_runs([(0, fake_record(plan.points[0].config), {**_meta(0), "traceback": "short"})])
+    st.write_runs([(1, fake_record(plan.points[1].config), {**_meta(1), "traceback": tb})])
+    arr = Store.open(path, mode="r").arrays()["traceback"]
+    assert arr.dtype.itemsize >= len(tb.encode()) > width
+    ds = xr.open_dataset(path, engine="zarr")
+    assert ds["traceback"].values[1] == tb and ds["traceback"].values[0] == "short"
+    assert Store.open(path, mode="r").verify().damaged == {}
+    assert not list(tmp_path.glob(".s.zarr.*"))
+
+
+def test_a_writer_killed_while_widening_leaves_a_store_that_reopens(plan, tmp_path):
+    import shutil
+
+    path = tmp_path / "s.zarr"
+    _full_store(path, plan)
+    # killed between the two renames of a swap: the old array moved away, the new one built
+    trash = tmp_path / ".s.zarr.trash-reason"
+    side = tmp_path / ".s.zarr.widen-reason"
+    shutil.copytree(path / "reason", side)
+    (path / "reason").rename(trash)
+    st = Store.open(path)
+    assert "reason" in st.arrays() and not trash.exists() and not side.exists()
+    assert st.verify().damaged == {}
+    # killed while building the new array: the old one stands
+    shutil.copytree(path / "reason", side)
+    Store.open(path)
+    assert not side.exists() and Store.open(path, mode="r").verify().damaged == {}
+
+
+def test_file_count_grows_with_variables_not_runs(tmp_path):
+    # issue 15 item 4: 24 and 200 runs have the same files (one shard per variable)
+    counts = {}
+    for n in (24, 200):
+        plan = expand(["grid=smoke", f"seed=range(1,{n // 4 + 1})"])
+        path = tmp_path / f"s{n}.zarr"
+        st = Store.create(path, plan, provenance())
+        recs = [fake_record(p.config) for p in plan.points[:8]]
+        for lo in range(0, n, 64):
+            st.write_runs([(i, recs[i % 8], _meta(i)) for i in range(lo, min(n, lo + 64))])
+        files = [p for p in path.rglob("*") if p.is_file()]
+        n_arrays = len(Store.open(path, mode="r").arrays())
+        counts[n] = len(files)
+        assert len(files) <= 2 * n_arrays + 1
+        assert Store.open(path, mode="r").verify().checked == n
+    assert counts[24] == counts[200]
+
+
+_KILLED_WRITER = r"""
+import pickle, sys
+from ristretto_grid.grid.store import Store
+with open(sys.argv[2], "rb") as f:
+    recs = pickle.load(f)
+st = Store.open(sys.argv[1])
+print("ready", flush=True)
+while True:          # rewrite the same runs over and over, batch after batch, until killed
+    for lo in range(0, len(recs), 5):
+        st.write_runs([(i, recs[i], {"attempts": 1, "host": "h"}) for i in range(lo, min(len(recs), lo + 5))])
+"""
+
+
+def test_sigkill_while_rewriting_shards_loses_no_stored_run(tmp_path):
+    # issue 15 item 4: shards are rewritten whole; a writer killed at any moment leaves every
+    # stored run intact (each shard is replaced atomically, the status is written last)
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    plan = expand(["grid=smoke", "seed=range(1,17)"])
+    path = tmp_path / "k.zarr"
+    Store.create(path, plan, provenance(), run_chunk=8)
+    want = {p.run_id: fake_record(p.config)["rho_star"].values for p in plan.points}
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(__import__("pathlib").Path(__file__).parents[1])]
+                                                      + os.environ.get("PYTHONPATH", "").split(os.pathsep)))
+    import pickle
+
+    recs = tmp_path / "recs.pkl"
+    recs.write_bytes(pickle.dumps([fake_record(p.config) for p in plan.points]))
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(path), str(recs)], env=env,
+                                stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(float(rng.uniform(0.3, 1.5)))
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(30)
+        finally:
+            proc.kill()
+        st = Store.open(path)            # as the next sweep does
+        check = st.verify()
+        assert check.damaged == {}, check.damaged
+        ds = open_store(path)
+        for i, rid in enumerate(ds["run"].values):
+            if ds["status"].values[i] == "ok":
+                np.testing.assert_array_equal(ds["rho_star"].values[i], want[rid])
+    assert check.checked > 0
+    assert not list(path.rglob("*.partial"))
+
+
+def test_store_format_1_stays_readable_and_resumable(tmp_path):
+    # results/baselines/nightly.zarr (format 1: vlen strings, one chunk per run) reads as
+    # before, and a sweep can still write into such a store
+    import shutil
+    from pathlib import Path
+
+    base = Path(__file__).parents[1] / "results" / "baselines" / "nightly.zarr"
+    ds = open_store(base)
+    assert ds.sizes["run"] == 12 and set(ds["status"].values) <= {"ok", "diverged"}
+    copy = tmp_path / "n.zarr"
+    shutil.copytree(base, copy)
+    st = Store.open(copy)
+    assert st.format == 1 and st.verify().unverified == 12
+    cfg = load = st.configs()[0]
+    st.invalidate([0])
+    assert st.write_runs([(0, fake_record(cfg), _meta(0))]) == ["ok"]
+    ds = open_store(copy)
+    assert ds["status"].values[0] == "ok"
+    np.testing.assert_array_equal(ds["rho_star"].values[0], fake_record(load)["rho_star"].values)
+    np.testing.assert_array_equal(ds["rho_star"].values[1:], open_store(base)["rho_star"].values[1:])

@@ -365,6 +365,13 @@ class Store:
         structure: arrays along ``run`` longer than the ``run`` coordinate (an interrupted
         ``--extend``, which resizes ``run`` last) are cut back; arrays shorter than others
         along another dimension (an interrupted growth) are grown. True if it changed anything."""
+        for dirpath, _, files in os.walk(self.path):   # temporary files of killed writes
+            for f in files:
+                if f.endswith(".partial"):
+                    try:
+                        os.unlink(os.path.join(dirpath, f))
+                    except OSError:
+                        pass
         arrays = self.arrays()
         ids = _str_list(arrays[RUN][:])
         n = len(ids)
@@ -858,6 +865,12 @@ class Store:
     def _prepare(self, record: xr.Dataset, meta: Mapping[str, Any]) -> tuple:
         status = str(record["status"].values) if "status" in record else rrec.STATUS_OK
         layout = self._layout_for(record)
+        arrays = self.arrays()
+        for name, (rdims, values, _) in layout.items():
+            if name in arrays and self._dims(arrays[name])[:1] == (RUN,):
+                sdims = self._dims(arrays[name])[1:]
+                if set(rdims) != set(sdims) or len(rdims) != len(sdims):
+                    raise ValueError(f"record variable {name} has dimensions {rdims}, the store's {sdims}")
         self._ensure(layout, record)
         meta = dict(meta)
         if "reason" in layout:
