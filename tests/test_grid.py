@@ -129,6 +129,40 @@ def test_lock_refuses_a_live_sweep_and_takes_over_a_dead_one(tmp_path):
         StoreLock(store).acquire()
 
 
+def test_an_empty_or_unreadable_lock_is_stale(tmp_path):
+    # issue 16 item 13: a 0-byte lock (created on a full file system) blocked a store for ever
+    from ristretto_grid.grid import lock as glock
+
+    store = tmp_path / "s.zarr"
+    for content in (b"", b"{not json", b"\xff\xfe\x00", b"[1, 2]", b'{"pid": null, "host": null}'):
+        lock_path(store).write_bytes(content)
+        # a lock being taken right now is empty for a moment: not stale yet
+        with pytest.raises(StoreLocked, match="lock file"):
+            StoreLock(store).acquire()
+        old = time.time() - 10 * glock.GRACE_S
+        os.utime(lock_path(store), (old, old))
+        assert glock.is_stale(glock.read_lock(store))
+        with StoreLock(store) as lk:
+            assert lk.taken_over["unreadable"]
+            assert json.loads(lock_path(store).read_text())["pid"] == os.getpid()
+        assert not lock_path(store).exists()
+
+
+def test_a_lock_that_cannot_be_written_is_not_left_empty(tmp_path, monkeypatch):
+    import errno
+
+    store = tmp_path / "s.zarr"
+
+    def full(fd):      # the data reach the disk at fsync: where a full disk says so
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space left"):
+        StoreLock(store).acquire()
+    monkeypatch.undo()
+    assert not lock_path(store).exists()
+
+
 def test_concurrent_sweep_on_a_locked_store_is_refused(tmp_path, monkeypatch):
     started = []
     monkeypatch.setattr(gexec.Executor, "__enter__", lambda self: started.append(1) or self)

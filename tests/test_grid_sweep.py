@@ -287,3 +287,116 @@ def test_sigkill_of_the_client_leaves_no_run_process_behind(tmp_path):
             return True
         return False
     _wait_for(gone, timeout=20)
+
+
+# --------------------------------------------------------------------------- store faults (issue 16)
+def test_a_damaged_stored_run_is_recomputed_by_the_next_sweep(client, fake_dir, tmp_path, monkeypatch):
+    # issue 16 item 11: overwrite 8 bytes of rho_star_mean's chunk of ok runs
+    store = tmp_path / "d.zarr"
+    ov = ["grid=smoke", "seed=1,2", RUNNER + "fake_simulate", f"store={store}"]
+    sw = Sweep(ov)
+    Store.create(store, sw.plan, __import__("ristretto_grid.grid.provenance", fromlist=["x"]).provenance(),
+                 run_chunk=2)
+    assert Sweep(ov).run(client=client).counts["ok"] == 8
+    before = open_store(store)["rho_star"].values.copy()
+    shard = next(p for p in (store / "rho_star_mean" / "c").rglob("*") if p.is_file())
+    with open(shard, "r+b") as f:       # the first chunk: runs 0 and 1
+        f.write(b"\x00" * 8)
+    damaged = sorted(Store.open(store, mode="r").verify().damaged)
+    assert damaged == [0, 1]
+    ids = Store.open(store, mode="r").run_ids
+    monkeypatch.setenv("RISTRETTO_FAKE_DIR", str(tmp_path / "fake2"))
+    logs = []
+    res = Sweep(ov).run(client=client, log=logs.append)
+    assert res.damaged == 2 and res.stored == 2 and res.already_done == 6
+    assert any("failed their integrity check" in m for m in logs)
+    assert markers(tmp_path / "fake2") == {ids[0]: 1, ids[1]: 1}
+    assert Store.open(store, mode="r").verify().damaged == {}
+    ds = open_store(store)
+    assert list(ds["status"].values) == ["ok"] * 8
+    np.testing.assert_array_equal(ds["rho_star"].values, before)
+
+
+def _enospc_writes(monkeypatch, fail_on):
+    import errno
+
+    calls = {"n": 0}
+    orig = Store.write_runs
+
+    def write_runs(self, items):
+        calls["n"] += 1
+        if calls["n"] in fail_on:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return orig(self, items)
+
+    monkeypatch.setattr(Store, "write_runs", write_runs)
+    return calls
+
+
+def test_a_transient_write_error_stops_the_sweep_and_the_runs_resume(client, fake_dir, tmp_path, monkeypatch):
+    # issue 16 item 12 (injected ENOSPC in the write path): not done, never failed; resumed
+    from ristretto_grid.grid import sweeper as gsweep
+
+    store = tmp_path / "e.zarr"
+    ov = ["grid=smoke", "seed=1,2,3", RUNNER + "fake_simulate", f"store={store}"]
+    monkeypatch.setattr(gsweep, "BATCH_RUNS", 2)
+    _enospc_writes(monkeypatch, fail_on={2})
+    with pytest.raises(gsweep.StoreWriteError, match="No space left on device .ENOSPC.") as err:
+        Sweep(ov).run(client=client)
+    assert "run the same command again" in str(err.value) and err.value.not_written >= 1
+    assert not lock_path(store).exists()
+    st = Store.open(store, mode="r").statuses()
+    assert "failed" not in st and 1 <= st.count("ok") < 12
+    monkeypatch.undo()
+    res = Sweep(ov).run(client=client)
+    assert res.counts == {"ok": 12 - st.count("ok"), "diverged": 0, "failed": 0}
+    assert list(open_store(store)["status"].values) == ["ok"] * 12
+    assert Store.open(store, mode="r").verify().damaged == {}
+
+
+def _tmpfs(path, size):
+    path.mkdir(parents=True, exist_ok=True)
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+
+
+def test_a_full_file_system_stops_the_sweep_with_one_message_and_resumes(client, fake_dir, tmp_path):
+    # issue 16 items 12 and 13 on a real 2 MiB tmpfs that fills up
+    mnt = tmp_path / "mnt"
+    _tmpfs(mnt, "2m")
+    try:
+        store = mnt / "f.zarr"
+        ov = ["grid=smoke", "seed=1,2,3", RUNNER + "fake_simulate", f"store={store}", "cluster=address",
+              f"cluster.address={client.scheduler.address}", "--no-progress"]
+        filler = mnt / "filler"
+        cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov]
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]))
+        # the store is created, then the disk is full before the first batch is written
+        from ristretto_grid.grid.provenance import provenance
+        Store.create(store, Sweep(ov[:-3]).plan, provenance())
+        with open(filler, "wb") as f:
+            try:
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+            except OSError:
+                pass
+        out = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 4, out.stderr[-3000:]
+        msg = [ln for ln in out.stderr.splitlines() if "ristretto-grid:" in ln]
+        assert len(msg) == 1 and "No space left on device" in msg[0], out.stderr[-3000:]
+        assert "Traceback" not in out.stderr
+        assert not lock_path(store).exists()            # no empty lock left behind
+        st = Store.open(store, mode="r").statuses()
+        assert "failed" not in st and st.count("ok") < 12
+        filler.unlink()                                  # space freed: the same command resumes
+        out = subprocess.run(cli, env=env, capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert list(open_store(store)["status"].values) == ["ok"] * 12
+        assert Store.open(store, mode="r").verify().damaged == {}
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
