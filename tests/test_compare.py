@@ -216,9 +216,10 @@ def test_bless_copies_with_provenance_and_keeps_history(base, smoke, tmp_path, c
     assert side["blessed_at"] == prov["blessed_at"] and side["history"] == []
     cmp = compare_stores(base, target, exact=True)   # the (compacted) copy reads back identically
     assert not cmp.regressed and len(cmp.identical) == 4
-    # fewer files than the original (one chunk per variable instead of per run and variable)
+    # no more files than the original (one chunk per variable; a format-2 store already has
+    # one shard file per variable)
     n_files = lambda p: sum(1 for f in Path(p).rglob("*") if f.is_file())   # noqa: E731
-    assert n_files(target) < n_files(base)
+    assert n_files(target) <= n_files(base)
     p2 = bless(base, directory=d, message="second")
     assert p2["history"][0]["message"] == "first" and p2["bytes"] < 2 * 2**20
     assert not any(p.name.startswith(".") for p in d.iterdir())      # no temporary copy left
