@@ -482,3 +482,26 @@ def test_store_format_1_stays_readable_and_resumable(tmp_path):
     assert ds["status"].values[0] == "ok"
     np.testing.assert_array_equal(ds["rho_star"].values[0], fake_record(load)["rho_star"].values)
     np.testing.assert_array_equal(ds["rho_star"].values[1:], open_store(base)["rho_star"].values[1:])
+
+
+def test_a_format_1_store_migrates_to_format_2_with_the_same_values(tmp_path):
+    from pathlib import Path
+
+    from ristretto_grid.analysis.compare import compare_stores
+    from ristretto_grid.grid.store import migrate
+
+    base = Path(__file__).parents[1] / "results" / "baselines" / "nightly.zarr"
+    out = migrate(base, tmp_path / "n2.zarr")
+    st = Store.open(out, mode="r")
+    assert st.format == 2 and st.verify().checked == 12 and st.verify().damaged == {}
+    cmp = compare_stores(base, out, exact=True)
+    assert not cmp.regressed and len(cmp.identical) == 12
+    a, b = open_store(base), open_store(out)
+    for name in a.variables:
+        va, vb = np.asarray(a[name].values), np.asarray(b[name].values)
+        if va.dtype.kind in "fc":
+            np.testing.assert_array_equal(va, vb, err_msg=name)
+        else:
+            assert [str(x) for x in va.ravel()] == [str(x) for x in vb.ravel()], name
+    raw = xr.open_dataset(out, engine="zarr")                  # plain xarray reads the migrated one
+    assert raw.where(raw.status == "ok", drop=True).sizes["run"] == int((a.status == "ok").sum())

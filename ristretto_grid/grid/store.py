@@ -1089,6 +1089,77 @@ def _finish_swaps(path: Path) -> None:
         shutil.rmtree(side, ignore_errors=True)     # killed while building: the old array stands
 
 
+def migrate(src: Any, dst: Any) -> Path:
+    """Rewrite the store ``src`` (any format, e.g. format 1) as a format-2 store at ``dst``
+    (sharded, fixed-width strings, checksums computed from the stored values, the 1-D
+    coordinates of the record dimensions). Built beside ``dst`` and renamed into place;
+    returns ``dst``.  ``src`` is not changed."""
+    import zarr
+
+    old = Store.open(src, mode="r")
+    dst = Path(dst)
+    if dst.exists():
+        raise FileExistsError(f"{dst} exists")
+    tmp = dst.with_name(f"{dst.name}.creating-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    n = len(old)
+    chunk = RUN_CHUNK
+    shard = min(max(chunk, -(-n // chunk) * chunk), RUN_SHARD_MAX // chunk * chunk)
+    with _quiet():
+        g = zarr.open_group(str(tmp), mode="w-", zarr_format=3)
+    attrs = {k: v for k, v in old.attrs.items() if k not in ("coordinates", "dim_coords")}
+    attrs.update({"ristretto_store": STORE_FORMAT, "run_chunk": chunk, "run_shard": shard,
+                  "migrated_from": {"path": str(Path(src).resolve()), "format": old.format}})
+    g.attrs.update(attrs)
+    new = Store(tmp, g)
+    for name, arr in old.arrays().items():
+        dims = old._dims(arr)
+        values, _ = old._read_rows(arr) if dims[:1] == (RUN,) else (arr[...], None)
+        at = {k: v for k, v in dict(arr.attrs).items() if k not in ("_Encoding", "_FillValue")}
+        if values.dtype.kind in "SOUT":
+            vals = _str_list(values)
+            width = _width_for(max([len(v.encode("utf-8")) for v in vals] + [1]))
+            a = new._create(name, dims, values.shape, "str", at, width=width)
+            a[...] = _encode(vals, width).reshape(values.shape)
+        else:
+            kind = _kind_of(values)
+            a = new._create(name, dims, values.shape, kind, at, dtype=values.dtype)
+            a[...] = values
+    new._cache = None
+    arrays = new.arrays()
+    status = np.asarray(_str_list(arrays["status"][:]), dtype=object)
+    done = np.isin(status, list(DONE_STATUSES))
+    if CHECKSUM not in arrays:
+        new._create(CHECKSUM, (RUN,), (n,), "int",
+                    {"long_name": "digest of the run's stored values (0: none); see ristretto_grid.grid.store"},
+                    dtype=np.uint64)
+        new._cache = None
+    total = np.zeros(n, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        for name in new._written_names():
+            total += _digest(name, new.arrays()[name][...])
+    new.arrays()[CHECKSUM][:] = np.where(done, _finish(total), np.uint64(0))
+    for name in list(new.arrays()):
+        arr = new.arrays()[name]
+        dims = new._dims(arr)
+        if not name.startswith("run_") or dims != (RUN, name[4:]) or arr.dtype.kind not in "fiu":
+            continue
+        rows = np.asarray(arr[...])
+        for i in np.flatnonzero(done):
+            row = rows[i]
+            if row.dtype.kind == "f":
+                keep = np.flatnonzero(np.isfinite(row))
+                if not len(keep):
+                    continue
+                row = row[: keep[-1] + 1]
+            new._merge_dim_coord(name[4:], row, dict(arr.attrs))
+    new._cache = None
+    new._set_coordinates_attr()
+    new._changed()
+    os.replace(tmp, dst)
+    return dst
+
+
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}
