@@ -475,12 +475,12 @@ def test_store_format_1_stays_readable_and_resumable(tmp_path):
     shutil.copytree(base, copy)
     st = Store.open(copy)
     assert st.format == 1 and st.verify().unverified == 12
-    cfg = load = st.configs()[0]
+    cfg = st.configs()[0]
     st.invalidate([0])
     assert st.write_runs([(0, fake_record(cfg), _meta(0))]) == ["ok"]
     ds = open_store(copy)
     assert ds["status"].values[0] == "ok"
-    np.testing.assert_array_equal(ds["rho_star"].values[0], fake_record(load)["rho_star"].values)
+    np.testing.assert_array_equal(ds["rho_star"].values[0], fake_record(cfg)["rho_star"].values)
     np.testing.assert_array_equal(ds["rho_star"].values[1:], open_store(base)["rho_star"].values[1:])
 
 

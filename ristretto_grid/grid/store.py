@@ -62,7 +62,7 @@ of per run, which is what keeps the client's time per run low at 10,000 runs), i
 order: every data and bookkeeping array, then ``checksum``, then ``status``.  Killed
 between two of these, the runs of the batch have an empty ``status`` (not done, recomputed
 by the next sweep); the runs stored before are in the old shards and untouched.  Runs that
-finished but were not yet written (at most one batch: ``cluster`` time of ~1 s or 64 runs)
+finished but were not yet written (at most one batch: 64 runs, or those of the last second)
 are recomputed.  Resume stays run by run: the status of each run decides.
 
 Store attributes: ``grid`` (the definition of the sweep that created it), ``grids`` (every
@@ -164,10 +164,6 @@ def coord_attrs(name: str, path: str, kind: str) -> Dict[str, str]:
     if kind != "str" and units is not None:
         out["units"] = units
     return out
-
-
-class StoreDamaged(RuntimeError):
-    """A stored array cannot be read (a checksum error) or a run fails its checksum."""
 
 
 # Fixed-width byte strings (``null_terminated_bytes``) are a Zarr-Python data type without a
