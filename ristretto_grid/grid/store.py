@@ -965,9 +965,22 @@ class Store:
                 data = np.asarray(vals, dtype=object).reshape(obj.shape)
         else:
             data = np.asarray(rows, dtype=arr.dtype)
-        k = 0
+        ranges = _ranges(idx)
         with _quiet():
-            for lo, hi in _ranges(idx):
+            if len(ranges) > 1:
+                # Runs with gaps between them (a resume, retries): one read-modify-write of
+                # their span, i.e. one rewrite per shard, not one per contiguous range.
+                lo, hi = ranges[0][0], ranges[-1][1]
+                try:
+                    cur = np.asarray(arr[lo:hi])
+                except Exception:    # an unreadable chunk in the span: range by range
+                    cur = None
+                if cur is not None:
+                    cur[np.asarray(idx) - lo] = data
+                    arr[lo:hi] = cur
+                    return
+            k = 0
+            for lo, hi in ranges:
                 arr[lo:hi] = data[k:k + hi - lo]
                 k += hi - lo
 
