@@ -463,12 +463,12 @@ def test_sigkill_while_rewriting_shards_loses_no_stored_run(tmp_path):
 
 
 def test_store_format_1_stays_readable_and_resumable(tmp_path):
-    # results/baselines/nightly.zarr (format 1: vlen strings, one chunk per run) reads as
+    # a format-1 store (tests/data: the nightly baseline until Dec 2026; vlen strings, one chunk per run) reads as
     # before, and a sweep can still write into such a store
     import shutil
     from pathlib import Path
 
-    base = Path(__file__).parents[1] / "results" / "baselines" / "nightly.zarr"
+    base = Path(__file__).parent / "data" / "nightly_format1.zarr"   # the format-1 nightly baseline of 35bfc23
     ds = open_store(base)
     assert ds.sizes["run"] == 12 and set(ds["status"].values) <= {"ok", "diverged"}
     copy = tmp_path / "n.zarr"
@@ -490,7 +490,7 @@ def test_a_format_1_store_migrates_to_format_2_with_the_same_values(tmp_path):
     from ristretto_grid.analysis.compare import compare_stores
     from ristretto_grid.grid.store import migrate
 
-    base = Path(__file__).parents[1] / "results" / "baselines" / "nightly.zarr"
+    base = Path(__file__).parent / "data" / "nightly_format1.zarr"   # the format-1 nightly baseline of 35bfc23
     out = migrate(base, tmp_path / "n2.zarr")
     st = Store.open(out, mode="r")
     assert st.format == 2 and st.verify().checked == 12 and st.verify().damaged == {}
