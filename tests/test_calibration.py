@@ -257,9 +257,12 @@ def test_cache_entries_are_written_atomically(tmp_path, monkeypatch):
     real_savez, real_replace = np.savez, os.replace
     seen = []
 
-    def dying_savez(path, **kw):      # writes part of the file, then the process "dies"
-        with open(path, "wb") as f:
-            f.write(b"PK\x03\x04 partial")
+    def dying_savez(target, **kw):    # writes part of the file, then the process "dies"
+        if hasattr(target, "write"):  # an open file (cache.py writes through os.fdopen)
+            target.write(b"PK\x03\x04 partial")
+        else:
+            with open(target, "wb") as f:
+                f.write(b"PK\x03\x04 partial")
         raise OSError("disk full")
 
     monkeypatch.setattr(np, "savez", dying_savez)

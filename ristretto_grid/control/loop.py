@@ -351,14 +351,7 @@ class Loop:
         for k in range(self.n_frames):
             T, t = self.timer, k * self.dt
             t0 = pc()
-            atm_opd = self.atm.opd_m(t, out=turb)                   # 1. turbulence (n_rows, N) [m]
-            for d in self.disturbances:                             #    + achromatic disturbances
-                extra = d.opd_m(t)
-                if extra is not None:
-                    if atm_opd is not turb:
-                        np.copyto(turb, atm_opd)
-                        atm_opd = turb
-                    atm_opd += extra[None, :]
+            atm_opd = self._disturbed_opd(t, turb)                  # 1. turbulence + disturbances [m]
             t1 = pc(); T.add("atmosphere", t1 - t0)
             if s.lag_free:                                          # 2. DMs: the command of frame k - d
                 dm_opd, n_clip = last_dm, 0                         #    (lag-free: sense on the last shape)
@@ -404,10 +397,26 @@ class Loop:
                 T.add_detail("modulated_frames", t8 - t0)
             if progress is not None:
                 progress(k + 1, self.n_frames)
-        wall = pc() - t_wall0
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
+        return self._result((stats, psf, couplings), pc() - t_wall0)
+
+    def _disturbed_opd(self, t: float, turb: np.ndarray) -> np.ndarray:
+        """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m]."""
+        atm_opd = self.atm.opd_m(t, out=turb)
+        for d in self.disturbances:
+            extra = d.opd_m(t)
+            if extra is not None:
+                if atm_opd is not turb:     # a test atmosphere may return its own array: keep it intact
+                    np.copyto(turb, atm_opd)
+                    atm_opd = turb
+                atm_opd += extra[None, :]
+        return atm_opd
+
+    def _result(self, accumulators: Sequence[Any], wall_s: float) -> Dict[str, Any]:
+        """The record values of the run: the accumulators', the sequence's, the final gains."""
+        inst, seq, ctrl = self.inst, self.seq, self.ctrl
         out: Dict[str, Any] = {}
-        for acc in (stats, psf, couplings):
+        for acc in accumulators:
             if acc is not None:
                 out.update(acc.result())
         out["gain_rwfs"] = np.array(ctrl.gains, dtype=float)
@@ -417,6 +426,6 @@ class Loop:
         out["gain_bwfs"] = gb
         out.update({"n_relocks": seq.n_relocks, "t_bwfs_switch_s": seq.t_bwfs_switch_s,
                     "rwfs_modulated_fraction": seq.modulated_fraction, "t_end_s": self.n_frames * self.dt,
-                    "t_converged_s": seq.timing.conv_s, "ms_per_frame": 1e3 * wall / self.n_frames,
-                    "wall_s": wall})
+                    "t_converged_s": seq.timing.conv_s, "ms_per_frame": 1e3 * wall_s / self.n_frames,
+                    "wall_s": wall_s})
         return out

@@ -433,6 +433,8 @@ class Sweep:
                         batch.append((p, rec, meta))
             except KeyboardInterrupt:
                 res.interrupted = True
+                for name in ("distributed", "tornado", "asyncio"):   # Dask's own shutdown noise (a
+                    logging.getLogger(name).setLevel(logging.CRITICAL)   # sync() cut by Ctrl-C logs a NameError)
                 try:
                     ex.client.cancel(list(inflight) + list(prep_futs))
                 except Exception as exc:   # the cluster is being torn down anyway
