@@ -271,8 +271,15 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
             if (src_cache / f).exists():        # bit-identical to the client's own build (but its timing)
                 with np.load(src_cache / f, allow_pickle=False) as ref:
                     assert sorted(z.files) == sorted(ref.files), f
-                    assert all(np.array_equal(z[k], ref[k]) for k in ref.files
-                               if k not in ("calibration_s", "calibration_cpu_s", "calibration_jobs")), f   # timing, not results
+                    timing = ("calibration_s", "calibration_cpu_s", "calibration_jobs")
+                    for k in ref.files:
+                        if k in timing:
+                            continue
+                        if k == "R":    # the reconstructor's eigen-solve rounds with the BLAS thread count
+                            np.testing.assert_allclose(z[k], ref[k], rtol=0, atol=1e-5 * np.abs(ref[k]).max(),
+                                                       err_msg=f)
+                        else:
+                            assert np.array_equal(z[k], ref[k]), (f, k)
     print(f"\nmulti-host sweep: {stored} runs stored ({by_host['wa']} by host wa, {by_host['wb']} by host wb, "
           f"killed after {len(done_before)} stored, at {t_kill:.0f} s), in flight on the killed host and "
           f"retried on wa: {len(in_flight)}, duplicated: {duplicated}; {len(killed)} processes of wb killed; "
