@@ -109,9 +109,7 @@ def machine_floor_ms(inst: Any) -> Dict[str, float]:
     n = int(getattr(sensor, "n_fft", 3 * inst.pupil.n_px))
     field = (np.random.default_rng(0).standard_normal((n, n)) + 0j).astype(np.complex64)
     fft_ms = _best_ms(lambda: sfft.ifft2(sfft.fft2(field, workers=1), workers=1))
-    lm = inst.rwfs.loop_matrix
-    stored = lm._M if lm.dtype == "float32" else lm._Q
-    flat = stored.reshape(-1)
+    flat = inst.rwfs.loop_matrix.stored.reshape(-1)
     words = flat[: flat.size - flat.size % 4].view(np.int64)
     read_ms = _best_ms(lambda: np.bitwise_or.reduce(words))
     piaan_ms = 0.0

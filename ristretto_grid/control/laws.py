@@ -35,15 +35,12 @@ def _xao(cfg: Any) -> Mapping[str, Any]:
 
 def make_law(cfg: Any, n_modes: int, b_range: Tuple[int, int]) -> Controller:
     """The controller of ``cfg`` (table in the module docstring)."""
-    from ..config import XaoConfig
-
     x = dict(_xao(cfg))
-    defaults = XaoConfig()
-    get = lambda k: x.get(k, getattr(defaults, k))  # noqa: E731  (partial dicts in tests)
-    bw = x.get("bwfs", {}) or {}
+    get = x.__getitem__               # every key of the schema is there: no fallback defaults here
+    bw = x["bwfs"]
     common = dict(n_modes=int(n_modes), delay_frames=int(get("delay_frames")),
                   gains=np.full(int(n_modes), float(get("gain"))),
-                  gains_b=np.full(int(b_range[1]) - int(b_range[0]), float(bw.get("gain", defaults.bwfs.gain))),
+                  gains_b=np.full(int(b_range[1]) - int(b_range[0]), float(bw["gain"])),
                   b_range=(int(b_range[0]), int(b_range[1])), leak=float(get("leak")))
     ctl, mode = str(get("controller")), str(get("gain_mode"))
     rate = float(get("rate_hz"))

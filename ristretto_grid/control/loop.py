@@ -276,7 +276,8 @@ class Loop:
 
     # ------------------------------------------------------------------ one frame's parts
     def _gates(self, res: np.ndarray):
-        """The hand-over gates of this frame's residual (None: no optical gains measured)."""
+        """The hand-over gates on the residual buffer ``res`` (None: no optical gains measured);
+        ``res`` is the loop's one buffer, so they read the current frame's residual."""
         og, rows = self.og, self.inst.rows
 
         def rwfs_ready() -> bool:              # optical gains at the hand-over (both sensors)
@@ -347,6 +348,7 @@ class Loop:
         stats = ResidualStatistics(inst, s.rate_hz, self.n_frames)
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
+        gates = self._gates(res)
         t_wall0 = pc()
         for k in range(self.n_frames):
             T, t = self.timer, k * self.dt
@@ -359,7 +361,7 @@ class Loop:
                 dm_opd, n_clip = dms.opd_m(ctrl.applied_m(), self.dt)
             np.subtract(atm_opd, dm_opd[None, :], out=res)
             t2 = pc(); T.add("dm", t2 - t1)
-            plan = seq.plan(k, *self._gates(res))                   # 3. sensors -> controller
+            plan = seq.plan(k, *gates)                               # 3. sensors -> controller
             t3 = pc(); T.add("control", t3 - t2); T.add_detail("optical_gain_probes", t3 - t2)
             self._sense(plan, res)
             t5 = pc()

@@ -225,7 +225,7 @@ class PredictiveController(Controller):
     def state_m(self) -> np.ndarray:
         return self._a
 
-    def effective_gains(self, b_active: bool) -> np.ndarray:
+    def _fallback_gains(self, b_active: bool) -> np.ndarray:
         """Fall-back integrator gain per mode: ``gains``, ``gains_b`` on ``b_lo:b_hi`` when
         ``b_active``."""
         if not b_active or self.b_hi == self.b_lo:
@@ -265,7 +265,7 @@ class PredictiveController(Controller):
             res = self.gain_optimizer.observe(pol, gain_scale, b_active)
             if res is not None:
                 apply_optimized_gains(self, res.gains, gain_scale, b_active)
-        g = self.effective_gains(b_active) * gain_scale
+        g = self._fallback_gains(b_active) * gain_scale
 
         # fall-back integrator on every mode (overwritten on the predicted ones)
         if self.leak:
@@ -335,7 +335,7 @@ class PredictiveController(Controller):
         # the integrator's POL-domain error (its measured residual) at its current gains, from
         # the loop replayed on the same telemetry
         g_max = max_stable_gain(d, self.leak) * (1 - 1e-6)
-        g = np.clip(self.effective_gains(b_active), 1e-9, g_max)
+        g = np.clip(self._fallback_gains(b_active), 1e-9, g_max)
         pg, fr, slope = _tapered_periodogram(pol)
         noise_var = _plateau_variance(pg, fr)
         e_int2 = np.sum(pg * rejection2(fr[None, :], g[:, None], d, self.leak), axis=1) + (slope / g) ** 2

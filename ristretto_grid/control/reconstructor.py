@@ -82,6 +82,12 @@ class LoopMatrix:
             self._scale = scale.astype(np.float32)
 
     @property
+    def stored(self) -> np.ndarray:
+        """The array the matvec reads every call (float32 matrix, or the int16 one): its bytes
+        are the memory traffic of one product."""
+        return self._M if self.dtype == "float32" else self._Q
+
+    @property
     def nbytes(self) -> int:
         return int(self._M.nbytes if self.dtype == "float32" else self._Q.nbytes + self._scale.nbytes)
 
