@@ -182,19 +182,16 @@ def _wait_for(cond, timeout=90.0):
     t0 = time.time()
     while not cond():
         if time.time() - t0 > timeout:
-            raise AssertionError("timed out")
+            raise AssertionError(f"timed out after {time.time() - t0:.1f} s")
         time.sleep(0.1)
 
 
-@pytest.mark.slow   # KNOWN FAILING since the batched store writes (16:50 UTC 2026-12-16): the SIGKILL phase
-# finds no stale lock; under investigation (closing note). SIGKILL of the client is still covered by
-# test_a_start_by_a_killed_client_counts_as_an_attempt and the store's SIGKILL-while-writing test.
 def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(client, tmp_path, monkeypatch):
     store = tmp_path / "k.zarr"
     ov = ["grid=smoke", "seed=1,2,3", RUNNER + "fake_simulate", f"store={store}"]
     cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov, "cluster=address",
            f"cluster.address={client.scheduler.address}", "--no-progress"]
-    env = dict(os.environ, RISTRETTO_FAKE_DIR=str(tmp_path / "fake1"), RISTRETTO_FAKE_SLEEP_S="0.4")
+    env = dict(os.environ, RISTRETTO_FAKE_DIR=str(tmp_path / "fake1"), RISTRETTO_FAKE_SLEEP_S="1.5")
     # 1. Ctrl-C: exits 130, releases its lock, keeps what it stored
     proc = subprocess.Popen(cli, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -209,7 +206,7 @@ def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(cli
     done1 = _done(store)
     assert 2 <= len(done1) < 12
     # 2. SIGKILL: no cleanup at all; the lock stays behind (stale)
-    proc = subprocess.Popen(cli, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cli, env=env, stdout=subprocess.DEVNULL, stderr=open(tmp_path / "p2.err", "w"))
     try:
         _wait_for(lambda: len(_done(store)) >= len(done1) + 2)
         proc.send_signal(signal.SIGKILL)

@@ -620,6 +620,41 @@ class _SigintHeld:
             signal.signal(signal.SIGINT, self._old_handler)
 
 
+class SigintDeferred:
+    """Turn a Ctrl-C into a flag while the client waits on its futures (main thread only).
+
+    A KeyboardInterrupt raised inside distributed's ``Client.sync`` (``wait``, ``result``) races
+    its event loop, which then logs a traceback of its own (a NameError in ``sync.cancel``,
+    distributed 2024-2025). So the first Ctrl-C only sets :attr:`requested`; the sweep loop, which
+    never blocks more than about a second, sees it between two waits and stops cleanly. A second
+    Ctrl-C raises KeyboardInterrupt at once (the user insists)."""
+
+    def __enter__(self) -> "SigintDeferred":
+        import signal
+
+        self.requested = False
+        self.active = threading.current_thread() is threading.main_thread()
+        if self.active:
+            self._old = signal.signal(signal.SIGINT, self._note)
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt here, outside any Dask call, if Ctrl-C was pressed."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc: Any) -> None:
+        import signal
+
+        if self.active:
+            signal.signal(signal.SIGINT, self._old)
+
+
 def local_cluster(cluster: Mapping[str, Any]):
     """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
     is held: see :class:`_SigintHeld`)."""

@@ -42,7 +42,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 from .. import record as rrec
 from ..config import ConfigError, flatten, physics_dict
-from .executor import Executor, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
+from .executor import Executor, SigintDeferred, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
 from .lock import StoreLock, describe
 from .paths import check_writable
@@ -353,7 +353,7 @@ class Sweep:
             bar.update(len(batch))
             batch.clear()
 
-        with Executor(c, client=client, log=log) as ex:
+        with Executor(c, client=client, log=log) as ex, SigintDeferred() as sigint:
             log(ex.dashboard_line())
             try:
                 run_env, prep_env = dict(env), dict(env)
@@ -378,6 +378,7 @@ class Sweep:
                 else:
                     ready = {p.instrument_id for p in todo}
                 while pending or inflight or prep_futs or batch:
+                    sigint.check()
                     if batch and (len(batch) >= BATCH_RUNS or batch_wait() <= 0
                                   or not (pending or inflight or prep_futs)):
                         flush()
@@ -399,7 +400,7 @@ class Sweep:
                     futs = list(inflight) + list(prep_futs)
                     if not futs:
                         continue
-                    wait_s = 1.0 if not batch else max(0.0, batch_wait())
+                    wait_s = 0.25 if not batch else min(0.25, max(0.0, batch_wait()))   # Ctrl-C is seen between waits
                     try:
                         done, _ = wait(futs, timeout=wait_s, return_when="FIRST_COMPLETED")
                     except TimeoutError:
@@ -434,7 +435,7 @@ class Sweep:
             except KeyboardInterrupt:
                 res.interrupted = True
                 for name in ("distributed", "tornado", "asyncio"):   # Dask's own shutdown noise (a
-                    logging.getLogger(name).setLevel(logging.CRITICAL)   # sync() cut by Ctrl-C logs a NameError)
+                    logging.getLogger(name).setLevel(logging.CRITICAL)   # second Ctrl-C inside sync())
                 try:
                     ex.client.cancel(list(inflight) + list(prep_futs))
                 except Exception as exc:   # the cluster is being torn down anyway
