@@ -19,7 +19,7 @@ def _err(msg: str) -> int:
 
 
 def add_parsers(sub: Any) -> None:
-    """Add the subcommands plot, compare, bless and budget to the CLI's subparsers."""
+    """Add the subcommands plot, compare, bless, budget and study to the CLI's subparsers."""
     pl = sub.add_parser("plot", help="PNG figures of a results store")
     pl.add_argument("store", help="path of a results store (a .zarr folder)")
     pl.add_argument("--out", help="folder for the PNGs (default: <store>-figures beside the store)")
@@ -57,6 +57,16 @@ def add_parsers(sub: Any) -> None:
     bu.add_argument("--no-fourier", action="store_true", help="leave out the Fourier model's terms")
     bu.add_argument("--no-progress", action="store_true", help="no progress bar (progress lines when stderr is not a terminal)")
     bu.set_defaults(func=budget_main)
+
+    sd = sub.add_parser("study", help="the study: paper60 x (full, no chromatic shift, no noise) x seeds, "
+                        "then its figures and a Markdown report")
+    sd.add_argument("overrides", nargs="*", help="Hydra overrides (seed=1,2,3 for the seeds, fidelity=paper, "
+                    "store=, cluster.*); grid=study unless given")
+    sd.add_argument("--report-only", metavar="STORE", help="no sweep: write the report of this study store")
+    sd.add_argument("--out", help="report folder (default <store>-report)")
+    sd.add_argument("--no-fourier", action="store_true", help="leave out the Fourier model's columns and figures")
+    sd.add_argument("--no-progress", action="store_true", help="no progress bar (progress lines when stderr is not a terminal)")
+    sd.set_defaults(func=study_main)
 
 
 def plot_main(args: argparse.Namespace) -> int:
@@ -166,3 +176,44 @@ def budget_main(args: argparse.Namespace) -> int:
                                                  "missing": b.missing}, indent=1))
     print(f"budget written to {out}/ (budget.md, budget.png, budget.json)")
     return 0 if not b.missing else 1
+
+
+def study_main(args: argparse.Namespace) -> int:
+    """``ristretto-grid study [overrides]``: sweep the study grid (conf/grid/study.yaml) on the
+    cluster, then write its figures and report.md (:mod:`ristretto_grid.analysis.study`).
+    Exit 0; 1 when a run failed (it is in the report's failures); 2 bad input."""
+    import shlex
+
+    from ..grid.paths import check_readable
+    from ..grid.store import open_store
+    from . import study as S
+
+    log = lambda s: print(s, file=sys.stderr, flush=True)   # noqa: E731
+    command = "ristretto-grid study " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["study"] else ""
+    if args.report_only:
+        if args.overrides:
+            return _err("study --report-only STORE takes no overrides")
+        path = check_readable(args.report_only)
+        ds = open_store(path)
+        failed = 0
+    else:
+        from ..grid.sweeper import Sweep
+
+        ov = list(args.overrides or [])
+        if not any(o.startswith("grid=") for o in ov):
+            ov.insert(0, "grid=study")
+        sw = Sweep(ov, extend=True)
+        print(f"study: {len(sw.plan.points)} runs -> {sw.store_path}", flush=True)
+        res = sw.run(progress=not args.no_progress and sys.stderr.isatty(), log=log)
+        path = res.store
+        ds = open_store(path)
+        ids = {p.run_id for p in sw.plan.points}
+        keep = [i for i, r in enumerate(np.asarray(ds["run"].values).tolist()) if str(r) in ids]
+        ds = ds.isel(run=keep)
+        failed = res.counts.get("failed", 0)
+    if not any(v == "full" for v in S.study_variants(ds)):
+        return _err(f"{path}: no run of the full model (is it a study store? conf/grid/study.yaml)")
+    out = Path(args.out) if args.out else Path(str(path).rstrip("/") + "-report")
+    S.study_report(ds, out, command=command, fourier=not args.no_fourier, log=log, store_path=str(path))
+    print(f"study report written to {out}/report.md ({len(list((out / 'figures').glob('*.png')))} figures)")
+    return 1 if failed else 0
