@@ -115,13 +115,26 @@ class Budget:
     terms: Dict[str, Dict[str, Stat]] = field(default_factory=dict)
     missing: List[str] = field(default_factory=list)
     fourier: Optional[Dict[str, Any]] = None
+    metrics: List[str] = field(default_factory=list)
+    mode_bins: List[tuple] = field(default_factory=list)
 
     def sum_of_parts(self, metric: str = "rho_star_mean") -> float:
         return float(sum(self.terms[t][metric].mean for t in ("noise", "dar", "chromatism", "sensor", "servo_lag")
                          if t in self.terms))
 
 
-_METRICS = ("rho_star_wl", "rho_star_fiber", "rho_star_mean", "wfe_nm", "wfe_low_order_nm")
+_METRICS = ("rho_star_wl", "rho_star_fiber", "rho_star_mean", "wfe_nm", "wfe_low_order_nm", "mode_bins_nm2")
+#: First KL mode of each bin of the per-mode comparison with the Fourier model (fourier/modal.py).
+MODE_BIN_EDGES = (1, 11, 31, 101, 401)
+#: The Fourier terms that live inside the controlled modes, at the R-WFS row of the e2e's
+#: ``mode_residual_var`` (no DAR or chromatism relative to the sensor there; fitting is outside).
+MODAL_FOURIER_TERMS = ("aliasing", "servo_lag", "noise")
+
+
+def mode_bins(n_modes: int) -> List[tuple]:
+    from ..fourier.modal import mode_bin_edges
+
+    return mode_bin_edges(int(n_modes), MODE_BIN_EDGES)
 
 
 def _per_run(ds: Any, i: int) -> Dict[str, np.ndarray]:
@@ -132,10 +145,17 @@ def _per_run(ds: Any, i: int) -> Dict[str, np.ndarray]:
     # the science-band residual at 730 nm from its long-exposure Marechal Strehl (includes the DAR
     # and chromatism terms, which the record's wfe_nm, taken at the R-WFS row, does not see)
     wfe730 = math.sqrt(max(-math.log(s730), 0.0)) * wl[j] / (2 * math.pi) * 1e9 if s730 > 0 else np.nan
-    return {"rho_star_wl": rs[1:].mean(axis=0), "rho_star_fiber": rs[1:].mean(axis=1),
-            "rho_star_mean": np.array(float(ds["rho_star_mean"].isel(run=i))),
-            "wfe_nm": np.array(wfe730),
-            "wfe_low_order_nm": np.array(float(ds["wfe_low_order_nm"].isel(run=i)))}
+    out = {"rho_star_wl": rs[1:].mean(axis=0), "rho_star_fiber": rs[1:].mean(axis=1),
+           "rho_star_mean": np.array(float(ds["rho_star_mean"].isel(run=i))),
+           "wfe_nm": np.array(wfe730),
+           "wfe_low_order_nm": np.array(float(ds["wfe_low_order_nm"].isel(run=i)))}
+    if "mode_residual_var" in ds:
+        from ..fourier.modal import e2e_in_mode_bins
+
+        mv = np.asarray(ds["mode_residual_var"].isel(run=i).values, dtype=float)   # nm^2, R-WFS row
+        mv = mv[np.isfinite(mv)]
+        out["mode_bins_nm2"] = e2e_in_mode_bins(mv, mode_bins(mv.size)) if mv.size else np.full(1, np.nan)
+    return out
 
 
 def budget(ds: Any) -> Budget:
@@ -149,8 +169,12 @@ def budget(ds: Any) -> Budget:
             per.setdefault(v, {})[sd] = _per_run(ds, i)
     b = Budget(wavelengths_m=np.asarray(ds["wavelength"].values, dtype=float),
                seeds=sorted(per.get("full", {})), missing=[v for v in VARIANTS if v not in per])
+    metrics = [m for m in _METRICS if all(m in r for runs in per.values() for r in runs.values())]
+    b.metrics = metrics
+    n_modes = {int(ds.sizes.get("mode", 0))}
+    b.mode_bins = mode_bins(max(n_modes)) if "mode_bins_nm2" in metrics else []
     for v, runs in per.items():
-        b.variants[v] = {m: _stat(np.stack([r[m] for r in runs.values()])) for m in _METRICS}
+        b.variants[v] = {m: _stat(np.stack([r[m] for r in runs.values()])) for m in metrics}
     full = per.get("full", {})
     for term, v, _ in TERMS:
         if v not in per:
@@ -159,7 +183,7 @@ def budget(ds: Any) -> Budget:
         if not seeds:
             continue
         d: Dict[str, Stat] = {}
-        for m in _METRICS:
+        for m in metrics:
             a = np.stack([full[s][m] for s in seeds])
             c = np.stack([per[v][s][m] for s in seeds])
             if m.startswith("wfe"):
@@ -171,9 +195,10 @@ def budget(ds: Any) -> Budget:
     return b
 
 
-def fourier_terms(config: Any) -> Dict[str, Any]:
+def fourier_terms(config: Any, n_modes: int = 0) -> Dict[str, Any]:
     """The Fourier model's terms of ``config``: ``wfe_term_nm`` {term: per-wavelength nm} and
-    its rho_star per wavelength (outer fibers)."""
+    its rho_star per wavelength (outer fibers); with ``n_modes`` also ``mode_bins_nm2``, its terms
+    in the KL-mode bins of :func:`mode_bins` (term -> (n_bins,) nm^2)."""
     from ..config import to_plain
     from ..fourier.model import TERMS as FOURIER_TERMS
     from ..simulate import simulate
@@ -186,7 +211,22 @@ def fourier_terms(config: Any) -> Dict[str, Any]:
            "wfe_nm": float(ds["wfe_nm"]), "wfe_low_order_nm": float(ds["wfe_low_order_nm"]),
            "rho_star_wl": np.asarray(ds["rho_star"].values, dtype=float)[1:].mean(axis=0),
            "rho_star_mean": float(ds["rho_star_mean"])}
+    if n_modes:
+        out["mode_bins_nm2"] = fourier_mode_bins(plain, mode_bins(n_modes))
     return out
+
+
+def fourier_mode_bins(config: Dict[str, Any], bins: Sequence[tuple]) -> Dict[str, np.ndarray]:
+    """The Fourier model's terms in KL-mode bins [nm^2] (:func:`ristretto_grid.fourier.modal.model_in_mode_bins`):
+    term -> (n_bins,), at the first science row (the terms inside the controlled modes are
+    achromatic OPD; DAR and chromatism are not, and the e2e ``mode_residual_var`` at the R-WFS row
+    has neither)."""
+    from ..fourier.modal import model_in_mode_bins
+    from ..fourier.model import FourierModel
+
+    model = FourierModel(config)
+    res = model.evaluate()
+    return {t: np.asarray(v, dtype=float)[0] * 1e18 for t, v in model_in_mode_bins(model, res, bins).items()}
 
 
 def _pm(s: Stat, fmt: str, i: Optional[int] = None) -> str:
@@ -239,6 +279,7 @@ def budget_text(b: Budget) -> str:
     if b.fourier:
         lines.append(f"Fourier model: rho_star_mean {b.fourier['rho_star_mean']:.2e}, WFE {b.fourier['wfe_nm']:.1f} nm, "
                      f"low order {b.fourier['wfe_low_order_nm']:.1f} nm")
+    lines += modal_text(b)
     lines += ["", "WFE at 730 nm: from the long-exposure Strehl at 730 nm (Marechal), so it includes the DAR "
                   "and chromatism terms; the low-order WFE (within 3 cycles per pupil) is the record's, at the "
                   "R-WFS row.", "Terms: " + "; ".join(f"{t}: {w}" for t, _, w in TERMS)]
@@ -296,3 +337,36 @@ def variants_table(names: Sequence[str] = tuple(VARIANTS)) -> str:
     for n in names:
         rows.append(f"| {n} | " + " | ".join(str(VARIANTS[n][k]).lower() for k in KEYS) + " |")
     return "\n".join(rows)
+
+
+def modal_text(b: Budget) -> List[str]:
+    """Per KL-mode bin: the e2e residual variance of the full model and its terms by removal
+    (noise, sensor, servo lag; variances subtract linearly) beside the Fourier model's terms in the
+    same bins (``fourier/modal.py``), nm^2; the ratio e2e / Fourier of the sum."""
+    if not b.mode_bins or "full" not in b.variants or "mode_bins_nm2" not in b.variants["full"]:
+        return []
+    fb = (b.fourier or {}).get("mode_bins_nm2") or {}
+    names = [f"{a}-{z}" for a, z in b.mode_bins]
+    lines = ["", "Residual variance per KL-mode bin [nm^2] at the R-WFS row (e2e `mode_residual_var`, mean ± SE "
+                 "over seeds; terms by removal) beside the Fourier model's terms in the same bins:", "",
+             "| | " + " | ".join(f"modes {n}" for n in names) + " |", "|" + "---|" * (len(names) + 1)]
+    f = b.variants["full"]["mode_bins_nm2"]
+    lines.append("| e2e full | " + " | ".join(_pm(f, ".3g", i) for i in range(len(names))) + " |")
+    for term in ("noise", "sensor", "servo_lag"):
+        if term in b.terms and "mode_bins_nm2" in b.terms[term]:
+            d = b.terms[term]["mode_bins_nm2"]
+            lines.append(f"| e2e {term} | " + " | ".join(_pm(d, ".3g", i) for i in range(len(names))) + " |")
+    if "floor" in b.variants and "mode_bins_nm2" in b.variants["floor"]:
+        lines.append("| e2e floor | " + " | ".join(_pm(b.variants["floor"]["mode_bins_nm2"], ".3g", i)
+                                                  for i in range(len(names))) + " |")
+    if fb:
+        tot = np.zeros(len(names))
+        for t in MODAL_FOURIER_TERMS:
+            if t in fb:
+                v = np.asarray(fb[t], float)
+                tot = tot + v
+                lines.append(f"| Fourier {t} | " + " | ".join(f"{x:.3g}" for x in v) + " |")
+        lines.append("| Fourier " + " + ".join(MODAL_FOURIER_TERMS) + " | " + " | ".join(f"{x:.3g}" for x in tot) + " |")
+        ratio = np.asarray(f.mean, float) / np.where(tot > 0, tot, np.nan)
+        lines.append("| e2e full / Fourier sum | " + " | ".join(f"{x:.2f}" for x in ratio) + " |")
+    return lines

@@ -163,7 +163,7 @@ def budget_main(args: argparse.Namespace) -> int:
     keep = [i for i, r in enumerate(np.asarray(ds["run"].values).tolist()) if str(r) in ids]
     b = B.budget(ds.isel(run=keep))
     if not args.no_fourier:
-        b.fourier = B.fourier_terms(full.config)
+        b.fourier = B.fourier_terms(full.config, n_modes=int(ds.sizes.get("mode", 0)))
     text = B.budget_text(b)
     print(text)
     out = Path(args.out) if args.out else Path(str(res.store).rstrip("/") + "-budget")
