@@ -1,6 +1,7 @@
 """Reading results stores: per-run tables, figures, comparison with a blessed baseline.
 
 ``tables``    one row per run (outer-fiber means, Strehl at 730 nm, relative integration time),
+              one row per grid point (``points_frame``: mean and standard error over seeds),
               run selection, seed-ensemble identity
 ``figures``   the figures of ``ristretto-grid plot`` (matplotlib Figures, no pyplot)
 ``compare``   ``ristretto-grid compare``: per-variable tolerances, missing/new/changed runs,
@@ -20,10 +21,12 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["make_figures", "compare_stores", "Tolerances", "bless", "runs_frame", "select_run"]
+__all__ = ["make_figures", "compare_stores", "Tolerances", "bless", "runs_frame", "points_frame",
+           "select_run"]
 
 _WHERE = {"make_figures": "figures", "compare_stores": "compare", "Tolerances": "compare",
-          "bless": "baseline", "runs_frame": "tables", "select_run": "tables"}
+          "bless": "baseline", "runs_frame": "tables", "points_frame": "tables",
+          "select_run": "tables"}
 
 
 def __getattr__(name: str) -> Any:   # lazy: importing the package does not import matplotlib

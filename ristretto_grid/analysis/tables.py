@@ -14,13 +14,20 @@ figures and the notebook use:
 
 Runs that are not ``ok`` carry NaN in every number (their status says why), so a mean over
 the ok runs of a grid point is NaN exactly when none of its runs is ok.
+
+**Seed ensembles**: a *grid point* is the set of runs that share every run coordinate
+(:func:`run_coord_names`) except ``seed``.  :func:`points_frame` (or
+``runs_frame(ds, mean_over_seeds=True)``) gives one row per grid point: each number above as
+the mean over the point's ok seeds and its standard error ``<q>_se`` (sample standard
+deviation with ``ddof=1`` / sqrt(n), NaN when fewer than 2 ok seeds have the number).
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import warnings
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import xarray as xr
@@ -98,9 +105,23 @@ def run_coord_names(ds: xr.Dataset) -> List[str]:
     return names
 
 
-def runs_frame(ds: xr.Dataset):
+#: The numbers of a run (module docstring), in the order of the frames' columns.
+QUANTITIES = ("rho_star", "rho_planet", "strehl_730", "strehl", "wfe_nm", "t_rel")
+
+#: Run coordinates that tell the members of a seed ensemble apart.
+SEED_COORDS = ("seed",)
+
+
+def runs_frame(ds: xr.Dataset, mean_over_seeds: bool = False):
     """One row per run (a pandas DataFrame indexed by run id): the run coordinates,
-    ``status``, ``reason``, ``label`` and the numbers of the module docstring."""
+    ``status``, ``reason``, ``label`` and the numbers of the module docstring
+    (:data:`QUANTITIES`; NaN for a run that is not ok).
+
+    ``mean_over_seeds=True`` returns :func:`points_frame` instead: one row per grid point
+    (the runs that differ only by their seed), each number the mean over the point's ok
+    seeds with its standard error ``<q>_se``."""
+    if mean_over_seeds:
+        return points_frame(ds)
     import pandas as pd
 
     n = ds.sizes["run"]
@@ -125,10 +146,121 @@ def runs_frame(ds: xr.Dataset):
     derived = np.array([rrec.relative_integration_time(a, b) for a, b in zip(cols["rho_star"], cols["rho_planet"])])
     cols["t_rel"] = np.where(np.isfinite(t_rel), t_rel, derived)
     ok = cols["status"] == rrec.STATUS_OK
-    for name in ("rho_star", "rho_planet", "strehl_730", "strehl", "wfe_nm", "t_rel"):
+    for name in QUANTITIES:
         cols[name] = np.where(ok, cols[name], np.nan)
     index = pd.Index(str_values(ds["run"].values), name="run")
     return pd.DataFrame(cols, index=index)
+
+
+def point_coord_names(ds: xr.Dataset, frame: Any = None) -> List[str]:
+    """The run coordinates that define a grid point: all of :func:`run_coord_names` except
+    the seed (those present in ``frame`` when given)."""
+    return [n for n in run_coord_names(ds) if n not in SEED_COORDS and (frame is None or n in frame)]
+
+
+def _hashable(v: Any) -> Any:
+    if isinstance(v, (float, np.floating)) and math.isnan(float(v)):
+        return "nan"          # NaN != NaN: runs with a NaN coordinate still group together
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def point_indices(ds: xr.Dataset, frame: Any = None) -> List[np.ndarray]:
+    """Positions (along ``run``, i.e. rows of ``runs_frame(ds)``) of the runs of each grid
+    point, points in the order of their first run in the store, runs in store order."""
+    frame = runs_frame(ds) if frame is None else frame
+    names = point_coord_names(ds, frame)
+    if not names:
+        return [np.arange(len(frame))] if len(frame) else []
+    cols = [frame[n].to_numpy() for n in names]
+    groups: Dict[tuple, List[int]] = {}
+    for i in range(len(frame)):
+        groups.setdefault(tuple(_hashable(c[i]) for c in cols), []).append(i)
+    return [np.asarray(v, dtype=int) for v in groups.values()]
+
+
+def point_of(ds: xr.Dataset, run: str, frame: Any = None) -> np.ndarray:
+    """Positions of the runs of ``run``'s grid point (its seed ensemble, ``run`` included)."""
+    frame = runs_frame(ds) if frame is None else frame
+    i = list(frame.index).index(run)
+    for idx in point_indices(ds, frame):
+        if i in idx:
+            return idx
+    raise ValueError(f"run {run!r} is not in the store")   # pragma: no cover - every run has a point
+
+
+def mean_se(values: Any) -> Tuple[float, float, int]:
+    """(mean, standard error, n) of the finite values: the standard error is the sample
+    standard deviation (``ddof=1``) / sqrt(n), NaN when n < 2; the mean NaN when n = 0."""
+    v = np.asarray(values, dtype=float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    if v.size == 1:
+        return float(v[0]), math.nan, 1
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)), int(v.size)
+
+
+#: Status order of a grid point, worst first (a point's status names its worst runs).
+_WORST_FIRST = (rrec.STATUS_FAILED, rrec.STATUS_DIVERGED)
+
+
+def point_status(statuses_of_point: Sequence[str]) -> str:
+    """``ok`` when every run of the point is ok; else each kind of bad run with its count,
+    worst first (failed, diverged, then not done / other): ``"diverged 1/3"``,
+    ``"failed 1/3, not done 1/3"``."""
+    st = [str(s) for s in statuses_of_point]
+    n = len(st)
+    if n and all(s == rrec.STATUS_OK for s in st):
+        return rrec.STATUS_OK
+    bad = [s for s in st if s != rrec.STATUS_OK]
+    kinds = [k for k in _WORST_FIRST if k in bad]
+    kinds += sorted({s for s in bad if s not in _WORST_FIRST})
+    return ", ".join(f"{k or 'not done'} {bad.count(k)}/{n}" for k in kinds) if n else "no run"
+
+
+def points_frame(ds: xr.Dataset, frame: Any = None):
+    """One row per grid point (a pandas DataFrame, index ``point`` 0, 1, ...): the runs that
+    share all run coordinates (:func:`run_coord_names`) except ``seed``.
+
+    Columns: the point's coordinates (:func:`point_coord_names`); ``n_runs`` and ``n_ok``
+    (runs of the point, ok ones); ``status`` (:func:`point_status`: ``ok`` when all are ok,
+    else e.g. ``"diverged 1/3"``); ``reason`` (of its first run that is not ok, else "");
+    for each ``q`` of :data:`QUANTITIES` the mean over the ok seeds ``q`` and its standard
+    error ``q_se`` (sample standard deviation, ``ddof=1``, / sqrt(n); NaN when fewer than 2
+    ok seeds have the number; ``q`` is NaN when none has); ``runs``: the tuple of the point's
+    run ids, store order.  ``frame``: an already computed ``runs_frame(ds)``.
+    ``runs_frame(ds, mean_over_seeds=True)`` is the same table.
+    """
+    import pandas as pd
+
+    frame = runs_frame(ds) if frame is None else frame
+    names = point_coord_names(ds, frame)
+    st = frame["status"].to_numpy()
+    reason = frame["reason"].to_numpy() if "reason" in frame else np.full(len(frame), "", dtype=object)
+    ids = list(frame.index)
+    rows = []
+    for idx in point_indices(ds, frame):
+        row: Dict[str, Any] = {n: frame[n].iat[int(idx[0])] for n in names}
+        ok = idx[st[idx] == rrec.STATUS_OK]
+        row["n_runs"], row["n_ok"] = int(idx.size), int(ok.size)
+        row["status"] = point_status(st[idx])
+        bad = [i for i in idx if st[i] != rrec.STATUS_OK]
+        row["reason"] = str(reason[bad[0]]) if bad else ""
+        for q in QUANTITIES:
+            m, se, _ = mean_se(frame[q].to_numpy(dtype=float)[ok]) if q in frame else (math.nan, math.nan, 0)
+            row[q], row[f"{q}_se"] = m, se
+        row["runs"] = tuple(ids[i] for i in idx)
+        rows.append(row)
+    cols = names + ["n_runs", "n_ok", "status", "reason"] + [c for q in QUANTITIES for c in (q, f"{q}_se")] + ["runs"]
+    out = pd.DataFrame(rows, columns=cols)
+    for n in names:                      # keep the coordinates' dtypes (bool, int) of the runs frame
+        if len(out):
+            try:
+                out[n] = out[n].astype(frame[n].dtype)
+            except (TypeError, ValueError):
+                pass
+    out.index.name = "point"
+    return out
 
 
 def varying(frame, names: Iterable[str]) -> List[str]:
