@@ -50,9 +50,38 @@ def _values(ds: Any, name: str, n: int) -> np.ndarray:
     return v
 
 
+def _mean_se(a: np.ndarray) -> tuple:
+    """(mean, standard error, n) of the finite values of ``a``: standard error = sample
+    standard deviation (ddof=1) / sqrt(n), NaN for n < 2 (as analysis.tables.mean_se)."""
+    a = np.asarray(a, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return float("nan"), float("nan"), 0
+    if a.size == 1:
+        return float(a[0]), float("nan"), 1
+    return float(a.mean()), float(a.std(ddof=1) / math.sqrt(a.size)), int(a.size)
+
+
+def _pm(mean_text: str, se: float) -> str:
+    """``mean_text`` (as printed) followed by ``± se`` written to the same last digit:
+    ``2.030e-05 ± 0.012e-05`` (the mean's exponent), ``0.539 ± 0.001``, ``1.46 ± 0.01``."""
+    if not math.isfinite(se) or mean_text == "-":
+        return mean_text
+    if "e" in mean_text:
+        mant, exp = mean_text.split("e")
+        dec = len(mant.split(".")[1]) if "." in mant else 0
+        return f"{mean_text} ± {se / 10 ** int(exp):.{dec}f}e{exp}"
+    dec = len(mean_text.split(".")[1]) if "." in mean_text else 0
+    return f"{mean_text} ± {se:.{dec}f}"
+
+
 def results_table(ds: Any, max_reason: int = 60) -> str:
     """One line per grid point: mean rho_star, rho_planet, Strehl and relative integration
-    time over the ok runs of that point (seeds averaged), failures marked."""
+    time over the ok runs of that point (seeds averaged), failures marked.
+
+    A point with >= 2 ok seeds prints each mean with its standard error (``mean ± s.e.``,
+    sample standard deviation / sqrt(n), to the mean's last digit), and a footnote says so;
+    a store of one seed per point prints the means alone, without footnote."""
     from .store import _str_list
 
     n = ds.sizes["run"]
@@ -70,10 +99,18 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
         order.setdefault(k, []).append(i)
     header = group_cols + ["rho_star", "rho_planet", "strehl", "t_rel", "runs", "status"]
     rows = []
+    n_se: List[int] = []          # ok seeds of the points printed with a standard error
+    single = False                # a point with several runs but only one ok seed
     for k, idx in order.items():
         ok = [i for i in idx if status[i] == "ok"]
-        mean = lambda a: float(np.nanmean(a[ok])) if ok and np.isfinite(a[ok]).any() else float("nan")
-        vals = [_num(mean(rs), ".3e"), _num(mean(rp), ".3f"), _num(mean(st), ".3f"), _num(mean(tr), ".3g")]
+        vals = []
+        for a, fmt in ((rs, ".3e"), (rp, ".3f"), (st, ".3f"), (tr, ".3g")):
+            m, se, n_fin = _mean_se(a[ok]) if ok else (float("nan"), float("nan"), 0)
+            vals.append(_pm(_num(m, fmt), se))
+            if n_fin >= 2:
+                n_se.append(n_fin)
+        if len(ok) == 1 and len(idx) > 1:
+            single = True
         bad = [i for i in idx if status[i] in ("failed", "diverged")]
         todo = [i for i in idx if status[i] not in ("ok", "failed", "diverged")]
         if bad:
@@ -86,7 +123,15 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
         else:
             mark = "ok"
         rows.append(list(k) + vals + [f"{len(ok)}/{len(idx)}", mark])
-    return _format(header, rows)
+    text = _format(header, rows)
+    if n_se:
+        lo, hi = min(n_se), max(n_se)
+        seeds = f"{lo}" if lo == hi else f"{lo}-{hi}"
+        text += (f"\nmean ± standard error over {seeds} seeds (the ok runs of each point; "
+                 "standard error = sample standard deviation / sqrt(n))")
+        if single:
+            text += "; a point with one ok seed: its value alone"
+    return text
 
 
 def _format(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
