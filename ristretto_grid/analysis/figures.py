@@ -9,8 +9,12 @@ Conventions: couplings are fractions [1] of the star's (planet's) light; "rho_st
 figure means the mean over the 6 outer fibers and the science wavelengths unless the figure
 is per fiber / per wavelength; the seeing is the zenith seeing at 500 nm [arcsec]; the PSF
 is normalised to the peak of the unaberrated PSF, its axes in lambda/D at 730 nm.  A grid
-point is the mean over its ok runs (a seed ensemble: error bars are the standard error);
-a point with no ok run is a gap, marked with an ``x`` at the bottom of the panel.  Axes
+point (the runs that differ only by their seed, :func:`ristretto_grid.analysis.tables.points_frame`)
+is the mean over its ok seeds; where a point has several, every figure shows the standard
+error of that mean (sample standard deviation / sqrt(n)): error bars on the points and lines,
+``mean±se`` in the cells of the integration-time map; the per-run figures (couplings, PSF)
+show the chosen run's point averaged over its ok seeds.  A store of one seed per point draws
+no error bar.  A point with no ok run is a gap, marked with an ``x`` at the bottom of the panel.  Axes
 switch to a log scale when the data span more than a decade.  A store without some axis
 (one airmass, one rate) gives fewer panels / lines, never an error.
 """
@@ -25,8 +29,8 @@ import numpy as np
 import xarray as xr
 
 from .. import record as rrec
-from .tables import (LAMBDA_PSF_M, describe_key, line_keys, outer_fibers, outer_mean, runs_frame,
-                     select_run, str_values)
+from .tables import (LAMBDA_PSF_M, describe_key, line_keys, mean_se, outer_fibers, outer_mean, point_indices,
+                     point_of, runs_frame, select_run, str_values)
 
 X_SEEING = "seeing_arcsec"
 PANEL = "airmass"
@@ -94,6 +98,25 @@ def _nanmean_se(v: np.ndarray) -> Tuple[float, float]:
     return m, (0.0 if math.isinf(se) else se)
 
 
+def _seed_mean(values: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean, standard error and count of the finite values along axis 0 (the seeds of a
+    point): the standard error NaN where fewer than 2 values (:func:`tables.mean_se`)."""
+    v = np.asarray(values, dtype=float)
+    flat = v.reshape(v.shape[0], -1) if v.ndim > 1 else v.reshape(-1, 1)
+    res = [mean_se(flat[:, j]) for j in range(flat.shape[1])]
+    shape = v.shape[1:]
+    m = np.array([r[0] for r in res]).reshape(shape)
+    se = np.array([r[1] for r in res]).reshape(shape)
+    n = np.array([r[2] for r in res]).reshape(shape)
+    return m, se, n
+
+
+def _has_se(se: Any) -> bool:
+    """True when some standard error is finite (a point with >= 2 ok seeds)."""
+    a = np.asarray(se, dtype=float)
+    return bool(np.isfinite(a).any())
+
+
 def _no_data(ax: Any, text: str) -> None:
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=9, color="0.3",
             wrap=True)
@@ -128,13 +151,60 @@ def _condition_ticks(ax: Any, frame, x: str) -> None:
 
 
 # --------------------------------------------------------------------------- the figures
-def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None) -> Any:
+#: Line styles of :func:`rho_star_vs_seeing`'s ``linestyle_by`` values, in order.
+LINESTYLES = ("-", "--", ":", "-.")
+_FULL_LIKE = ("true", "full", "on", "yes", "enabled", "baseline")
+
+
+def style_order(values: Sequence[Any]) -> List[Any]:
+    """The distinct ``values`` in line-style order: the "full" ones first (``True`` and the
+    texts true / full / on / yes / enabled / baseline, any case), then the rest sorted
+    (``False`` after ``True``, numbers ascending, texts alphabetical)."""
+    def full(v: Any) -> bool:
+        if isinstance(v, (bool, np.bool_)):
+            return bool(v)
+        return isinstance(v, str) and v.strip().lower() in _FULL_LIKE
+
+    def key(v: Any) -> Tuple[int, int, Any]:
+        if isinstance(v, (bool, np.bool_)):
+            return (0 if v else 1, 0, 0)
+        if isinstance(v, (int, float, np.integer, np.floating)):
+            return (0 if full(v) else 1, 1, float(v))
+        return (0 if full(v) else 1, 2, str(v))
+
+    out: List[Any] = []
+    for v in values:
+        v = v.item() if isinstance(v, np.generic) else v
+        if v not in out:
+            out.append(v)
+    return sorted(out, key=key)
+
+
+def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None, linestyle_by: Optional[str] = None) -> Any:
     """Mean rho_star (outer fibers, science band) against the seeing: one panel per airmass,
     one line per loop setting (rate x delay, and any other swept parameter); the 1e-4
-    requirement drawn; grid points without an ok run are gaps marked ``x``."""
+    requirement drawn; grid points without an ok run are gaps marked ``x``.  Each point is
+    the mean over its ok seeds, with standard-error bars where it has several.
+
+    ``linestyle_by``: a run coordinate (e.g. ``atmosphere_chromatic_shift``, the coordinate
+    name of the config key ``atmosphere.chromatic_shift``) whose values are drawn as line
+    styles solid, dashed, dotted, dash-dot in :func:`style_order` (the "full" value, e.g.
+    ``True``, solid; the rest sorted); the colour stays that of the loop setting, the legend
+    gets one grey entry per style, and the coordinate no longer separates the colours.  At
+    most 4 values."""
     frame = runs_frame(ds) if frame is None else frame
+    styles: List[Tuple[Any, str]] = [(None, "-")]
+    if linestyle_by is not None:
+        if linestyle_by not in frame:
+            raise ValueError(f"linestyle_by={linestyle_by!r} is not a run coordinate of the store; "
+                             f"available: {', '.join(c for c in frame.columns if c not in _NOT_COORDS)}")
+        order = style_order(frame[linestyle_by].tolist())
+        if len(order) > len(LINESTYLES):
+            raise ValueError(f"linestyle_by={linestyle_by!r} takes {len(order)} values; at most "
+                             f"{len(LINESTYLES)} line styles")
+        styles = list(zip(order, LINESTYLES))
     panels = sorted(frame[PANEL].unique()) if PANEL in frame else [None]
-    keys = line_keys(frame, X_SEEING, PANEL)
+    keys = [k for k in line_keys(frame, X_SEEING, PANEL) if k != linestyle_by]
     fig, axes = _figure(len(panels))
     colors = _colors(len(_groups(frame, keys)))
     all_y = [rrec.RHO_STAR_REQUIREMENT]
@@ -142,23 +212,33 @@ def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None) -> Any:
         sub = frame if pv is None else frame[frame[PANEL] == pv]
         any_ok = False
         for c, (kv, g) in zip(colors, _groups(sub, keys)):
-            xs, ys, es, xf = [], [], [], []
-            for xv, gx in g.groupby(X_SEEING, sort=True):
-                m, se = _nanmean_se(gx["rho_star"].to_numpy())
-                xs.append(float(xv)), ys.append(m), es.append(se)
-                if not np.isfinite(m) and gx["status"].isin([rrec.STATUS_DIVERGED, rrec.STATUS_FAILED]).any():
-                    xf.append(float(xv))
-            ys_a = np.asarray(ys)
-            any_ok |= bool(np.isfinite(ys_a).any())
-            all_y += list(ys_a[np.isfinite(ys_a)])
-            ax.plot(xs, ys_a, color=c, marker="o", ms=4, lw=1.3, label=describe_key(keys, kv))
-            es_a = np.asarray(es, float)
-            if np.nanmax(es_a, initial=0) > 0:     # a seed ensemble: standard error of the mean
-                ax.errorbar(xs, ys_a, yerr=es_a, color=c, fmt="none", capsize=2, lw=1)
-            if xf:
-                ax.plot(xf, [0.03] * len(xf), transform=ax.get_xaxis_transform(), linestyle="none",
-                        marker="x", ms=8, mew=2, color=c, clip_on=False)
+            labelled = False
+            for sv, ls in styles:
+                gs = g if sv is None else g[[_same(v, sv) for v in g[linestyle_by]]]
+                if not len(gs):
+                    continue
+                xs, ys, es, xf = [], [], [], []
+                for xv, gx in gs.groupby(X_SEEING, sort=True):
+                    m, se = _nanmean_se(gx["rho_star"].to_numpy())
+                    xs.append(float(xv)), ys.append(m), es.append(se)
+                    if not np.isfinite(m) and gx["status"].isin([rrec.STATUS_DIVERGED, rrec.STATUS_FAILED]).any():
+                        xf.append(float(xv))
+                ys_a = np.asarray(ys)
+                any_ok |= bool(np.isfinite(ys_a).any())
+                all_y += list(ys_a[np.isfinite(ys_a)])
+                ax.plot(xs, ys_a, color=c, marker="o", ms=4, lw=1.3, ls=ls,
+                        label="_nolegend_" if labelled else describe_key(keys, kv))
+                labelled = True
+                es_a = np.asarray(es, float)
+                if np.nanmax(es_a, initial=0) > 0:     # a seed ensemble: standard error of the mean
+                    ax.errorbar(xs, ys_a, yerr=es_a, color=c, fmt="none", capsize=2, lw=1)
+                if xf:
+                    ax.plot(xf, [0.03] * len(xf), transform=ax.get_xaxis_transform(), linestyle="none",
+                            marker="x", ms=8, mew=2, color=c, clip_on=False)
         ax.axhline(rrec.RHO_STAR_REQUIREMENT, color="k", ls="--", lw=1, label="requirement 1e-4")
+        if len(styles) > 1:
+            for sv, ls in styles:
+                ax.plot([], [], color="0.35", ls=ls, lw=1.3, label=describe_key([linestyle_by], [sv]))
         ax.set_title(f"airmass {float(pv):g}" if pv is not None else "all runs")
         ax.set_xlabel("seeing at zenith, 500 nm [arcsec]")
         _condition_ticks(ax, sub, X_SEEING)
@@ -170,8 +250,28 @@ def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None) -> Any:
         _sci(ax)
     axes[0].set_ylabel(f"rho_star, mean of outer fibers, {_wl_range_nm(ds)} [fraction]")
     _legend(fig, axes[0], failed=frame["status"].isin([rrec.STATUS_DIVERGED, rrec.STATUS_FAILED]).any())
-    fig.suptitle("star leak into the outer fibers against the seeing")
+    n_seeds = _seeds_text(ds, frame)
+    fig.suptitle("star leak into the outer fibers against the seeing" + (f" ({n_seeds})" if n_seeds else ""))
     return fig
+
+
+_NOT_COORDS = ("status", "reason", "label", "rho_star", "rho_planet", "strehl_730", "strehl", "wfe_nm", "t_rel")
+
+
+def _same(a: Any, b: Any) -> bool:
+    a = a.item() if isinstance(a, np.generic) else a
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+def _seeds_text(ds: xr.Dataset, frame: Any) -> str:
+    """``"mean ± s.e. of 3 seeds"`` when some grid point has >= 2 ok seeds, else ""."""
+    ok = (frame["status"] == rrec.STATUS_OK).to_numpy()
+    counts = [int(ok[idx].sum()) for idx in point_indices(ds, frame)]
+    counts = [c for c in counts if c >= 2]
+    if not counts:
+        return ""
+    lo, hi = min(counts), max(counts)
+    return f"mean ± s.e. of {lo if lo == hi else f'{lo}-{hi}'} seeds"
 
 
 def _share_y(axes: Sequence[Any]) -> None:
@@ -219,7 +319,8 @@ def _sci(ax: Any, axis: str = "y") -> None:
 
 def planet_vs_strehl(ds: xr.Dataset, frame: Any = None) -> Any:
     """rho_planet (mean of the outer fibers) against the long-exposure Strehl ratio, one point
-    per ok run and science wavelength; the 0.5 requirement drawn."""
+    per grid point and science wavelength: the mean over the point's ok seeds, with x and y
+    standard-error bars where a point has several; the 0.5 requirement drawn."""
     if "strehl" not in ds or ("rho_planet" not in ds and "rho_planet_mean" not in ds):
         raise FigureSkipped("the store has no strehl or rho_planet")
     frame = runs_frame(ds) if frame is None else frame
@@ -231,37 +332,69 @@ def planet_vs_strehl(ds: xr.Dataset, frame: Any = None) -> Any:
         rp = np.asarray(outer_mean(ds, "rho_planet", wavelengths=False).transpose("run", "wavelength").values, float)
     else:
         rp = np.repeat(np.asarray(ds["rho_planet_mean"].values, float)[:, None], wl.size, axis=1)
+    st, rp = np.where(ok[:, None], st, np.nan), np.where(ok[:, None], rp, np.nan)
+    pts = [idx[ok[idx]] for idx in point_indices(ds, frame)]
+    pts = [idx for idx in pts if idx.size]
+    # (point, wavelength): mean and standard error over the point's ok seeds
+    shape = (len(pts), wl.size)
+    sx, sy, ex, ey = (np.full(shape, np.nan) for _ in range(4))
+    for p, idx in enumerate(pts):
+        sx[p], ex[p], _ = _seed_mean(st[idx])
+        sy[p], ey[p], _ = _seed_mean(rp[idx])
+    several = _has_se(ex) or _has_se(ey)
     from matplotlib import colormaps
 
     cmap = colormaps["plasma"]
     for k, w in enumerate(wl):
         c = cmap(0.1 + 0.8 * k / max(wl.size - 1, 1))
-        ax.plot(st[ok, k], rp[ok, k], linestyle="none", marker="o", ms=5, color=c, alpha=0.85,
+        ax.plot(sx[:, k], sy[:, k], linestyle="none", marker="o", ms=5, color=c, alpha=0.85,
                 label=f"{w * 1e9:.0f} nm")
+        if several:
+            ax.errorbar(sx[:, k], sy[:, k], xerr=np.nan_to_num(ex[:, k]), yerr=np.nan_to_num(ey[:, k]),
+                        fmt="none", color=c, alpha=0.85, capsize=2, lw=0.9)
     ax.axhline(rrec.RHO_PLANET_REQUIREMENT, color="k", ls="--", lw=1, label="requirement 0.5")
     ax.set_xlabel("long-exposure Strehl ratio [fraction]")
     ax.set_ylabel("rho_planet, mean of outer fibers [fraction]")
-    ax.set_title("planet coupling against Strehl (ok runs, per wavelength)")
+    seeds = _seeds_text(ds, frame)
+    ax.set_title("planet coupling against Strehl (per grid point and wavelength" +
+                 (f";\n{seeds})" if seeds else ", ok runs)"))
     if not ok.any():
         _no_data(ax, "no ok run")
     else:
-        _auto_log(ax, st[ok], "x")
-        _auto_log(ax, np.append(rp[ok], rrec.RHO_PLANET_REQUIREMENT), "y")
+        _auto_log(ax, sx[np.isfinite(sx)], "x")
+        _auto_log(ax, np.append(sy[np.isfinite(sy)], rrec.RHO_PLANET_REQUIREMENT), "y")
     ax.legend(fontsize=7, loc="best")
     return fig
 
 
+def _point_runs(ds: xr.Dataset, run: str) -> Tuple[List[str], str]:
+    """Run ids of the ok seeds of ``run``'s grid point (``run`` itself when the point has no
+    ok run) and the title text ``"mean of N seeds"`` (\"\" for a single run)."""
+    frame = runs_frame(ds)
+    idx = point_of(ds, run, frame)
+    ids = list(frame.index)
+    ok = [ids[i] for i in idx if frame["status"].iat[int(i)] == rrec.STATUS_OK]
+    if len(ok) >= 2:
+        st = str(frame["status"].loc[run])
+        return ok, f"mean of {len(ok)} seeds" + ("" if st == rrec.STATUS_OK else f" (this run: {st or 'not done'})")
+    return (ok or [run]), ""
+
+
 def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
-    """rho_star of one run per fiber and per wavelength: left against wavelength (one line per
-    outer fiber, their mean in black), right against the fiber (one line per wavelength,
-    central fiber included)."""
+    """rho_star of one grid point per fiber and per wavelength: left against wavelength (one
+    line per outer fiber, their mean in black), right against the fiber (one line per
+    wavelength, central fiber included).  The point is that of ``run`` (default: the first ok
+    run), averaged over its ok seeds when it has several (the title says how many; the
+    outer-fiber mean then has standard-error bars over the seeds)."""
     if "rho_star" not in ds:
         raise FigureSkipped("the store has no per-fiber rho_star")
     run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run)
     fig, (a1, a2) = _figure(2)
     one = ds.sel(run=run)
     status = str(one["status"].values) if "status" in one else rrec.STATUS_OK
-    fig.suptitle(f"rho_star per fiber and wavelength: {_run_label(ds, run)}", fontsize=10)
+    fig.suptitle(f"rho_star per fiber and wavelength: {_run_label(ds, run)}" + (f", {seeds}" if seeds else ""),
+                 fontsize=10)
     a1.set_title("outer fibers against wavelength")
     a2.set_title("per fiber (0 = central)")
     wl_nm = np.asarray(ds["wavelength"].values, float) * 1e9
@@ -270,12 +403,13 @@ def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
     a1.set_xlabel("wavelength [nm]")
     a2.set_xlabel("fiber")
     a1.set_ylabel("rho_star [fraction of the star's light]")
-    if status != rrec.STATUS_OK:
+    if not seeds and status != rrec.STATUS_OK:
         reason = str(one["reason"].values) if "reason" in one else ""
         for ax in (a1, a2):
             _no_data(ax, f"run {status}\n{reason[:80]}")
         return fig
-    rs = np.asarray(one["rho_star"].transpose("fiber", "wavelength").values, float)
+    per_seed = np.asarray(ds["rho_star"].sel(run=members).transpose("run", "fiber", "wavelength").values, float)
+    rs = _seed_mean(per_seed)[0]                                   # (fiber, wavelength)
     angles = (np.asarray(ds["fiber_angle_deg"].values, float) if "fiber_angle_deg" in ds.coords
               else np.full(fibers.size, np.nan))
     colors = _colors(int(outer.sum()))
@@ -284,7 +418,11 @@ def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
         a1.plot(wl_nm, rs[f], marker="o", ms=3, lw=1, color=c, label=lab)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        a1.plot(wl_nm, np.nanmean(rs[outer], axis=0), color="k", lw=2.2, label="outer mean")
+        outer_per_seed = np.nanmean(per_seed[:, outer], axis=1)    # (seed, wavelength)
+    om, ose, _ = _seed_mean(outer_per_seed)
+    a1.plot(wl_nm, om, color="k", lw=2.2, label="outer mean" + (" ± s.e." if seeds else ""))
+    if seeds and _has_se(ose):
+        a1.errorbar(wl_nm, om, yerr=np.nan_to_num(ose), fmt="none", color="k", capsize=3, lw=1.2)
     a1.axhline(rrec.RHO_STAR_REQUIREMENT, color="k", ls="--", lw=1, label="requirement 1e-4")
     _auto_log(a1, np.append(rs[outer], rrec.RHO_STAR_REQUIREMENT))
     _sci(a1)
@@ -304,7 +442,9 @@ def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
 
 def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
     """Relative integration time (1 = the requirements met exactly) as a map: seeing along x,
-    loop setting along y, one panel per airmass; cells without an ok run say why."""
+    loop setting along y, one panel per airmass; cells without an ok run say why.  A cell is
+    the mean over its grid point's ok seeds, written ``mean±se`` (standard error) when it has
+    several."""
     from matplotlib.colors import LogNorm
 
     frame = runs_frame(ds) if frame is None else frame
@@ -325,10 +465,10 @@ def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
             r = rows.index(kv)
             for xv, gx in g.groupby(X_SEEING):
                 c = xs.index(xv)
-                m, _ = _nanmean_se(gx["t_rel"].to_numpy())
+                m, se, _ = mean_se(gx["t_rel"].to_numpy())
                 vals[p, r, c] = m
                 if np.isfinite(m):
-                    text[p, r, c] = f"{m:.2g}"
+                    text[p, r, c] = f"{m:.2g}±{se:.1g}" if np.isfinite(se) else f"{m:.2g}"
                 else:
                     st = set(gx["status"])
                     text[p, r, c] = ("div" if rrec.STATUS_DIVERGED in st else
@@ -363,7 +503,8 @@ def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
             lo, hi = min(float(fin.min()), 1.0) / 1.15, max(float(fin.max()), 1.0) * 1.15
             cb.ax.set_ylim(max(lo, norm.vmin), min(hi, norm.vmax))
             _log_ticks(cb.ax, "y")
-    fig.suptitle("integration time to a given SNR relative to the requirements")
+    seeds = _seeds_text(ds, frame)
+    fig.suptitle("integration time to a given SNR relative to the requirements" + (f" ({seeds})" if seeds else ""))
     return fig
 
 
@@ -374,26 +515,43 @@ def _psf_axis(ds: xr.Dataset, one: xr.Dataset, name: str) -> np.ndarray:
 
 
 def psf(ds: xr.Dataset, run: Optional[str] = None) -> Any:
-    """Long-exposure PSF at 730 nm of one run (log scale, normalised to the unaberrated peak)
-    with its azimuthal mean profile; the ring of the outer fibers drawn."""
+    """Long-exposure PSF at 730 nm of one grid point (log scale, normalised to the unaberrated
+    peak) with its azimuthal mean profile; the ring of the outer fibers drawn.  The point is
+    that of ``run`` (default: the first ok run); with several ok seeds the image is their mean
+    (the title says how many) and the profile has standard-error bars over the seeds."""
     if "psf_730" not in ds:
         raise FigureSkipped("the store has no psf_730")
     run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run)
     one = ds.sel(run=run)
     fig, (a1, a2) = _figure(2)
-    fig.suptitle(f"long-exposure PSF at 730 nm: {_run_label(ds, run)}", fontsize=10)
     a1.set_title("PSF (log10)")
     a2.set_title("azimuthal mean")
     a1.set_xlabel("x [lambda/D at 730 nm]")
     a1.set_ylabel("y [lambda/D at 730 nm]")
     a2.set_xlabel("separation [lambda/D at 730 nm]")
     a2.set_ylabel("PSF / unaberrated peak [1]")
-    img = np.asarray(one["psf_730"].transpose("psf_y", "psf_x").values, float)
-    y, x = _psf_axis(ds, one, "psf_y"), _psf_axis(ds, one, "psf_x")
+    ref = ds.sel(run=members[0])
+    y, x = _psf_axis(ds, ref, "psf_y"), _psf_axis(ds, ref, "psf_x")
     keep_y, keep_x = np.isfinite(y), np.isfinite(x)
-    img, y, x = img[np.ix_(keep_y, keep_x)], y[keep_y], x[keep_x]
+    imgs = []
+    for r in members:                  # the seeds of a point share the config, hence the PSF axes
+        m = ds.sel(run=r)
+        ym, xm = _psf_axis(ds, m, "psf_y"), _psf_axis(ds, m, "psf_x")
+        if not (np.array_equal(ym, y, equal_nan=True) and np.array_equal(xm, x, equal_nan=True)):
+            continue               # never for seeds of one config; the title counts the images used
+        imgs.append(np.asarray(m["psf_730"].transpose("psf_y", "psf_x").values, float)[np.ix_(keep_y, keep_x)])
+    stack = np.stack(imgs)
+    if seeds and len(imgs) != len(members):
+        seeds = f"mean of {len(imgs)} of the {len(members)} ok seeds (the others have other PSF axes)"
+    y, x = y[keep_y], x[keep_x]
+    fig.suptitle(f"long-exposure PSF at 730 nm: {_run_label(ds, run)}" + (f", {seeds}" if seeds else ""),
+                 fontsize=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        img = np.nanmean(stack, axis=0)
     status = str(one["status"].values) if "status" in one else rrec.STATUS_OK
-    if status != rrec.STATUS_OK or not np.isfinite(img).any():
+    if (not seeds and status != rrec.STATUS_OK) or not np.isfinite(img).any():
         for ax in (a1, a2):
             _no_data(ax, f"run {status}: no PSF")
         return fig
@@ -418,13 +576,23 @@ def psf(ds: xr.Dataset, run: Optional[str] = None) -> Any:
     a1.text(0, -sep, "outer fibers", color="c", fontsize=7, ha="center", va="top")
     xx, yy = np.meshgrid(x, y)
     r = np.hypot(xx, yy).ravel()
-    v = img.ravel()
     dr = max(abs(dx), 1e-9)
     bins = np.arange(0, r.max() + dr, dr)
     idx = np.digitize(r, bins)
-    prof = np.array([np.nanmean(v[idx == k]) if np.any(idx == k) else np.nan for k in range(1, bins.size)])
+
+    def profile(im2: np.ndarray) -> np.ndarray:
+        v = im2.ravel()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.array([np.nanmean(v[idx == k]) if np.any(idx == k) else np.nan for k in range(1, bins.size)])
+
+    prof = profile(img)
     centers = 0.5 * (bins[1:] + bins[:-1])
-    a2.plot(centers, prof, color="k", lw=1.2)
+    a2.plot(centers, prof, color="k", lw=1.2, label="mean of the seeds" if seeds else "_nolegend_")
+    if seeds:
+        _, pse, _ = _seed_mean(np.stack([profile(im2) for im2 in stack]))
+        if _has_se(pse):
+            a2.errorbar(centers, prof, yerr=np.nan_to_num(pse), fmt="none", color="k", capsize=2, lw=0.9)
     a2.axvline(sep, color="c", ls="--", lw=1, label=f"outer fibers ({sep:g} lambda/D)")
     a2.set_yscale("log") if (np.nanmax(prof) > 0 and _spans_decades(prof)) else None
     a2.legend(fontsize=7)
@@ -480,11 +648,26 @@ def _point_styles(cmp: xr.Dataset) -> Tuple[List[Tuple[str, Any, str, float]], D
     return styles, legend
 
 
+def _cmp_points(cmp: xr.Dataset) -> List[np.ndarray]:
+    """Grid points of a Fourier comparison: its runs grouped by every run coordinate but
+    the seed (:func:`tables.point_indices`)."""
+    import pandas as pd
+
+    from .tables import run_coord_names
+
+    n = cmp.sizes["run"]
+    frame = pd.DataFrame({c: np.asarray(cmp[c].values) for c in run_coord_names(cmp)}, index=range(n))
+    return point_indices(cmp, frame)
+
+
 def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> Any:
     """End-to-end against the Fourier model at the same configurations
     (:func:`ristretto_grid.fourier.compare.compare_with_fourier`): rho_star, Strehl and WFE;
     colour = condition, marker = loop setting, marker size = airmass (so an outlier can be
-    traced to its grid point)."""
+    traced to its grid point).  One point per grid point: the end-to-end value is the mean
+    over its ok seeds, with standard-error bars (y) where it has several; the Fourier value
+    does not depend on the seed (the model is deterministic, the seed enters only its
+    provenance), so it is the one value of the point's runs."""
     cmp = comparison if comparison is not None else fourier_comparison(ds)
     e = lambda q: np.asarray(cmp[f"{q}_e2e"].values, float)
     f = lambda q: np.asarray(cmp[f"{q}_fourier"].values, float)
@@ -493,26 +676,38 @@ def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> A
         raise FigureSkipped("no run has both an end-to-end and a Fourier result")
     fig, axes = _figure(3, width=4.0)
     styles, legend = _point_styles(cmp)
+    points = _cmp_points(cmp)
+    n_seeds: List[int] = []
     panels = [("rho_star_mean", "rho_star, outer mean [fraction]", "rho_star"),
               ("strehl", "Strehl per wavelength [fraction]", "Strehl"),
               ("wfe_nm", "residual WFE RMS [nm]", "residual WFE")]
     for ax, (q, label, title) in zip(axes, panels):
         ve, vf = e(q), f(q)
-        xe, xf = ve.ravel(), vf.ravel()
-        ok = np.isfinite(xe) & np.isfinite(xf)
+        ve = ve.reshape(ve.shape[0], -1)
+        vf = vf.reshape(vf.shape[0], -1)
+        pair = np.isfinite(ve) & np.isfinite(vf)
+        ve, vf = np.where(pair, ve, np.nan), np.where(pair, vf, np.nan)
         ax.set_title(f"{title}: e2e vs Fourier")
         ax.set_xlabel(f"Fourier: {label}")
         ax.set_ylabel(f"end-to-end: {label}")
-        if not ok.any():
+        if not pair.any():
             _no_data(ax, "no pair")
             continue
-        per_run = ve.reshape(ve.shape[0], -1).shape[1]
-        for i, (_, c, m, ms) in enumerate(styles):
-            sl = slice(i * per_run, (i + 1) * per_run)
-            k = ok[sl]
+        # (point, element): e2e mean and standard error over the seeds, the Fourier value
+        pe, pse, pn = (np.stack(a) for a in zip(*[_seed_mean(ve[idx]) for idx in points]))
+        pf = np.stack([_seed_mean(vf[idx])[0] for idx in points])
+        n_seeds += [int(k) for k in pn.ravel() if k >= 2]
+        for p, idx in enumerate(points):
+            _, c, m, ms = styles[int(idx[0])]
+            k = np.isfinite(pe[p]) & np.isfinite(pf[p])
             if k.any():
-                ax.plot(xf[sl][k], xe[sl][k], linestyle="none", marker=m, ms=ms, color=c, alpha=0.8)
-        lo, hi = float(min(xe[ok].min(), xf[ok].min())), float(max(xe[ok].max(), xf[ok].max()))
+                ax.plot(pf[p][k], pe[p][k], linestyle="none", marker=m, ms=ms, color=c, alpha=0.8)
+                if _has_se(pse[p][k]):
+                    ax.errorbar(pf[p][k], pe[p][k], yerr=np.nan_to_num(pse[p][k]), fmt="none", color=c,
+                                alpha=0.8, capsize=2, lw=0.9)
+        ok = np.isfinite(pe) & np.isfinite(pf)
+        xe, xf = pe[ok], pf[ok]
+        lo, hi = float(min(xe.min(), xf.min())), float(max(xe.max(), xf.max()))
         log = _spans_decades([lo, hi]) and lo > 0
         if log:
             ax.set_xscale("log")
@@ -523,14 +718,18 @@ def e2e_vs_fourier(ds: xr.Dataset, comparison: Optional[xr.Dataset] = None) -> A
         if log:
             _log_ticks(ax, "x")
             _log_ticks(ax, "y")
-        ratio = np.nanmedian(xe[ok] / xf[ok]) if np.all(xf[ok] != 0) else math.nan
+        ratio = np.nanmedian(xe / xf) if np.all(xf != 0) else math.nan
         _sci(ax, "x") if q == "rho_star_mean" else None
         _sci(ax, "y") if q == "rho_star_mean" else None
         ax.legend(fontsize=7, title=f"median e2e/Fourier {ratio:.3g}", title_fontsize=7, loc="best")
     if legend:
         fig.legend(list(legend.values()), list(legend.keys()), fontsize=7, loc="outside right upper",
                    title="colour: condition\nmarker: loop\nsize: airmass", title_fontsize=7)
-    fig.suptitle("end-to-end simulation against the Fourier model at the same configurations")
+    seeds = ""
+    if n_seeds:
+        lo_n, hi_n = min(n_seeds), max(n_seeds)
+        seeds = f" (e2e: mean ± s.e. of {lo_n if lo_n == hi_n else f'{lo_n}-{hi_n}'} seeds)"
+    fig.suptitle("end-to-end simulation against the Fourier model at the same configurations" + seeds)
     return fig
 
 
