@@ -133,10 +133,21 @@ def _groups(frame, keys: Sequence[str]) -> List[Tuple[Tuple[Any, ...], Any]]:
     return [((k,) if not isinstance(k, tuple) else k, g) for k, g in frame.groupby(list(keys), sort=True)]
 
 
-def _run_label(ds: xr.Dataset, run: str) -> str:
+def _run_label(ds: xr.Dataset, run: str, seeds: str = "") -> str:
+    """The run's label and id; with ``seeds`` (a seed mean) its ``seed=`` item is dropped."""
     i = str_values(ds["run"].values).index(run)
     lab = str_values(ds["label"].values)[i] if "label" in ds else ""
+    if seeds:
+        lab = " ".join(w for w in lab.split() if not w.startswith("seed="))
     return f"{lab} [{run[:8]}]" if lab else run
+
+
+def _run_title(prefix: str, ds: xr.Dataset, run: str, seeds: str = "") -> str:
+    """Title of a per-run figure, wrapped at 110 characters; ``seeds`` on a line of its own."""
+    import textwrap
+
+    text = "\n".join(textwrap.wrap(f"{prefix}: {_run_label(ds, run, seeds)}", 110))
+    return text + (f"\n({seeds})" if seeds else "")
 
 
 def _condition_ticks(ax: Any, frame, x: str) -> None:
@@ -195,7 +206,7 @@ def rho_star_vs_seeing(ds: xr.Dataset, frame: Any = None, linestyle_by: Optional
     frame = runs_frame(ds) if frame is None else frame
     styles: List[Tuple[Any, str]] = [(None, "-")]
     if linestyle_by is not None:
-        if linestyle_by not in frame:
+        if linestyle_by not in frame or linestyle_by in _NOT_COORDS:
             raise ValueError(f"linestyle_by={linestyle_by!r} is not a run coordinate of the store; "
                              f"available: {', '.join(c for c in frame.columns if c not in _NOT_COORDS)}")
         order = style_order(frame[linestyle_by].tolist())
@@ -393,8 +404,7 @@ def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
     fig, (a1, a2) = _figure(2)
     one = ds.sel(run=run)
     status = str(one["status"].values) if "status" in one else rrec.STATUS_OK
-    fig.suptitle(f"rho_star per fiber and wavelength: {_run_label(ds, run)}" + (f", {seeds}" if seeds else ""),
-                 fontsize=10)
+    fig.suptitle(_run_title("rho_star per fiber and wavelength", ds, run, seeds), fontsize=10)
     a1.set_title("outer fibers against wavelength")
     a2.set_title("per fiber (0 = central)")
     wl_nm = np.asarray(ds["wavelength"].values, float) * 1e9
@@ -545,8 +555,7 @@ def psf(ds: xr.Dataset, run: Optional[str] = None) -> Any:
     if seeds and len(imgs) != len(members):
         seeds = f"mean of {len(imgs)} of the {len(members)} ok seeds (the others have other PSF axes)"
     y, x = y[keep_y], x[keep_x]
-    fig.suptitle(f"long-exposure PSF at 730 nm: {_run_label(ds, run)}" + (f", {seeds}" if seeds else ""),
-                 fontsize=10)
+    fig.suptitle(_run_title("long-exposure PSF at 730 nm", ds, run, seeds), fontsize=10)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         img = np.nanmean(stack, axis=0)
