@@ -378,10 +378,10 @@ def planet_vs_strehl(ds: xr.Dataset, frame: Any = None) -> Any:
     return fig
 
 
-def _point_runs(ds: xr.Dataset, run: str) -> Tuple[List[str], str]:
+def _point_runs(ds: xr.Dataset, run: str, frame: Any = None) -> Tuple[List[str], str]:
     """Run ids of the ok seeds of ``run``'s grid point (``run`` itself when the point has no
     ok run) and the title text ``"mean of N seeds"`` (\"\" for a single run)."""
-    frame = runs_frame(ds)
+    frame = runs_frame(ds) if frame is None else frame
     idx = point_of(ds, run, frame)
     ids = list(frame.index)
     ok = [ids[i] for i in idx if frame["status"].iat[int(i)] == rrec.STATUS_OK]
@@ -391,16 +391,17 @@ def _point_runs(ds: xr.Dataset, run: str) -> Tuple[List[str], str]:
     return (ok or [run]), ""
 
 
-def point_couplings(ds: xr.Dataset, run: Optional[str] = None) -> Any:
+def point_couplings(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
     """rho_star of one grid point per fiber and per wavelength: left against wavelength (one
     line per outer fiber, their mean in black), right against the fiber (one line per
     wavelength, central fiber included).  The point is that of ``run`` (default: the first ok
     run), averaged over its ok seeds when it has several (the title says how many; the
-    outer-fiber mean then has standard-error bars over the seeds)."""
+    outer-fiber mean then has standard-error bars over the seeds).  ``frame``: an already
+    computed ``runs_frame(ds)``."""
     if "rho_star" not in ds:
         raise FigureSkipped("the store has no per-fiber rho_star")
     run = run or select_run(ds)
-    members, seeds = _point_runs(ds, run)
+    members, seeds = _point_runs(ds, run, frame)
     fig, (a1, a2) = _figure(2)
     one = ds.sel(run=run)
     status = str(one["status"].values) if "status" in one else rrec.STATUS_OK
@@ -524,15 +525,16 @@ def _psf_axis(ds: xr.Dataset, one: xr.Dataset, name: str) -> np.ndarray:
     return np.asarray(ds[name].values, float)
 
 
-def psf(ds: xr.Dataset, run: Optional[str] = None) -> Any:
+def psf(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
     """Long-exposure PSF at 730 nm of one grid point (log scale, normalised to the unaberrated
     peak) with its azimuthal mean profile; the ring of the outer fibers drawn.  The point is
     that of ``run`` (default: the first ok run); with several ok seeds the image is their mean
-    (the title says how many) and the profile has standard-error bars over the seeds."""
+    (the title says how many) and the profile has standard-error bars over the seeds.
+    ``frame``: an already computed ``runs_frame(ds)``."""
     if "psf_730" not in ds:
         raise FigureSkipped("the store has no psf_730")
     run = run or select_run(ds)
-    members, seeds = _point_runs(ds, run)
+    members, seeds = _point_runs(ds, run, frame)
     one = ds.sel(run=run)
     fig, (a1, a2) = _figure(2)
     a1.set_title("PSF (log10)")
@@ -766,11 +768,12 @@ FIGURES = ("rho_star_vs_seeing", "rho_planet_vs_strehl", "point_couplings", "int
 
 def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
                  sel: Optional[Mapping[str, Any]] = None, fourier: bool = True, dpi: int = 110,
-                 only: Optional[Sequence[str]] = None) -> Dict[str, str]:
+                 only: Optional[Sequence[str]] = None, linestyle_by: Optional[str] = None) -> Dict[str, str]:
     """Write the figures of :data:`FIGURES` as PNG into ``out_dir``.
 
     ``run`` / ``sel`` choose the run of the per-run figures (:func:`select_run`);
-    ``fourier=False`` leaves out the Fourier comparison.  Returns name -> written path, or
+    ``fourier=False`` leaves out the Fourier comparison; ``linestyle_by``: as in
+    :func:`rho_star_vs_seeing`.  Returns name -> written path, or
     ``"skipped: why"`` for a figure the store has nothing for.
     """
     out = Path(out_dir)
@@ -778,11 +781,11 @@ def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
     frame = runs_frame(ds)
     chosen = select_run(ds, run, sel) if ds.sizes.get("run", 0) else None
     makers: Dict[str, Callable[[], Any]] = {
-        "rho_star_vs_seeing": lambda: rho_star_vs_seeing(ds, frame),
+        "rho_star_vs_seeing": lambda: rho_star_vs_seeing(ds, frame, linestyle_by=linestyle_by),
         "rho_planet_vs_strehl": lambda: planet_vs_strehl(ds, frame),
-        "point_couplings": lambda: point_couplings(ds, chosen),
+        "point_couplings": lambda: point_couplings(ds, chosen, frame),
         "integration_time_map": lambda: integration_time_map(ds, frame),
-        "psf_730": lambda: psf(ds, chosen),
+        "psf_730": lambda: psf(ds, chosen, frame),
         "e2e_vs_fourier": lambda: e2e_vs_fourier(ds),
     }
     result: Dict[str, str] = {}
