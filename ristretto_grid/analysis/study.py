@@ -208,7 +208,9 @@ def budget_table(points: Sequence[PointBudget]) -> str:
     if not points:
         return "(no grid point)"
     keys = [k for k in ("condition", "airmass", "rate_hz", "delay_frames", "gain") if k in points[0].coords]
-    extra = [k for k in points[0].coords if k not in keys and len({str(p.coords[k]) for p in points}) > 1]
+    implied = ("seeing_arcsec", "wind_mps") if "condition" in keys else ()     # they go with the condition
+    extra = [k for k in points[0].coords if k not in keys and k not in implied
+             and len({str(p.coords[k]) for p in points}) > 1]
     keys += extra
     head = (keys + ["seeds", "rho_star full", "noise", "dar", "rest", "WFE 730 full [nm]", "noise [nm]",
                     "dar [nm]", "Fourier noise / dar / rest / total [nm]"])
