@@ -83,3 +83,19 @@ def test_fourier_mode_bins_add_up_to_the_fourier_terms():
     for t in B.MODAL_FOURIER_TERMS:
         assert fb[t].sum() == pytest.approx(float(res.wfe_terms_nm[t][0]) ** 2, rel=1e-6), t
     assert fb["fitting"].sum() < 0.05 * float(res.wfe_terms_nm["fitting"][0]) ** 2
+
+
+def test_loops_text_puts_the_loop_settings_side_by_side(budget_ds):
+    b = B.budget(budget_ds)
+    b.fourier = {"wfe_term_nm": {"noise": np.full(5, 20.0), "servo_lag": np.full(5, 5.0)}, "wfe_nm": 70.0,
+                 "wfe_low_order_nm": 9.0, "rho_star_mean": 1.5e-4,
+                 "mode_bins_nm2": {"aliasing": np.zeros(3), "servo_lag": np.array([10.0, 20.0, 20.0]),
+                                   "noise": np.array([40.0, 80.0, 80.0])}}
+    text = B.loops_text({"2 kHz": b, "4 kHz": b}, "p50")
+    assert "| term | 2 kHz | 4 kHz |" in text
+    assert "| noise: Fourier noise [nm] | 20.0 | 20.0 |" in text
+    assert "| full: Fourier total [nm] | 70.0 | 70.0 |" in text
+    full = b.variants["full"]["mode_bins_nm2"].mean / np.array([50.0, 100.0, 100.0])
+    noise = b.terms["noise"]["mode_bins_nm2"].mean / np.array([40.0, 80.0, 80.0])
+    row = " | ".join(f"{x:.2f}" for x in full) + " | " + " | ".join(f"{x:.2f}" for x in noise)
+    assert f"| 2 kHz | {row} |" in text

@@ -370,3 +370,62 @@ def modal_text(b: Budget) -> List[str]:
         ratio = np.asarray(f.mean, float) / np.where(tot > 0, tot, np.nan)
         lines.append("| e2e full / Fourier sum | " + " | ".join(f"{x:.2f}" for x in ratio) + " |")
     return lines
+
+
+def loops_text(budgets: Dict[str, Budget], what: str = "") -> str:
+    """Several budgets side by side (one per loop setting): rho_star and the WFE at 730 nm of the
+    full model and of each term by removal (mean ± SE over the seeds), beside the Fourier model's
+    total and terms; then the e2e / Fourier ratio of the residual variance per KL-mode bin."""
+    names = list(budgets)
+    lines = [f"Error budget per loop setting{(' at ' + what) if what else ''}: e2e by removal (mean ± SE over "
+             "the seeds, paired by seed) beside the Fourier model (730 nm). rho_star is the outer-fiber mean "
+             "over the science band.", "",
+             "| term | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+
+    def cell(b: Budget, term: str, metric: str, fmt: str) -> str:
+        src = b.variants.get(term) if term in ("full", "floor") else b.terms.get(term)
+        return _pm(src[metric], fmt) if src and metric in src else "-"
+
+    def fourier(b: Budget, term: str) -> str:
+        if not b.fourier:
+            return "-"
+        if term == "full":
+            return f"{b.fourier['wfe_nm']:.1f}"
+        ft = FOURIER_TERM.get(term)
+        if ft not in b.fourier["wfe_term_nm"]:
+            return "-"
+        i730 = int(np.argmin(np.abs(b.wavelengths_m - 730e-9)))
+        return f"{b.fourier['wfe_term_nm'][ft][i730]:.1f}"
+
+    rows = ["full"] + [t for t, _, _ in TERMS] + ["floor"]
+    for term in rows:
+        lines.append(f"| {term}: rho_star e2e | " + " | ".join(cell(budgets[n], term, "rho_star_mean", ".2e")
+                                                          for n in names) + " |")
+    lines.append("| full: rho_star Fourier | " + " | ".join(
+        f"{budgets[n].fourier['rho_star_mean']:.2e}" if budgets[n].fourier else "-" for n in names) + " |")
+    for term in rows:
+        lines.append(f"| {term}: WFE 730 nm e2e [nm] | " + " | ".join(cell(budgets[n], term, "wfe_nm", ".1f")
+                                                                 for n in names) + " |")
+        if term == "full" or FOURIER_TERM.get(term):
+            lab = FOURIER_TERM.get(term, "total") if term != "full" else "total"
+            lines.append(f"| {term}: Fourier {lab} [nm] | " + " | ".join(fourier(budgets[n], term) for n in names) + " |")
+    b0 = budgets[names[0]]
+    if b0.mode_bins and all((b.fourier or {}).get("mode_bins_nm2") for b in budgets.values()):
+        bins = [f"{a}-{z}" for a, z in b0.mode_bins]
+        lines += ["", "e2e full / Fourier (" + " + ".join(MODAL_FOURIER_TERMS) + ") residual variance per KL-mode bin "
+                  "(R-WFS row), and e2e noise term / Fourier noise:", "",
+                  "| loop | " + " | ".join(f"modes {x}" for x in bins) + " | noise " + " | noise ".join(bins) + " |",
+                  "|" + "---|" * (2 * len(bins) + 1)]
+        for n in names:
+            b = budgets[n]
+            fb = b.fourier["mode_bins_nm2"]
+            tot = sum(np.asarray(fb[t], float) for t in MODAL_FOURIER_TERMS if t in fb)
+            full = np.asarray(b.variants["full"]["mode_bins_nm2"].mean, float) if "full" in b.variants else np.nan
+            noise = (np.asarray(b.terms["noise"]["mode_bins_nm2"].mean, float)
+                     if "noise" in b.terms and "mode_bins_nm2" in b.terms["noise"] else np.full(len(bins), np.nan))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                r1 = full / tot
+                r2 = noise / np.asarray(fb.get("noise", np.full(len(bins), np.nan)), float)
+            lines.append(f"| {n} | " + " | ".join(f"{x:.2f}" for x in np.atleast_1d(r1)) + " | "
+                         + " | ".join(f"{x:.2f}" for x in np.atleast_1d(r2)) + " |")
+    return "\n".join(lines)
