@@ -371,14 +371,45 @@ def test_lwe_group_options_build(pupil64):
 
 
 def test_lwe_grid_expands_and_off_points_keep_their_run_ids():
+    """conf/grid/lwe.yaml: 3 LWE modes x (p10, p50, p50 without atmosphere) x 2 rates x 3 B-WFS = 54;
+    an LWE-off point is the plain config's run; the no-atmosphere points are the LWE-only ones."""
     from ristretto_grid.grid.expand import expand
 
     plan = expand(["grid=lwe"])
-    assert len(plan.points) == 36 and len({p.run_id for p in plan.points}) == 36
+    assert len(plan.points) == 54 and len({p.run_id for p in plan.points}) == 54
     off = [p for p in plan.points if "lwe=disabled" in p.label]
-    assert len(off) == 12
+    assert len(off) == 18
     p = next(q for q in off if "condition=p10" in q.label and "rate_hz=2000.0" in q.label
              and "type=zernike" in q.label and "phase_shift_rad=1.57" in q.label)
     plain = compose(["condition=p10", "xao.rate_hz=2000.0", "xao.bwfs.phase_shift_rad=1.5707963267948966",
                      "airmass=1.25"])
     assert p.run_id == run_id(plain)
+    calm = [q for q in plan.points if q.config["atmosphere"]["enabled"] is False]
+    assert len(calm) == 18 and all(q.coords["condition"] == "p50" and q.coords["atmosphere_enabled"] is False
+                                   for q in calm)
+    assert {q.coords["lwe"] for q in calm} == {"disabled", "petal", "cooling"}
+    q = next(q for q in calm if q.coords["lwe"] == "petal" and q.coords["rate_hz"] == 4000.0
+             and q.coords["xao_bwfs_type"] == "pyramid")
+    assert q.run_id == run_id(compose(["lwe=petal", "condition=p50", "atmosphere.enabled=false", "airmass=1.25",
+                                       "xao.bwfs.type=pyramid"]))
+
+
+def test_lwe_bwfs_grid_expands_the_bwfs_variants():
+    """conf/grid/lwe_bwfs.yaml: petal, p50, 2 kHz x 3 B-WFS x (modes 1-50, 1-100) x (gate 0.3, off) = 12;
+    its 100-mode gate-on points are the lwe grid's (same run ids)."""
+    from ristretto_grid.grid.expand import expand
+
+    plan = expand(["grid=lwe_bwfs"])
+    assert len(plan.points) == 12 and len({p.run_id for p in plan.points}) == 12
+    cfgs = [p.config for p in plan.points]
+    assert all(c["lwe"]["name"] == "petal" and c["condition"]["name"] == "p50" and c["xao"]["rate_hz"] == 2000.0
+               and c["airmass"] == 1.25 for c in cfgs)
+    combos = {(c["xao"]["bwfs"]["type"], round(c["xao"]["bwfs"]["phase_shift_rad"], 4), c["xao"]["bwfs"]["last_mode"],
+               c["xao"]["bwfs"]["min_optical_gain"]) for c in cfgs}
+    assert combos == {(t, ph, m, g) for t, ph in (("zernike", 0.3927), ("zernike", 1.5708), ("pyramid", 0.3927))
+                      for m in (50, 100) for g in (0.3, 0.0)}
+    assert {"xao_bwfs_last_mode", "xao_bwfs_min_optical_gain"} <= set(plan.points[0].coords)
+    lwe_ids = {p.run_id for p in expand(["grid=lwe"]).points}
+    shared = [p for p in plan.points if p.run_id in lwe_ids]
+    assert len(shared) == 3 and all(p.config["xao"]["bwfs"]["last_mode"] == 100
+                                    and p.config["xao"]["bwfs"]["min_optical_gain"] == 0.3 for p in shared)
