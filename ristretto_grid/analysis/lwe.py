@@ -292,7 +292,8 @@ def lwe_figure(ds: Any):
     spacing = min(np.diff(rates)) if len(rates) > 1 else 1.0
     n_slots = max(1, len(modes) * len(variants))
     step = 0.7 * spacing / n_slots
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels) + 1.0, 4.0), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels) + 2.6, 4.0), squeeze=False,
+                             layout="constrained")
     any_div = False
     for ax, panel in zip(axes[0], panels):
         tr = blended_transform_factory(ax.transData, ax.transAxes)
@@ -335,9 +336,8 @@ def lwe_figure(ds: Any):
     if any_div:
         handles.append(Line2D([], [], color="red", marker="x", mew=2, linestyle="none",
                               label="diverged runs (count; at the top: none ok)"))
-    fig.legend(handles=handles, fontsize=7, loc="center right")
+    fig.legend(handles=handles, fontsize=7, loc="outside right center")
     fig.suptitle("rho_star with and without the low-wind effect (mean ± SE over seeds)", fontsize=11)
-    fig.tight_layout(rect=(0, 0, 1 - 1.9 / fig.get_figwidth(), 1))
     return fig
 
 
