@@ -125,7 +125,7 @@ def run_values(ds: Any) -> Dict[str, List[Any]]:
 
     out: Dict[str, List[Any]] = {}
     for name, (path, default) in _KEYS.items():
-        c = coord_name(path)
+        c = "lwe" if name == "lwe" and "lwe" in ds.coords else coord_name(path)   # a group axis: its name
         if c in ds.coords:
             vals = np.asarray(ds[c].values).tolist()
         else:
