@@ -75,9 +75,8 @@ def test_cells_are_mean_and_standard_error_over_the_seeds(lwe_store):
         assert set(p.cells) == set(LWE)
         for mode, c in p.cells.items():
             key = (mode, p.panel, p.rate_hz, p.bwfs_type)
-            cfg = {"lwe": {"name": mode}, "xao": {"rate_hz": p.rate_hz}}
             v0 = 1e-4 * LWE[mode] * RATE[p.rate_hz] * BWFS[p.bwfs_type] * PANEL[p.panel]
-            assert c.n_runs == 2 and c.seeds == [1, 2], (key, cfg)
+            assert c.n_runs == 2 and c.seeds == [1, 2], key
             if key == DIV_ALL:
                 assert (c.n_ok, c.n_diverged) == (0, 2) and math.isnan(c.mean) and math.isnan(c.se)
             elif key in (DIV_ONE, FAIL_ONE):
@@ -145,7 +144,8 @@ def test_lwe_figure_panels_and_divergence_marks(lwe_store):
     assert float(one.get_xdata()[0]) == pytest.approx(4.0, abs=0.7)
     (top,) = crosses[L.NO_ATMOSPHERE]
     assert float(top.get_ydata()[0]) == 0.96 and float(top.get_xdata()[0]) == pytest.approx(2.0, abs=0.7)
-    # one errorbar marker per cell with an ok run: p50 has 18 cells, each with one (offsets within 0.35 x the rate spacing)
+    # one errorbar marker per cell with an ok run: p50 has 18 cells, each with one
+    # (the cells of a rate are spread over 0.7 x the rate spacing)
     markers = [ln for ln in axes[1].get_lines() if ln.get_marker() in L._MARKERS[:3]]
     assert len(markers) == 18 and {ln.get_marker() for ln in markers} == set(L._MARKERS[:3])
     plt.close(fig)
