@@ -136,3 +136,19 @@ def test_study_command_sweeps_and_reports(tmp_path):
     assert main(["study", "--report-only", str(store), "--out", str(tmp_path / "again"), "--no-fourier"]) == 0
     assert (tmp_path / "again" / "report.md").exists()
     assert main(["study", "--report-only", str(tmp_path / "nope.zarr")]) == 2
+
+
+def test_a_budget_store_reports_as_a_study_of_its_three_variants(tmp_path):
+    """The ablation set of `ristretto-grid budget` holds full, no_dar and no_noise with the same
+    run identities as the study's; its other variants (ideal sensor, lag-free ...) are none."""
+    from ristretto_grid.analysis.budget import variant_names
+
+    path = write_store(tmp_path / "b.zarr", ["grid=budget", "condition=p50", "airmass=1.25"], runner=_runner)
+    ds = open_store(path)
+    names = S.study_variants(ds)
+    budget_names = variant_names(ds)
+    assert sorted(n for n in names if n) == sorted(["full"] * 3 + ["no_dar"] * 3 + ["no_noise"] * 3)
+    for n, b in zip(names, budget_names):
+        assert n == (b if b in ("full", "no_dar", "no_noise") else None), (n, b)
+    (p,) = S.point_budgets(ds)
+    assert p.seeds == [1, 2, 3] and set(p.terms) == {"noise", "dar"}

@@ -61,14 +61,23 @@ def _coord(key: str) -> str:
 
 def study_variants(ds: Any) -> List[Optional[str]]:
     """The study variant of every run of ``ds`` (None: none of :data:`VARIANTS`). A store without
-    an ablation coordinate has that switch at its full value."""
+    an ablation coordinate has that switch at its full value; a run with any other switch of the
+    error budget (:data:`ristretto_grid.analysis.budget.KEYS`, e.g. an ideal sensor) away from its
+    full value is none of them, so a ``ristretto-grid budget`` store reports as a study too."""
+    from .budget import _FULL as BUDGET_FULL
+
     n = ds.sizes["run"]
     cols = {}
-    for k in KEYS:
+    for k in set(KEYS) | set(BUDGET_FULL):
         c = _coord(k)
-        cols[k] = [_truth(v) for v in np.asarray(ds[c].values).tolist()] if c in ds.coords else [True] * n
+        full = VARIANTS["full"].get(k, BUDGET_FULL.get(k))
+        cols[k] = [_truth(v) for v in np.asarray(ds[c].values).tolist()] if c in ds.coords else [full] * n
+    others = [k for k in BUDGET_FULL if k not in KEYS]
     out: List[Optional[str]] = []
     for i in range(n):
+        if any(cols[k][i] != BUDGET_FULL[k] for k in others):
+            out.append(None)
+            continue
         got = {k: cols[k][i] for k in KEYS}
         out.append(next((name for name, v in VARIANTS.items() if v == got), None))
     return out
@@ -78,7 +87,9 @@ def point_columns(ds: Any) -> List[str]:
     """Run coordinates that name a grid point of the study: all but the seed and the switches."""
     from .tables import run_coord_names
 
-    skip = {"seed", *(_coord(k) for k in KEYS)}
+    from .budget import KEYS as BUDGET_KEYS
+
+    skip = {"seed", *(_coord(k) for k in KEYS), *(_coord(k) for k in BUDGET_KEYS)}
     return [c for c in run_coord_names(ds) if c not in skip]
 
 
