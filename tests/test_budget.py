@@ -99,3 +99,6 @@ def test_loops_text_puts_the_loop_settings_side_by_side(budget_ds):
     noise = b.terms["noise"]["mode_bins_nm2"].mean / np.array([40.0, 80.0, 80.0])
     row = " | ".join(f"{x:.2f}" for x in full) + " | " + " | ".join(f"{x:.2f}" for x in noise)
     assert f"| 2 kHz | {row} |" in text
+    # the ideal sensor's noise (ideal_sensor - ideal_sensor_no_noise) against the Fourier noise
+    assert "Noise of the ideal sensor" in text
+    assert f"| 2 kHz | {' | '.join(f'{x:.2f}' for x in noise)} |" in text.split("Noise of the ideal sensor")[1]

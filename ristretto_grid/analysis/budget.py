@@ -428,4 +428,18 @@ def loops_text(budgets: Dict[str, Budget], what: str = "") -> str:
                 r2 = noise / np.asarray(fb.get("noise", np.full(len(bins), np.nan)), float)
             lines.append(f"| {n} | " + " | ".join(f"{x:.2f}" for x in np.atleast_1d(r1)) + " | "
                          + " | ".join(f"{x:.2f}" for x in np.atleast_1d(r2)) + " |")
+        ideal = [n for n in names if {"ideal_sensor", "ideal_sensor_no_noise"} <= set(budgets[n].variants)
+                 and "mode_bins_nm2" in budgets[n].variants["ideal_sensor"]]
+        if ideal:
+            lines += ["", "Noise of the ideal sensor (ideal_sensor - ideal_sensor_no_noise: the real sensor's per-mode "
+                      "noise variance calibrated on a flat wavefront, optical gain 1, no non-linearity) / Fourier noise, "
+                      "per KL-mode bin:", "", "| loop | " + " | ".join(f"modes {x}" for x in bins) + " |",
+                      "|" + "---|" * (len(bins) + 1)]
+            for n in ideal:
+                b = budgets[n]
+                v = (np.asarray(b.variants["ideal_sensor"]["mode_bins_nm2"].mean, float)
+                     - np.asarray(b.variants["ideal_sensor_no_noise"]["mode_bins_nm2"].mean, float))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    r = v / np.asarray(b.fourier["mode_bins_nm2"]["noise"], float)
+                lines.append(f"| {n} | " + " | ".join(f"{x:.2f}" for x in np.atleast_1d(r)) + " |")
     return "\n".join(lines)
