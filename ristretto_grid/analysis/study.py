@@ -192,7 +192,10 @@ def _f730(p: PointBudget, term: str) -> float:
     wt = p.fourier["wfe_term_nm"]
     j = int(np.argmin(np.abs(np.asarray(p.wavelengths_m, float) - 730e-9)))
     if term == "rest":
-        return float(math.sqrt(sum(float(np.atleast_1d(wt[t])[j]) ** 2 for t in FOURIER_REST if t in wt)))
+        # servo_dar is signed (sign * sqrt(|variance|)): the variances add with their signs
+        v = sum(math.copysign(float(np.atleast_1d(wt[t])[j]) ** 2, float(np.atleast_1d(wt[t])[j]))
+                for t in FOURIER_REST if t in wt)
+        return float(math.copysign(math.sqrt(abs(v)), v))
     return float(np.atleast_1d(wt[term])[j]) if term in wt else math.nan
 
 
