@@ -378,3 +378,39 @@ def test_sensitivity_model_matches_e2e_sensors():
         assert _measured_sensitivity2(zw, 925e-9, pupil, *kd) == pytest.approx(s2z * av2, rel=0.25)
         assert _measured_sensitivity2(pw, 1600e-9, pupil, *kd) == pytest.approx(
             model_p.sensitivity2(kx, ky)[0] * av2, rel=0.25)
+
+
+# --------------------------------------------------------------------------- index chromatism
+def test_index_chromatism_scales_the_fitting_error_and_switches_with_the_e2e_key():
+    """atmosphere.index_chromatism (issue 17): the e2e scales every row's OPD, the uncontrolled
+    part included, by r = (n(lambda)-1)/(n(lambda_rwfs)-1). The Fourier model does the same: its
+    fitting PSD at lambda is r^2 times the R-WFS's, its chromatism term lives in the controlled
+    domain; with the switch off both are achromatic. (Before: the fitting was achromatic and the
+    chromatism term always on, so the e2e 'chromatism' by removal, which carries the fitting's
+    r^2 - 1, read ~2x the Fourier term.)"""
+    from ristretto_grid.fourier import inputs
+
+    base = ["condition=p50", "airmass=1.25", "fidelity=quick"]
+    on, off = _cfg(*base), _cfg(*base, "atmosphere.index_chromatism=false")
+    m_on, m_off = FourierModel(on), FourierModel(off)
+    t_on, t_off = m_on.psd_terms(), m_off.psd_terms()
+    g = m_on.grid
+    n_r = inputs.refractivity(m_on.wfs_r.wavelength_m, on)
+    for i, lam in enumerate(m_on.wavelengths_m):
+        r = inputs.refractivity(lam, on) / n_r
+        assert g.variance(t_on["fitting"][i]) == pytest.approx(r ** 2 * g.variance(t_off["fitting"][i]), rel=1e-9)
+        assert g.variance(t_off["chromatism"][i]) == 0.0
+        assert g.variance(t_on["chromatism"][i]) > 0.0
+        assert 1.005 < r < 1.03        # 620-840 nm against the R-WFS band (Ciddor)
+    for name in ("aliasing", "servo_lag", "noise", "dar"):
+        np.testing.assert_array_equal(t_on[name], t_off[name])
+
+
+def test_per_sensor_noise_switches_reach_the_fourier_noise_term():
+    base = ["condition=p50", "airmass=1.25", "fidelity=quick"]
+    full = FourierModel(_cfg(*base)).evaluate().wfe_terms_nm["noise"][0]
+    none = FourierModel(_cfg(*base, "noise.rwfs=false", "noise.bwfs=false")).evaluate().wfe_terms_nm["noise"][0]
+    r_only = FourierModel(_cfg(*base, "noise.bwfs=false")).evaluate().wfe_terms_nm["noise"][0]
+    b_only = FourierModel(_cfg(*base, "noise.rwfs=false")).evaluate().wfe_terms_nm["noise"][0]
+    assert none == 0.0 and 0 < r_only < full and 0 < b_only < full
+    assert r_only ** 2 + b_only ** 2 == pytest.approx(full ** 2, rel=1e-9)    # separate domains: variances add

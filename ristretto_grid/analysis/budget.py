@@ -213,6 +213,35 @@ def fourier_terms(config: Any, n_modes: int = 0) -> Dict[str, Any]:
            "rho_star_mean": float(ds["rho_star_mean"])}
     if n_modes:
         out["mode_bins_nm2"] = fourier_mode_bins(plain, mode_bins(n_modes))
+    out["removal_nm"] = fourier_removal(plain)
+    return out
+
+
+#: The Fourier counterpart of an e2e removal: the switch the Fourier model also honours.
+FOURIER_REMOVAL = {"chromatism": "atmosphere.index_chromatism", "dar": "atmosphere.chromatic_shift"}
+
+
+def fourier_removal(config: Dict[str, Any]) -> Dict[str, np.ndarray]:
+    """The Fourier model's terms attributed as the e2e attributes them, by removal: per science
+    wavelength ``sign(d) sqrt(|total^2 - total_without^2|)`` [nm] with the switch of
+    :data:`FOURIER_REMOVAL` off. For ``dar`` that is DAR + the lag x DAR cross-term; for
+    ``chromatism`` the controlled-domain term + the fitting error's (r^2 - 1) part."""
+    import copy
+
+    from ..fourier.model import FourierModel
+
+    def total2(cfg: Dict[str, Any]) -> np.ndarray:
+        res = FourierModel(cfg).evaluate()
+        return sum(np.sign(v) * np.asarray(v, float) ** 2 for v in res.wfe_terms_nm.values())
+
+    full = total2(config)
+    out = {}
+    for term, key in FOURIER_REMOVAL.items():
+        cfg = copy.deepcopy(config)
+        sect, name = key.split(".")
+        cfg[sect][name] = False
+        d = full - total2(cfg)
+        out[term] = np.sign(d) * np.sqrt(np.abs(d))
     return out
 
 
@@ -252,7 +281,10 @@ def budget_text(b: Budget) -> str:
     def fourier(term: str) -> str:
         if not b.fourier or FOURIER_TERM.get(term) not in b.fourier["wfe_term_nm"]:
             return "-"
-        return f"{b.fourier['wfe_term_nm'][FOURIER_TERM[term]][i730]:.1f}"
+        text = f"{b.fourier['wfe_term_nm'][FOURIER_TERM[term]][i730]:.1f}"
+        if term in b.fourier.get("removal_nm", {}):
+            text += f" (by removal {b.fourier['removal_nm'][term][i730]:.1f})"
+        return text
 
     if "full" in b.variants:
         f = b.variants["full"]
@@ -395,7 +427,10 @@ def loops_text(budgets: Dict[str, Budget], what: str = "") -> str:
         if ft not in b.fourier["wfe_term_nm"]:
             return "-"
         i730 = int(np.argmin(np.abs(b.wavelengths_m - 730e-9)))
-        return f"{b.fourier['wfe_term_nm'][ft][i730]:.1f}"
+        text = f"{b.fourier['wfe_term_nm'][ft][i730]:.1f}"
+        if term in b.fourier.get("removal_nm", {}):
+            text += f" (by removal {b.fourier['removal_nm'][term][i730]:.1f})"
+        return text
 
     rows = ["full"] + [t for t, _, _ in TERMS] + ["floor"]
     for term in rows:

@@ -201,6 +201,9 @@ class FourierModel:
         pf = psd.piston_filter(g.k, self.diameter_m)
         controlled, bd, rd = self.domains()
         noise_on = bool(c["noise"]["enabled"])
+        noise_of = {id(self.wfs_r): noise_on and bool(c["noise"].get("rwfs", True)),
+                    id(self.wfs_b): noise_on and bool(c["noise"].get("bwfs", True))}
+        chromatic = bool(c["atmosphere"].get("index_chromatism", True))
         groups = [(rd, self.wfs_r, self.ctrl_r)]
         if self.bwfs_on and np.any(bd):
             groups.append((bd, self.wfs_b, self.ctrl_b))
@@ -208,6 +211,13 @@ class FourierModel:
         shape = (nw,) + g.k.shape
         out = {name: np.zeros(shape) for name in TERMS}
         out["fitting"][:] = terms.fitting_psd(w_open, controlled)
+        if chromatic and self.turbulence:
+            # the uncorrected turbulence is seen with the air index of each science wavelength:
+            # (n(lambda) - 1) / (n(lambda_rwfs) - 1) times the OPD the R-WFS row sees (the e2e's
+            # atmosphere.index_chromatism scales every row's OPD so, the uncontrolled part included)
+            n_r = inputs.refractivity(self.wfs_r.wavelength_m, c)
+            for i, lam in enumerate(self.wavelengths_m):
+                out["fitting"][i] *= (inputs.refractivity(lam, c) / n_r) ** 2
         for dom, wfs, ctl in groups:
             if self.turbulence:
                 out["aliasing"][:] += terms.aliasing_psd(g, dom, wfs, ctl, lay.weights, lay.vx_mps, lay.vy_mps,
@@ -222,8 +232,9 @@ class FourierModel:
                         dar = terms.dar_psd(g, w_open, dom, lay.weights, shifts)
                         out["dar"][i] += dar
                         out["servo_dar"][i] += both - servo - dar
-                    out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, c))
-            if noise_on:
+                    if chromatic:
+                        out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, c))
+            if noise_of.get(id(wfs), noise_on):
                 out["noise"][:] += terms.noise_psd(g, dom, wfs, ctl, piston=pf)
         return out
 
