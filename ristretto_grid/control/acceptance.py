@@ -19,7 +19,7 @@ them when the check fails.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Dict, Mapping
+from typing import Any, Callable, Dict, Mapping, Optional
 
 import numpy as np
 
@@ -166,28 +166,115 @@ def modal_runner(n_modes: int = 24, duration_s: float = 0.6, noise_rms_m: float 
 
 
 # ---------------------------------------------------------------------- the end-to-end runner
-def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = "gain_rwfs") -> Runner:
-    """A runner on the end-to-end loop (for after the loop split of issue 11 wires
-    :func:`.laws.make_law` in): composes the config from ``base_overrides`` plus the check's
-    overrides (``key=value`` Hydra strings; lists written as ``[a,b]``), runs
-    :func:`ristretto_grid.simulate.simulate` and returns the record's ``status``, ``wfe_nm`` and,
-    if the record has it, the per-mode R-WFS gains ``gains_variable`` (dim ``mode``)."""
-    def fmt(v: Any) -> str:
-        if isinstance(v, (list, tuple)):
-            return "[" + ",".join(fmt(x) for x in v) + "]"
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        return str(v)
+class LateResidual:
+    """Loop observer (:class:`~ristretto_grid.control.loop.Loop` ``observers``): the residual
+    from ``from_s`` to the end of the run, after every adaptive law has had its first update
+    (the record's averages start at ``t_converged_s``, before the first fit).
+
+    Every frame from ``from_s`` on: the pupil variance of the residual at the R-WFS row
+    (``total``); every ``every_s`` (1 ms) its KL-mode coefficients through the loop's projection
+    (``inst.projection.coefficients_fast``, as the record's ``mode_residual_var``), whose sum
+    of squares is the residual in the controlled modes (``controlled``: the part a controller
+    acts on; the rest of ``total`` is the fitting error outside the controlled modes)."""
+
+    def __init__(self, inst: Any, rate_hz: float, from_s: float, every_s: float = 1e-3):
+        self.inst, self.from_s = inst, float(from_s)
+        self.row = inst.rows.rwfs
+        self.every = max(1, int(round(every_s * rate_hz)))
+        self.n_tot, self.var_tot = 0, 0.0
+        self.n_mode, self.mode_acc = 0, np.zeros(inst.n_modes)
+
+    def __call__(self, frame: Any) -> None:
+        if frame.t_s < self.from_s - 1e-12:
+            return
+        self.n_tot += 1
+        self.var_tot += float(frame.residual_var_m2)
+        if frame.k % self.every == 0:
+            b = np.asarray(self.inst.projection.coefficients_fast(frame.residual_m[self.row]), dtype=np.float64)
+            self.mode_acc += b * b
+            self.n_mode += 1
+
+    @property
+    def total_nm(self) -> float:
+        return float(np.sqrt(self.var_tot / self.n_tot) * 1e9) if self.n_tot else float("nan")
+
+    @property
+    def mode_var_nm2(self) -> np.ndarray:
+        return self.mode_acc / max(self.n_mode, 1) * 1e18
+
+    @property
+    def controlled_nm(self) -> float:
+        return float(np.sqrt(self.mode_var_nm2.sum())) if self.n_mode else float("nan")
+
+
+def _hydra_value(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_hydra_value(x) for x in v) + "]"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return str(v)
+
+
+def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = "gain_rwfs",
+               late_from_s: Optional[float] = None, late_metric: str = "controlled") -> Runner:
+    """A runner on the end-to-end loop: composes the config from ``base_overrides`` plus the
+    check's overrides (``key=value`` Hydra strings; lists written as ``[a,b]``).
+
+    ``late_from_s=None``: runs :func:`ristretto_grid.simulate.simulate` and returns the
+    record's ``status``, ``wfe_nm`` and, if the record has it, the per-mode R-WFS gains
+    ``gains_variable`` (dim ``mode``).
+
+    ``late_from_s`` [s]: runs the same :class:`~ristretto_grid.control.loop.Loop` as
+    ``simulate`` (same parts, seeds and frame sequence) with a :class:`LateResidual` observer
+    and returns ``wfe_nm`` = the residual from ``late_from_s`` on: ``late_metric="controlled"``
+    the residual in the controlled KL modes, ``"total"`` the whole residual at the R-WFS
+    wavelength (both in ``wfe_controlled_nm`` / ``wfe_total_nm``), ``mode_var_nm2`` per
+    mode, the record's ``wfe_record_nm``, ``gains`` (R-WFS, end of the run) and the
+    ``controller`` object (its diagnostics); a diverged run: ``status="diverged"``, NaN
+    ``wfe_nm``, ``reason`` and the time ``t_s``."""
+    if late_metric not in ("controlled", "total"):
+        raise ValueError(f"late_metric={late_metric!r}: one of controlled, total")
+
+    def compose_run(ov: Dict[str, Any]) -> Any:
+        from ..config import compose
+
+        return compose(list(base_overrides) + [f"{k}={_hydra_value(v)}" for k, v in ov.items()])
 
     def run(ov: Dict[str, Any]) -> Dict[str, Any]:
-        from ..config import compose
         from ..simulate import simulate
 
-        cfg = compose(list(base_overrides) + [f"{k}={fmt(v)}" for k, v in ov.items()])
-        ds = simulate(cfg)
+        ds = simulate(compose_run(ov))
         out: Dict[str, Any] = {"status": str(ds["status"].values), "wfe_nm": float(ds["wfe_nm"].values)}
         if gains_variable in ds:
             out["gains"] = np.asarray(ds[gains_variable].values)
         return out
 
-    return run
+    def run_late(ov: Dict[str, Any]) -> Dict[str, Any]:
+        from ..config import as_structured, duration_s, validate
+        from ..instrument import Instrument
+        from ..simulate import _threads_one
+        from .loop import Divergence, Loop
+
+        cfg_dc = compose_run(ov)
+        validate(cfg_dc)
+        cfg = as_structured(cfg_dc)
+        dur = duration_s(cfg_dc)
+        if not 0 < late_from_s < dur:
+            raise ValueError(f"late_from_s={late_from_s} s: must lie inside the run (0, {dur} s)")
+        with _threads_one():
+            inst = Instrument.build(cfg_dc)
+            obs = LateResidual(inst, float(cfg.xao.rate_hz), late_from_s)
+            loop = Loop.from_config(inst, cfg, dur)
+            loop.observers.append(obs)
+            try:
+                rec = loop.run()
+            except Divergence as exc:
+                return {"status": "diverged", "wfe_nm": float("nan"), "reason": exc.reason, "t_s": exc.t_s,
+                        "gains": np.array(loop.ctrl.gains, dtype=float), "controller": loop.ctrl}
+        out = {"status": "ok", "wfe_controlled_nm": obs.controlled_nm, "wfe_total_nm": obs.total_nm,
+               "mode_var_nm2": obs.mode_var_nm2, "wfe_record_nm": float(rec["wfe_nm"]),
+               "gains": np.asarray(rec["gain_rwfs"], dtype=float), "controller": loop.ctrl}
+        out["wfe_nm"] = out["wfe_controlled_nm"] if late_metric == "controlled" else out["wfe_total_nm"]
+        return out
+
+    return run if late_from_s is None else run_late

@@ -232,17 +232,20 @@ class Loop:
     ``controller`` (control/controllers.py), the ``optical_gains`` trackers, the
     ``sequencer`` (control/sequence.py) and the ``disturbances`` (objects with
     ``opd_m(t_s) -> (N,) or None``, an achromatic OPD added to every row). ``run()`` returns a
-    dict of record values (see :mod:`ristretto_grid.record`).
+    dict of record values (see :mod:`ristretto_grid.record`). ``observers``: callables
+    ``observer(frame)`` given every frame's :class:`~.accumulators.Frame` after the accumulators
+    (diagnostics and tests, e.g. control/acceptance.py; they must not modify it).
     """
 
     def __init__(self, inst: Any, settings: LoopSettings, sequencer: AcquisitionSequencer, atmosphere: Any,
                  detectors: Detectors, controller: Controller, optical_gains: OpticalGains,
                  disturbances: Sequence[Any] = (), timer: Optional[FrameTimer] = None,
-                 ideal: Optional[Dict[str, Any]] = None):
+                 ideal: Optional[Dict[str, Any]] = None, observers: Sequence[Callable[[Any], None]] = ()):
         self.inst, self.settings, self.seq = inst, settings, sequencer
         self.atm, self.det, self.ctrl, self.og = atmosphere, detectors, controller, optical_gains
         self.disturbances = list(disturbances)
         self.ideal = ideal or {}               # ablation: ideal sensors by channel name
+        self.observers = list(observers)
         self.timer = timer or FrameTimer()
         self.n_frames = sequencer.timing.n_frames
         self.dt = 1.0 / settings.rate_hz
@@ -349,6 +352,12 @@ class Loop:
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
         gates = self._gates(res)
+        # the adaptive laws' POL needs the LODM's shape in the modes (control/telemetry.py)
+        lodm_shape = None
+        if inst.lodm is not None and hasattr(ctrl, "set_external_m"):
+            from .telemetry import LodmModalShape
+
+            lodm_shape = LodmModalShape(inst.lodm, inst.projection.weighted, self.dt)
         t_wall0 = pc()
         for k in range(self.n_frames):
             T, t = self.timer, k * self.dt
@@ -365,6 +374,8 @@ class Loop:
             t3 = pc(); T.add("control", t3 - t2); T.add_detail("optical_gain_probes", t3 - t2)
             self._sense(plan, res)
             t5 = pc()
+            if lodm_shape is not None:
+                ctrl.set_external_m(lodm_shape.now_m(), lodm_shape.future_m(ctrl.delay_frames))
             ctrl.step(self._meas, self._scale, plan.b_active, self._comp)
             if s.lag_free:                                          # ablation: this command, this frame
                 dm_opd, n_clip = dms.opd_m(ctrl.state_m(), self.dt)
@@ -393,6 +404,8 @@ class Loop:
             if couplings is not None:                               # 5. PIAAN couplings
                 couplings.add(frame)
             t8 = pc(); T.add("piaan", t8 - t7)
+            for ob in self.observers:                               # diagnostics (not timed)
+                ob(frame)
             T.frames += 1
             if plan.modulated:
                 T.n_modulated += 1

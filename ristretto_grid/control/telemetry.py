@@ -11,7 +11,7 @@ its noise).
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 
@@ -91,3 +91,37 @@ class PolTelemetry:
         else:
             out = np.concatenate([self._buf[:, start:], self._buf[:, :start + n - self.window_frames]], axis=1)
         return out.T
+
+
+class LodmModalShape:
+    """The LODM's shape in the controlled KL modes [m OPD RMS], for the POL of the adaptive laws.
+
+    The LODM holds the offloaded part of the low-order correction (control/loop.py), so the
+    turbulence of a mode is ``residual + HODM command + LODM shape``: without the LODM term the
+    POL of the offloaded modes is the turbulence *minus* the LODM's (slow, stepwise) correction,
+    which the gain optimiser reads as a disturbance with little low-frequency power (measured at
+    quick, p50, 4 kHz: median optimized gain 0.15 on modes 1-10 with the LODM against 0.44
+    without it, tests/test_control_e2e.py) and the predictor as unpredictable steps.
+
+    ``M = 2 W IF`` (n_modes, n_lodm): the pupil-weighted projection of the LODM's OPD (2 x the
+    surface) per unit actuator position, built once per run (one sparse x dense product).
+    :meth:`now_m` is the shape during the current frame (after the DM stack has advanced the
+    LODM over it); :meth:`future_m` the shape ``frames`` frames later from the LODM's linear
+    rise towards its current target (an offload decided after this frame is not known yet).
+    """
+
+    def __init__(self, lodm: Any, weighted_modes: np.ndarray, frame_s: float):
+        self.lodm = lodm
+        self.frame_s = float(frame_s)
+        # (IF^T W^T)^T: the sparse factor on the left, dense (n_lodm, n_modes) result
+        self.matrix = np.ascontiguousarray((2.0 * (lodm.influence.T @ weighted_modes.T)).T, dtype=np.float64)
+        self._pos = np.empty(lodm.n_act)
+
+    def now_m(self) -> np.ndarray:
+        return self.matrix @ self.lodm.position_m
+
+    def future_m(self, frames: int) -> Optional[np.ndarray]:
+        """Shape ``frames`` frames ahead; None when the LODM is at rest (the same as now)."""
+        if self.lodm.at_rest:
+            return None
+        return self.matrix @ self.lodm.position_after_m(frames * self.frame_s, out=self._pos)

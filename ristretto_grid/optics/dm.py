@@ -521,6 +521,24 @@ class LODM(GaussianDM):
             self.position_m += self._start_m
         return self.n_clipped
 
+    @property
+    def at_rest(self) -> bool:
+        """True when the position has reached the target (no ramp in progress)."""
+        return self.rise_time_s == 0 or self._t_since_s >= self.rise_time_s
+
+    def position_after_m(self, dt_s: float, out: Optional[np.ndarray] = None) -> np.ndarray:
+        """The position ``dt_s`` [s] from now if no new command comes (the linear rise
+        continues towards the current target); does not change the state."""
+        out = np.empty(self.n_act) if out is None else out
+        if self.rise_time_s == 0 or self._t_since_s + dt_s >= self.rise_time_s:
+            out[:] = self.target_m
+            return out
+        f = (self._t_since_s + dt_s) / self.rise_time_s
+        np.subtract(self.target_m, self._start_m, out=out)
+        out *= f
+        out += self._start_m
+        return out
+
     def reset(self) -> None:
         super().reset()
         self.target_m[:] = 0.0
