@@ -352,9 +352,9 @@ class Loop:
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
         gates = self._gates(res)
-        # the adaptive laws' POL needs the LODM's shape in the modes (control/telemetry.py)
+        # the optimized gains' POL needs the LODM's shape in the modes (control/telemetry.py)
         lodm_shape = None
-        if inst.lodm is not None and hasattr(ctrl, "set_external_m"):
+        if inst.lodm is not None and getattr(ctrl, "pol_includes_lodm", False):
             from .telemetry import LodmModalShape
 
             lodm_shape = LodmModalShape(inst.lodm, inst.projection.weighted, self.dt)

@@ -463,7 +463,14 @@ class OptimizedGainController(ModalIntegrator):
     the others (each WFS keeps its own optimised gains). Modes with ``gain_scale = 0`` keep
     their gains. The initial gains are the fixed ones, clipped to the bound
     ``g_max(d) / gain_margin`` (unchanged for the grid's settings: 1.0 at d = 1, 0.4 and the
-    B-WFS 0.5 at d = 2)."""
+    B-WFS 0.5 at d = 2).
+
+    ``pol_includes_lodm``: the loop passes the LODM's modal shape of every frame
+    (:meth:`set_external_m`, control/telemetry.py ``LodmModalShape``), so the POL of the
+    offloaded modes is their turbulence (without it the median optimized gain of modes 1-20
+    came out 0.15 instead of 0.40, quick, p50, 4 kHz)."""
+
+    pol_includes_lodm = True
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,

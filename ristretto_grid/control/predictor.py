@@ -147,7 +147,20 @@ class PredictiveController(Controller):
     the modes fitted (the guard may hand them over either way); ``n_fits``; ``n_guard_trips`` /
     ``n_guard_returns`` (mode hand-backs / returns by the guard); ``weights`` (order, n_modes);
     ``last_fit`` (validation and integrator errors, noise variance per mode [m^2]).
+
+    ``pol_includes_lodm = False``: the end-to-end loop does not pass the LODM's shape
+    (:meth:`set_external_m`), so the predictor predicts ``turbulence - LODM`` on the offloaded
+    modes. Measured (tests/test_control_e2e.py setting: quick, ideal sensor, frozen flow, 2 kHz,
+    delay 2, LODM offload at 500 Hz): residual in modes 1-20 0.49 nm as it is, against 4.8 nm told the
+    current shape and ~4 nm told its rise towards the current target. Why: the loop decides the
+    offload of a frame *after* the command (from ``state_m()``), so the d commands in flight do
+    not know the offloaded step and over-correct it for d frames after every offload (a
+    predictor that sees ``turbulence - LODM`` apparently learns that series' offload-driven
+    decay instead; not analysed further). Telling it would need the frame's own offload inside
+    the predicted command (not done).
     """
+
+    pol_includes_lodm = False
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,

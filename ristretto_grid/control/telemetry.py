@@ -94,14 +94,16 @@ class PolTelemetry:
 
 
 class LodmModalShape:
-    """The LODM's shape in the controlled KL modes [m OPD RMS], for the POL of the adaptive laws.
+    """The LODM's shape in the controlled KL modes [m OPD RMS], for the POL of the optimized gains.
 
     The LODM holds the offloaded part of the low-order correction (control/loop.py), so the
     turbulence of a mode is ``residual + HODM command + LODM shape``: without the LODM term the
     POL of the offloaded modes is the turbulence *minus* the LODM's (slow, stepwise) correction,
     which the gain optimiser reads as a disturbance with little low-frequency power (measured at
     quick, p50, 4 kHz: median optimized gain 0.15 on modes 1-10 with the LODM against 0.44
-    without it, tests/test_control_e2e.py) and the predictor as unpredictable steps.
+    without it, tests/test_control_e2e.py). The loop passes it to controllers whose
+    ``pol_includes_lodm`` is true (the optimized integrator; not the predictor, see
+    :class:`~.predictor.PredictiveController`).
 
     ``M = 2 W IF`` (n_modes, n_lodm): the pupil-weighted projection of the LODM's OPD (2 x the
     surface) per unit actuator position, built once per run (one sparse x dense product).
