@@ -10,6 +10,11 @@ cache) first; ``calibration_s`` reports the compute time of the calibration arte
 basis + the R-WFS and B-WFS interaction matrices and reconstructors) as recorded when they
 were built, ``bootstrap_calibration_s`` that of the modulated bootstrap sensor's matrix,
 ``calibration_parts_s`` each part, and ``instrument_load_s`` the wall time of this build/load.
+With ``xao.gain_mode=optimized`` or ``xao.controller=predictive`` the clock starts after the
+laws' first update and runs over at least one update period (:func:`adaptive_steady_state`;
+``adaptive_updates`` counts the updates timed). Their per-frame work and their periodic
+updates run inside ``Controller.step``, which the loop times in the ``control`` share
+(with the LODM shape they read, control/telemetry.py).
 
 Machine floor (``floor_ms``, measured in the same process, one thread): the frame's
 irreducible operations on this machine at this sampling - the R-WFS pyramid's forward and
@@ -25,7 +30,7 @@ from __future__ import annotations
 
 import platform
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 
 def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dict[str, Any]:
@@ -40,13 +45,14 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
     # steady state: averaging on (after the B-WFS switch); long enough that the averaging
     # start is not capped at half the run (control/sequence.py)
     t_steady = averaging_start_s(cfg, float("inf"))
-    duration = max(2.0 * t_steady, t_steady + n_frames / rate)
+    t_clock, span = adaptive_steady_state(cfg, t_steady, n_frames / rate)
+    duration = max(2.0 * t_steady, t_clock + span)
     with _threads_one():
         t0 = time.perf_counter()
         inst = Instrument.build(cfg)
         load_s = time.perf_counter() - t0
         loop = Loop.from_config(inst, cfg, duration, timer=FrameTimer())
-        k0 = loop.seq.timing.conv_frame
+        k0 = max(loop.seq.timing.conv_frame, int(round(t_clock * rate)))
         timer = FrameTimer()
         state: Dict[str, Any] = {}
 
@@ -56,6 +62,7 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
                 state["t"] = time.perf_counter()
                 state["bwfs_on"] = loop.seq.b_on
                 state["modulated"] = loop.seq.boot_end > k0
+                state["updates0"] = adaptive_updates(loop.ctrl)
 
         out = loop.run(progress=start_clock)
         elapsed = time.perf_counter() - state["t"]
@@ -85,7 +92,52 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
         "rate_hz": rate,
         "threads": 1,
         "machine": platform.processor() or platform.machine(),
+        "control_law": f"{cfg.xao.controller}/{cfg.xao.gain_mode}",
+        "adaptive_updates": {k: v - state["updates0"].get(k, 0) for k, v in adaptive_updates(loop.ctrl).items()},
     }
+
+
+def adaptive_steady_state(cfg: Any, t_steady_s: float, span_s: float) -> Tuple[float, float]:
+    """When to start the clock and for how long [s] so that the control laws of issue 12 are
+    timed in their steady state: an optimized-gain or predictive controller trains on the
+    telemetry recorded since the last hand-over (the B-WFS switch, else the end of the
+    bootstrap ramp) after ``control_settle_s``, for a window; before its first update it costs
+    less than after (the predictor's guard and prediction run only on fitted modes). The clock
+    then starts after the first update (one frame after it) and runs for at least one whole
+    update period, so the periodic updates (gain optimisation, predictor fit) are amortised
+    as in a long run: one per period. The fixed integrator: ``(t_steady_s, span_s)`` unchanged.
+    (A hand-over gate that postpones the B-WFS switch postpones the first update too: the
+    record's ``adaptive_updates`` says how many updates the timed frames held.)"""
+    x = cfg.xao
+    windows, periods = [], []
+    if x.gain_mode != "fixed":
+        windows.append(float(x.gain_window_s))
+        periods.append(float(x.gain_update_s))
+    if x.controller != "integrator":
+        windows.append(float(x.predictor_window_s))
+        periods.append(float(x.predictor_update_s))
+    if not windows:
+        return t_steady_s, span_s
+    rate = float(x.rate_hz)
+    if x.bwfs.enabled:
+        t_handover = float(x.t_switch_s)
+    else:
+        t_handover = (float(x.bootstrap_s) if x.rwfs.type == "pyramid" and x.rwfs.modulation_lod == 0 else 0.0) \
+            + x.gain_ramp_frames / rate
+    t_first = t_handover + float(x.control_settle_s) + max(windows) + 1.0 / rate
+    return max(t_steady_s, t_first), max(span_s, max(periods) + 2.0 / rate)
+
+
+def adaptive_updates(ctrl: Any) -> Dict[str, int]:
+    """Update counters of the controller's adaptive laws (empty for the fixed integrator):
+    ``gain_updates`` (optimized gains), ``predictor_fits``."""
+    out: Dict[str, int] = {}
+    opt = getattr(ctrl, "optimizer", None) or getattr(ctrl, "gain_optimizer", None)
+    if opt is not None:
+        out["gain_updates"] = int(opt.n_updates)
+    if hasattr(ctrl, "n_fits"):
+        out["predictor_fits"] = int(ctrl.n_fits)
+    return out
 
 
 def _best_ms(f, repeats: int = 7, number: int = 5) -> float:
@@ -192,6 +244,10 @@ def format_bench(r: Dict[str, Any]) -> str:
              f"({r['floor_ms']:.3f} ms: pyramid FFTs, reconstructor read, PIAAN coupling)"]
     for k, v in sorted(r["breakdown_ms"].items(), key=lambda kv: -kv[1]):
         lines.append(f"    {k:<14s} {v:.3f} ms")
+    if r.get("adaptive_updates"):
+        ups = ", ".join(f"{k} {v}" for k, v in r["adaptive_updates"].items())
+        lines.append(f"  control law {r['control_law']}: timed after its first update; updates in the "
+                     f"timed frames: {ups} (in the control share)")
     lines.append(f"  calibration_s  {r['calibration_s']:.1f} s: KL + R-WFS + B-WFS (compute time when built; "
                  f"load now {r['instrument_load_s']:.1f} s)")
     parts = ", ".join(f"{k} {v:.1f}" for k, v in r.get("calibration_parts_s", {}).items())
