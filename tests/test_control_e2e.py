@@ -154,7 +154,8 @@ def test_optimized_gains_never_less_stable_e2e(runs):
     run = runs("controlled", base=("fidelity=quick", "piaan.enabled=false"), late_from_s=0.28)
     scen = {**acc.TURBULENT_NOISY, "duration_s": 0.3, "xao.rate_hz": 2000.0}
     base = {**scen, "xao.delay_frames": 2, "xao.controller": "integrator"}
-    r = {f"{m}_{g}": run({**base, "xao.gain": g, "xao.gain_mode": m}) for g in (0.4, 2.5) for m in ("fixed", "optimized")}
+    r = {f"{m}_{g}": run({**base, "xao.gain": g, "xao.gain_mode": m})
+         for g in (0.4, 2.5) for m in ("fixed", "optimized")}
     st = {k: v["status"] for k, v in r.items()}
     print("\n(c)", {k: (v["status"], round(float(v["wfe_nm"]), 2), float(np.max(v["gains"]))) for k, v in r.items()},
           r["fixed_2.5"].get("reason"))
@@ -188,7 +189,10 @@ def test_same_seed_same_record_e2e():
     for v in keep:
         assert a[v].identical(b[v]), v
     run_attrs = {"start_time", "end_time", "pid", "host", "breakdown_ms"}
-    assert {k: v for k, v in a.attrs.items() if k not in run_attrs} == {k: v for k, v in b.attrs.items() if k not in run_attrs}
+    def same(ds):
+        return {k: v for k, v in ds.attrs.items() if k not in run_attrs}
+
+    assert same(a) == same(b)
     print(f"\n(d) seed 3: wfe {float(a.wfe_nm)!r} nm rho* {float(a.rho_star_mean)!r}; seed 4: {float(c.wfe_nm)!r} nm")
     assert not np.all(a.gain_rwfs.values == 1.0)                     # the optimized gains acted
     assert float(a.wfe_nm) != float(c.wfe_nm) and float(a.rho_star_mean) != float(c.rho_star_mean)

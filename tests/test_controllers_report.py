@@ -135,8 +135,9 @@ def test_table_and_report(store, tmp_path):
     assert len(lines) == 2 + 48
     rb = rho_base("p10", (2000.0, 1, 1.0), ("fixed", "integrator"))
     tb = t_base("p10", (2000.0, 1, 1.0), ("fixed", "integrator"))
-    assert lines[2] == (f"| p10 | 2000 | 1 | 1 | fixed | integrator | 3 / 3 | {rb:.3e} ± {0.02 * rb / math.sqrt(3):.1e} "
-                        f"| {tb:.3e} ± {0.05 * tb / math.sqrt(3):.1e} | ok 3 |")
+    se_r, se_t = 0.02 * rb / math.sqrt(3), 0.05 * tb / math.sqrt(3)
+    assert lines[2] == (f"| p10 | 2000 | 1 | 1 | fixed | integrator | 3 / 3 | {rb:.3e} ± {se_r:.1e} "
+                        f"| {tb:.3e} ± {se_t:.1e} | ok 3 |")
     assert any("| 0 / 3 | - | - | diverged 3 |" in l for l in lines)
     assert any("| 2 / 3 |" in l and "ok 2, diverged 1" in l for l in lines)
     out = ctl.make_controllers_report(p, tmp_path / "rep")
