@@ -242,7 +242,7 @@ def test_nightly_grid_is_small_and_representative():
 
     plan = expand(["grid=nightly"])
     cfgs = [p.config for p in plan.points]
-    assert len(cfgs) == 36
+    assert len(cfgs) == 60
     assert sorted({c["seed"] for c in cfgs}) == [1, 2, 3]                         # >= 3 seeds: ensembles
     assert {c["fidelity"]["name"] for c in cfgs} == {"quick"}
     assert {c["condition"]["name"] for c in cfgs} == {"p10", "p90"}                 # good and bad seeing
@@ -251,18 +251,21 @@ def test_nightly_grid_is_small_and_representative():
     assert all(c["xao"]["bwfs"]["enabled"] for c in cfgs)
     div = [c for c in cfgs if c["xao"]["gain"] >= 2.0]                              # the must-diverge case
     assert div and all(c["xao"]["delay_frames"] == 2 for c in div)
+    # the control laws of issue 12, one step each: optimized gains and the predictor
+    laws = {(c["xao"]["gain_mode"], c["xao"]["controller"]) for c in cfgs}
+    assert laws == {("fixed", "integrator"), ("optimized", "integrator"), ("fixed", "predictive")}
     frames = sum(c["duration_s"] * c["xao"]["rate_hz"] for c in cfgs if c not in div)
-    assert frames <= 36000          # ~13 ms/frame at quick (bench, Dec 2026): < 8 min of CPU on 2 cores
+    assert frames <= 72000          # ~5 ms/frame at quick (bench, Dec 2026): ~6 min of CPU, 2 cores
 
 
 def test_nightly_pipeline_runs_blesses_and_flags_a_regression(tmp_path):
     # The sweep finds the (fake, complete) store done and computes nothing, so no simulator runs.
-    # Three axes pinned on the command line (extra arguments go to the sweep): 3 runs.
+    # Three axes pinned on the command line (extra arguments go to the sweep): 5 runs.
     from ristretto_grid.grid.expand import expand
 
     pins = ["condition=p10", "xao.rate_hz=2000.0", "seed=1"]
     plan = expand(["grid=nightly"] + pins)
-    assert len(plan.points) == 3
+    assert len(plan.points) == 5
     store = write_store(tmp_path / "night.zarr", plan=plan)
     base_dir = tmp_path / "baselines"
     env = dict(os.environ, NIGHTLY_STORE=str(store), NIGHTLY_BASELINE=str(base_dir / "nightly.zarr"),
