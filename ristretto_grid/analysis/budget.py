@@ -177,22 +177,30 @@ def budget(ds: Any) -> Budget:
         b.variants[v] = {m: _stat(np.stack([r[m] for r in runs.values()])) for m in metrics}
     full = per.get("full", {})
     for term, v, _ in TERMS:
-        if v not in per:
-            continue
-        seeds = sorted(set(full) & set(per[v]))             # paired by seed
-        if not seeds:
-            continue
-        d: Dict[str, Stat] = {}
-        for m in metrics:
-            a = np.stack([full[s][m] for s in seeds])
-            c = np.stack([per[v][s][m] for s in seeds])
-            if m.startswith("wfe"):
-                diff = a ** 2 - c ** 2
-                d[m] = _stat(np.sign(diff) * np.sqrt(np.abs(diff)))
-            else:
-                d[m] = _stat(a - c)
-        b.terms[term] = d
+        d = removal(full, per.get(v, {}), metrics)
+        if d is not None:
+            b.terms[term] = d
     return b
+
+
+def removal(full: Dict[int, Dict[str, np.ndarray]], variant: Dict[int, Dict[str, np.ndarray]],
+            metrics: Sequence[str]) -> Optional[Dict[str, Stat]]:
+    """A term by removal, paired by seed: per metric the mean and SE over the seeds both have of
+    ``full - variant`` (metrics ``wfe*`` in quadrature, ``sign(d) sqrt(|full^2 - variant^2|)``).
+    ``full`` / ``variant``: seed -> metric -> value. None when no seed has both."""
+    seeds = sorted(set(full) & set(variant))
+    if not seeds:
+        return None
+    d: Dict[str, Stat] = {}
+    for m in metrics:
+        a = np.stack([full[s][m] for s in seeds])
+        c = np.stack([variant[s][m] for s in seeds])
+        if m.startswith("wfe"):
+            diff = a ** 2 - c ** 2
+            d[m] = _stat(np.sign(diff) * np.sqrt(np.abs(diff)))
+        else:
+            d[m] = _stat(a - c)
+    return d
 
 
 def fourier_terms(config: Any, n_modes: int = 0) -> Dict[str, Any]:

@@ -34,7 +34,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from .. import record as rrec
-from .budget import _per_run, _stat, _truth
+from .budget import _per_run, _stat, _truth, removal
 
 #: The ablation switches of the study and their value in each variant (conf/grid/study.yaml).
 KEYS = ("atmosphere.chromatic_shift", "noise.rwfs", "noise.bwfs")
@@ -151,19 +151,9 @@ def point_budgets(ds: Any) -> List[PointBudget]:
         full = {m: _stat(np.stack([r[m] for r in full_runs.values()])) if full_runs else None for m in _METRICS}
         terms: Dict[str, Dict[str, Any]] = {}
         for term, v, _ in TERMS:
-            paired = sorted(set(full_runs) & set(per.get(v, {})))
-            if not paired:
-                continue
-            d = {}
-            for m in _METRICS:
-                a = np.stack([full_runs[s][m] for s in paired])
-                c = np.stack([per[v][s][m] for s in paired])
-                if m.startswith("wfe"):
-                    diff = a ** 2 - c ** 2
-                    d[m] = _stat(np.sign(diff) * np.sqrt(np.abs(diff)))
-                else:
-                    d[m] = _stat(a - c)
-            terms[term] = d
+            d = removal(full_runs, per.get(v, {}), _METRICS)
+            if d is not None:
+                terms[term] = d
         out.append(PointBudget(dict(zip(cols, key)), sorted(full_runs), runs, full, terms, wl, config))
     return out
 
