@@ -152,3 +152,25 @@ def test_a_budget_store_reports_as_a_study_of_its_three_variants(tmp_path):
         assert n == (b if b in ("full", "no_dar", "no_noise") else None), (n, b)
     (p,) = S.point_budgets(ds)
     assert p.seeds == [1, 2, 3] and set(p.terms) == {"noise", "dar"}
+
+
+def test_a_study_with_an_lwe_axis_gains_the_lwe_comparison(tmp_path):
+    """`ristretto-grid study lwe=disabled,petal ...` (issue 13 item 6): the report gets the LWE
+    figure and table, with a no-atmosphere LWE-only point beside the turbulent ones."""
+    def modify(point, rec):
+        if point.config["lwe"]["name"] == "petal":
+            rec = rec.copy(deep=True)
+            rec["rho_star"][1:] = rec["rho_star"][1:] * 4.0
+            rec["rho_star_mean"] = rec["rho_star_mean"] * 4.0
+        return rec
+
+    path = write_store(tmp_path / "l.zarr", ["grid=study", "lwe=disabled,petal", "condition=p50", "airmass=1.0",
+                                             "atmosphere.enabled=true,false", "xao.rate_hz=2000.0",
+                                             "xao.delay_frames=1", "xao.gain=1.0", "seed=1,2,3"],
+                       runner=_runner, modify=modify)
+    ds = open_store(path)
+    assert len(S.point_budgets(ds)) == 4                 # 2 LWE modes x with / without atmosphere
+    out = S.study_report(ds, tmp_path / "rep", fourier=False, store_path=str(path))
+    md = (out / "report.md").read_text()
+    assert "## Low-wind effect (full runs)" in md and (out / "figures" / "lwe.png").stat().st_size > 5000
+    assert "| no atmosphere |" in md and "rho_star, petal" in md

@@ -49,7 +49,7 @@ TERMS = (("noise", "no_noise", "photon + excess + read noise of both sensors"),
 #: Fourier terms that make up "rest" (in quadrature) beside the e2e rest.
 FOURIER_REST = ("fitting", "aliasing", "servo_lag", "chromatism", "servo_dar")
 FIGURES = ("rho_star_vs_seeing", "budget_per_point", "e2e_vs_fourier_terms", "integration_time_map",
-           "e2e_vs_fourier")
+           "e2e_vs_fourier", "lwe")
 _METRICS = ("rho_star_mean", "wfe_nm", "wfe_low_order_nm")
 
 
@@ -398,6 +398,13 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
     save("integration_time_map", lambda: F.integration_time_map(sub_full))
     if fourier:
         save("e2e_vs_fourier", lambda: F.e2e_vs_fourier(sub_full))
+    lwe_modes = sorted(set(str_values(sub_full["lwe"].values))) if "lwe" in sub_full.coords else []
+    lwe_text = ""
+    if len(lwe_modes) > 1:            # `ristretto-grid study lwe=disabled,petal,cooling`: issue 13's comparison
+        from . import lwe as L
+
+        save("lwe", lambda: L.lwe_figure(sub_full))
+        lwe_text = L.lwe_table(sub_full)
     seeds = sorted({int(s) for s in np.asarray(ds["seed"].values).tolist()}) if "seed" in ds.coords else []
     fid = sorted(set(str_values(ds["fidelity"].values))) if "fidelity" in ds.coords else ["?"]
     counts: Dict[str, int] = {}
@@ -425,7 +432,10 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
                  "WFE at 730 nm from the long-exposure Strehl (Marechal); Fourier terms at 730 nm, `rest` their "
                  "fitting, aliasing, servo-lag, chromatism and servo x DAR terms in quadrature."),
                 ("End-to-end against the Fourier model (full runs)", "e2e_vs_fourier", None),
-                ("Relative integration time (full runs)", "integration_time_map", None)]
+                ("Relative integration time (full runs)", "integration_time_map", None),
+                ("Low-wind effect (full runs)", "lwe",
+                 "rho_star with and without the low-wind effect per grid point (colour: LWE mode; marker: "
+                 "B-WFS; `no atmosphere`: the LWE alone), mean ± SE over the seeds.")]
     for title, name, caption in sections:
         if name not in made:
             continue
@@ -438,6 +448,8 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
             text += [caption, ""]
         if name == "budget_per_point":
             text += [budget_table(points), ""]
+        if name == "lwe" and lwe_text:
+            text += [lwe_text, ""]
     text += ["## Failures", "", failures_table(ds), ""]
     (out / "report.md").write_text("\n".join(text))
     summary = [{"coords": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in p.coords.items()},
