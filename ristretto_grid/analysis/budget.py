@@ -266,7 +266,10 @@ def fourier_mode_bins(config: Dict[str, Any], bins: Sequence[tuple]) -> Dict[str
     return {t: np.asarray(v, dtype=float)[0] * 1e18 for t, v in model_in_mode_bins(model, res, bins).items()}
 
 
-def _pm(s: Stat, fmt: str, i: Optional[int] = None) -> str:
+def _pm(s: Optional[Stat], fmt: str, i: Optional[int] = None) -> str:
+    """``mean ± se`` (``mean`` alone without an SE; ``-`` for no value)."""
+    if s is None:
+        return "-"
     m = s.mean if i is None else s.mean[i]
     e = s.se if i is None else s.se[i]
     if not np.isfinite(m):

@@ -32,6 +32,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import xarray as xr
 
+from .tables import mean_se  # noqa: F401 - (mean, SE, n) of the ok seeds, also used by the tests
+
 from .. import record as rrec
 
 LOOP_KEYS = ("rate_hz", "delay_frames", "gain")           # the 4 loop settings (x axis)
@@ -40,19 +42,6 @@ PANEL_KEYS = ("condition", "airmass")                     # one panel per condit
 #: the laws in drawing order: (gain_mode, controller)
 LAWS = (("fixed", "integrator"), ("optimized", "integrator"), ("fixed", "predictive"), ("optimized", "predictive"))
 _MARKERS = {"integrator": "o", "predictive": "s"}
-
-
-def mean_se(values: Any) -> Tuple[float, float, int]:
-    """Mean, standard error (sample std with ddof=1 / sqrt(n)) and n of the finite values;
-    (NaN, NaN, 0) with none, (v, NaN, 1) with one."""
-    v = np.asarray(values, dtype=float).ravel()
-    v = v[np.isfinite(v)]
-    n = int(v.size)
-    if n == 0:
-        return math.nan, math.nan, 0
-    if n == 1:
-        return float(v[0]), math.nan, 1
-    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(n)), n
 
 
 def _open(store: Any) -> xr.Dataset:

@@ -156,10 +156,9 @@ def _lwe_sort(names: Sequence[str]) -> List[str]:
 
 
 def _cell(values: Sequence[float], statuses: Sequence[str], seeds: Sequence[int]) -> Cell:
-    ok = [float(v) for v, s in zip(values, statuses) if s == rrec.STATUS_OK and np.isfinite(v)]
-    n = len(ok)
-    mean = float(np.mean(ok)) if n else math.nan
-    se = float(np.std(ok, ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    from .tables import mean_se
+
+    mean, se, n = mean_se([v for v, s in zip(values, statuses) if s == rrec.STATUS_OK])
     return Cell(mean, se, n, len(statuses), sum(s == rrec.STATUS_DIVERGED for s in statuses), sorted(seeds))
 
 

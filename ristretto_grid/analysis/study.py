@@ -29,12 +29,12 @@ import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .. import record as rrec
-from .budget import _per_run, _stat, _truth, removal
+from .budget import _per_run, _pm, _stat, _truth, removal
 
 #: The ablation switches of the study and their value in each variant (conf/grid/study.yaml).
 KEYS = ("atmosphere.chromatic_shift", "noise.rwfs", "noise.bwfs")
@@ -199,12 +199,6 @@ def _rest(p: PointBudget, m: str) -> Tuple[float, float]:
                                      for t, _, _ in TERMS)
         return float(np.sign(v) * math.sqrt(abs(v))), float(f.se)
     return float(f.mean) - sum(float(p.terms[t][m].mean) for t, _, _ in TERMS), float(f.se)
-
-
-def _pm(s: Any, fmt: str) -> str:
-    if s is None or not np.isfinite(s.mean):
-        return "-"
-    return f"{format(float(s.mean), fmt)} ± {format(float(s.se), fmt)}" if np.isfinite(s.se) else format(float(s.mean), fmt)
 
 
 def budget_table(points: Sequence[PointBudget]) -> str:
