@@ -92,6 +92,11 @@ class FidelityConfig:
     # storage of the reconstructors in the frame loop's matvec: int16 (row-scaled fixed point,
     # half the memory traffic, relative error ~1e-5; control/reconstructor.py) | float32
     reconstructor_dtype: str = "int16"
+    # sampling interval of the science outputs (PIAAN couplings, Marechal Strehl) [s]: they, and
+    # the atmosphere's science-wavelength rows they read, are computed every
+    # max(1, round(science_sample_s * rate_hz)) frames (0: every frame). The sensors and the
+    # loop run every frame either way (the science rows do not feed back); see control/loop.py
+    science_sample_s: float = 0.0
 
 
 @dataclass
@@ -396,6 +401,8 @@ EXECUTION_KEYS = ("grid", "cluster", "store")
 
 #: Parts of the config that define the instrument (its calibration is shared).
 INSTRUMENT_KEYS = ("fidelity", "dm", "piaan")
+#: fidelity keys of the frame loop, not of the instrument (its optics and calibration)
+LOOP_FIDELITY_KEYS = ("science_sample_s",)
 INSTRUMENT_XAO_KEYS = ("rwfs", "bwfs", "reconstructor_rcond", "bootstrap_modulation_lod", "bootstrap_modes",
                        "offload_modes")
 
@@ -637,6 +644,8 @@ def validate(cfg: Any) -> None:
     check("fidelity.n_modes", f["n_modes"] >= 2, "at least 2 modes")
     check("fidelity.duration_s", f["duration_s"] > 0, "must be > 0 s")
     check("fidelity.reconstructor_dtype", f["reconstructor_dtype"] in ("int16", "float32"), "one of int16, float32")
+    check("fidelity.science_sample_s", 0 <= f.get("science_sample_s", 0.0) <= 0.1,
+          "between 0 (every frame) and 0.1 s")
     x = c["xao"]
     check("xao.rate_hz", x["rate_hz"] > 0, "loop rate must be > 0 Hz")
     check("xao.delay_frames", x["delay_frames"] >= 1, "delay must be >= 1 frame")
@@ -745,6 +754,7 @@ def run_id(cfg: Any) -> str:
 def instrument_dict(cfg: Any) -> dict:
     c = _identity_compat(to_plain(cfg))
     d = {k: c[k] for k in INSTRUMENT_KEYS}
+    d["fidelity"] = {k: v for k, v in c["fidelity"].items() if k not in LOOP_FIDELITY_KEYS}
     d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS}
     d["outer_scale_m"] = c["atmosphere"]["outer_scale_m"]   # KL statistics
     return d
@@ -765,12 +775,21 @@ def duration_s(cfg: Any) -> float:
 OPTIONAL_BLOCKS = ("lwe", "vibration")
 
 def _identity_compat(c: dict) -> dict:
-    """The plain config ``c`` as hashed: disabled optional blocks dropped (modifies and returns ``c``),
-    so a disturbance that is off changes no run id."""
+    """The plain config ``c`` as hashed: disabled optional blocks and the keys of
+    :data:`IDENTITY_DEFAULTS` at their default dropped (modifies and returns ``c``), so a
+    disturbance that is off, or a later key left at its default, changes no run id."""
     for k in OPTIONAL_BLOCKS:
         if isinstance(c.get(k), dict) and not c[k].get("enabled", False):
             del c[k]
+    for (group, key), default in IDENTITY_DEFAULTS.items():
+        if isinstance(c.get(group), dict) and c[group].get(key, default) == default:
+            c[group].pop(key, None)
     return c
+
+
+#: Keys added after stores existed: at their default value they are left out of the hash, so
+#: the runs that do not use them keep their run ids (and the nightly baseline its matches).
+IDENTITY_DEFAULTS = {("fidelity", "science_sample_s"): 0.0}
 
 
 LWE_KINDS = ("petal", "smooth", "cooling")

@@ -6,14 +6,18 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
 
 - :class:`ResidualStatistics`: residual WFE at the R-WFS wavelength row (variance averaged
   over the averaging window), the low-order part (within 3 cycles per pupil) and the
-  open-loop WFE every ``1 ms``, Marechal Strehl per science wavelength, residual variance per
+  open-loop WFE every ``1 ms``, Marechal Strehl per science wavelength (every
+  ``science_every`` frames), residual variance per
   KL mode every 5 ms, HODM clipping, and the decimated time series;
 - :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
-  wavelength every ``piaan.decimation`` frames (the mean of the instantaneous couplings).
+  wavelength every ``max(piaan.decimation, science_every)`` frames (the mean of the
+  instantaneous couplings).
 
 Averages run over the frames with ``frame.averaging`` (from ``t_converged_s`` on, see
-control/sequence.py).
+control/sequence.py). The science outputs (Strehl, PSF, couplings) read the science rows
+of the residual; an accumulator's ``wants_science(k, averaging)`` says whether frame ``k``
+needs them, and the loop computes those rows only then (``fidelity.science_sample_s``).
 """
 from __future__ import annotations
 
@@ -37,13 +41,15 @@ class Frame:
     residual_var_m2: float         # pupil variance of the residual at the R-WFS row [m^2]
     n_clipped: int                 # HODM actuators clipped at the stroke in this frame
     averaging: bool
+    science: bool = True           # the science rows (rows.science) are this frame's; False: stale
 
 
 class ResidualStatistics:
     """WFE, low-order WFE, open-loop WFE, Strehl, per-mode variance, clipping, time series."""
 
-    def __init__(self, inst: Any, rate_hz: float, n_frames: int):
+    def __init__(self, inst: Any, rate_hz: float, n_frames: int, science_every: int = 1):
         self.inst = inst
+        self.science_every = max(1, int(science_every))   # Strehl every ... frames
         rows = inst.rows
         self.row = rows.rwfs
         self.sci = rows.science
@@ -56,6 +62,7 @@ class ResidualStatistics:
         self.n_avg = 0
         self.var_acc = 0.0
         self.strehl_acc = np.zeros(rows.n_science)
+        self.n_strehl = 0
         self.lo_acc, self.n_lo = 0.0, 0
         self.ol_acc, self.n_ol = 0.0, 0
         self.mode_acc = np.zeros(inst.n_modes)
@@ -83,21 +90,28 @@ class ResidualStatistics:
         if f.averaging:
             self.n_avg += 1
             self.var_acc += f.residual_var_m2
-            rs = f.residual_m[self.sci]
-            means = (rs @ self.w).astype(np.float64)
-            var_sci = np.einsum("ij,ij,j->i", rs, rs, self.w).astype(np.float64) - means * means
-            self.strehl_acc += np.exp(-var_sci * self.k_sci2)
+            if self.wants_science(f.k, True):
+                if not f.science:
+                    raise ValueError(f"frame {f.k}: the Strehl needs its science rows")
+                rs = f.residual_m[self.sci]
+                means = (rs @ self.w).astype(np.float64)
+                var_sci = np.einsum("ij,ij,j->i", rs, rs, self.w).astype(np.float64) - means * means
+                self.strehl_acc += np.exp(-var_sci * self.k_sci2)
+                self.n_strehl += 1
             if f.k % self.proj_every == 0:
                 b = self.inst.projection.coefficients_fast(r0)
                 self.mode_acc += b * b
                 self.n_mode += 1
+
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.science_every == 0
 
     def result(self) -> Dict[str, Any]:
         out: Dict[str, Any] = {
             "wfe_nm": math.sqrt(self.var_acc / max(self.n_avg, 1)) * 1e9,
             "wfe_low_order_nm": math.sqrt(self.lo_acc / max(self.n_lo, 1)) * 1e9 if self.n_lo else float("nan"),
             "wfe_open_loop_nm": math.sqrt(self.ol_acc / max(self.n_ol, 1)) * 1e9,
-            "strehl": self.strehl_acc / max(self.n_avg, 1),
+            "strehl": self.strehl_acc / max(self.n_strehl, 1),
             "hodm_clipped": self.clipped_acc / self.n_frames,
             "_time": np.asarray(self.ts_t),
             "wfe_nm_t": np.asarray(self.ts_wfe),
@@ -119,8 +133,13 @@ class PsfAccumulator:
         self.acc = None
         self.n = 0
 
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
     def add(self, f: Frame) -> None:
         if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the PSF needs its science rows")
             p = self.psf.image_fast(f.residual_m[self.row] * self.k_phase)
             self.acc = p.astype(np.float64) if self.acc is None else self.acc + p
             self.n += 1
@@ -143,8 +162,13 @@ class CouplingAccumulator:
         self.planet = np.zeros((N_FIBERS, rows.n_science))
         self.n = 0
 
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
     def add(self, f: Frame) -> None:
         if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the couplings need their science rows")
             np.multiply(f.residual_m[self.sci], self.k_sci32, out=self.phase)
             s_, p_ = self.ifu.couple(self.phase)
             self.star += s_

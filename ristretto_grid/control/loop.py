@@ -19,7 +19,14 @@ One time step is one loop frame at ``xao.rate_hz``. In frame k:
    holding the loop gain, the bootstrap ramp and the optical-gain compensation per mode;
    after the switch the B-WFS takes modes ``first_mode..last_mode`` (G_R = 0 there);
 4. the science outputs: residual phase at each science wavelength -> PIAAN couplings, Marechal
-   Strehl, residual WFE, decimated time series, long-exposure PSF at 730 nm.
+   Strehl, residual WFE, decimated time series, long-exposure PSF at 730 nm. The science
+   rows feed nothing back, so the atmosphere computes them (and the DMs are subtracted from
+   them) only in the frames whose outputs read them: with ``fidelity.science_sample_s`` > 0
+   the couplings and the Strehl are sampled every ``round(science_sample_s * rate_hz)``
+   frames (and the PSF every 2.5 ms as always); the sensors, the loop and its R-WFS
+   statistics are the same frame by frame (the science rows of the other frames are stale,
+   ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
+   has its science rows.
 
 Every 1/offload_rate_hz the HODM's first ``offload_modes`` KL modes are offloaded to the LODM
 (its least-squares fit of those modes, times ``offload_gain``); the fast loop then releases them.
@@ -75,6 +82,7 @@ used (t_conv = 20 ms + ramp otherwise), capped at half the run duration, to the 
 """
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -195,6 +203,7 @@ class LoopSettings:
     offload_gain: float
     piaan_decimation: int
     lag_free: bool = False         # ablation: a frame's command acts on that same frame
+    science_every: int = 1         # science outputs every ... frames (fidelity.science_sample_s)
 
     @classmethod
     def from_config(cls, cfg: Any, inst: Any) -> "LoopSettings":
@@ -202,7 +211,8 @@ class LoopSettings:
         rate = float(x.rate_hz)
         return cls(rate_hz=rate, offload_every=max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0,
                    offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
-                   lag_free=bool(cfg.ablation.lag_free))
+                   lag_free=bool(cfg.ablation.lag_free),
+                   science_every=max(1, int(round(float(cfg.fidelity.science_sample_s) * rate))))
 
 
 def ideal_sensors(cfg: Any, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
@@ -249,6 +259,11 @@ class Loop:
         self.timer = timer or FrameTimer()
         self.n_frames = sequencer.timing.n_frames
         self.dt = 1.0 / settings.rate_hz
+        # the atmosphere can compute only the sensor rows (a test atmosphere may not)
+        try:
+            self._atm_rows = "n_rows" in inspect.signature(atmosphere.opd_m).parameters
+        except (TypeError, ValueError):     # pragma: no cover - a builtin without a signature
+            self._atm_rows = False
 
     @classmethod
     def from_config(cls, inst: Any, cfg: Any, duration_s: float, *, atmosphere: Any = None,
@@ -348,9 +363,13 @@ class Loop:
         self._m_r = np.zeros(inst.n_modes, dtype=np.float32)
         dms = inst.new_dm_stack()
         last_dm = np.zeros(N, dtype=np.float32)                    # lag-free ablation: the DM shape of k - 1
-        stats = ResidualStatistics(inst, s.rate_hz, self.n_frames)
+        stats = ResidualStatistics(inst, s.rate_hz, self.n_frames, s.science_every)
         psf = PsfAccumulator(inst, s.rate_hz)
-        couplings = CouplingAccumulator(inst, s.piaan_decimation) if inst.ifu is not None else None
+        couplings = (CouplingAccumulator(inst, max(s.piaan_decimation, s.science_every))
+                     if inst.ifu is not None else None)
+        science_users = [a for a in (stats, psf, couplings) if a is not None]
+        n_sensor = rows.science.start                           # rows before the science rows
+        every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows
         gates = self._gates(res)
         # the optimized gains' POL needs the LODM's shape in the modes (control/telemetry.py)
         lodm_shape = None
@@ -362,13 +381,17 @@ class Loop:
         for k in range(self.n_frames):
             T, t = self.timer, k * self.dt
             t0 = pc()
-            atm_opd = self._disturbed_opd(t, turb)                  # 1. turbulence + disturbances [m]
+            # the science rows only in the frames whose outputs read them (fidelity.science_sample_s)
+            avg = seq.averaging(k)
+            science = every_frame or k == self.n_frames - 1 or any(a.wants_science(k, avg) for a in science_users)
+            nr = rows.n if science else n_sensor
+            atm_opd = self._disturbed_opd(t, turb, None if science else nr)   # 1. turbulence + disturbances [m]
             t1 = pc(); T.add("atmosphere", t1 - t0)
             if s.lag_free:                                          # 2. DMs: the command of frame k - d
                 dm_opd, n_clip = last_dm, 0                         #    (lag-free: sense on the last shape)
             else:
                 dm_opd, n_clip = dms.opd_m(ctrl.applied_m(), self.dt)
-            np.subtract(atm_opd, dm_opd[None, :], out=res)
+            np.subtract(atm_opd[:nr], dm_opd[None, :], out=res[:nr])
             t2 = pc(); T.add("dm", t2 - t1)
             plan = seq.plan(k, *gates)                               # 3. sensors -> controller
             t3 = pc(); T.add("control", t3 - t2); T.add_detail("optical_gain_probes", t3 - t2)
@@ -380,7 +403,7 @@ class Loop:
             if s.lag_free:                                          # ablation: this command, this frame
                 dm_opd, n_clip = dms.opd_m(ctrl.state_m(), self.dt)
                 np.copyto(last_dm, dm_opd)
-                np.subtract(atm_opd, dm_opd[None, :], out=res)
+                np.subtract(atm_opd[:nr], dm_opd[None, :], out=res[:nr])
             if s.offload_every and k % s.offload_every == s.offload_every - 1:
                 dms.offload(ctrl.state_m(), s.offload_gain)
             if self.og.rwfs is not None and plan.update_optical_gains:
@@ -396,7 +419,7 @@ class Loop:
                 raise Divergence(t, seq.reason)
             if event is FrameEvent.RELOCK:
                 ctrl.reset()                                        # HODM flat (the LODM keeps its shape)
-            frame = Frame(k, t, res, atm_opd, var0, n_clip, plan.averaging)
+            frame = Frame(k, t, res, atm_opd, var0, n_clip, plan.averaging, science)
             stats.add(frame)
             t_psf = pc(); T.add_detail("statistics", t_psf - t6)
             psf.add(frame)
@@ -415,16 +438,18 @@ class Loop:
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
         return self._result((stats, psf, couplings), pc() - t_wall0)
 
-    def _disturbed_opd(self, t: float, turb: np.ndarray) -> np.ndarray:
-        """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m]."""
-        atm_opd = self.atm.opd_m(t, out=turb)
+    def _disturbed_opd(self, t: float, turb: np.ndarray, n_rows: Optional[int] = None) -> np.ndarray:
+        """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m];
+        ``n_rows``: only the first ``n_rows`` rows (the others are stale)."""
+        atm_opd = self.atm.opd_m(t, out=turb) if n_rows is None else self.atm.opd_m(t, out=turb, n_rows=n_rows)
+        nr = atm_opd.shape[0] if n_rows is None else n_rows
         for d in self.disturbances:
             extra = d.opd_m(t)
             if extra is not None:
                 if atm_opd is not turb:     # a test atmosphere may return its own array: keep it intact
                     np.copyto(turb, atm_opd)
                     atm_opd = turb
-                atm_opd += extra[None, :]
+                atm_opd[:nr] += extra[None, :]
         return atm_opd
 
     def _result(self, accumulators: Sequence[Any], wall_s: float) -> Dict[str, Any]:

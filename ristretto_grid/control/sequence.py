@@ -171,7 +171,11 @@ class AcquisitionSequencer:
                 self.bwfs_switch_frame = k
         update = k >= tm.grace_frames and (k - tm.grace_frames) % tm.og_update_frames == 0
         return FramePlan(k=k, modulated=modulated, b_active=b_active, ramp=ramp, n_ramp_modes=n_ramp_modes,
-                         skip_bwfs_rows=b_active, update_optical_gains=update, averaging=k >= tm.conv_frame)
+                         skip_bwfs_rows=b_active, update_optical_gains=update, averaging=self.averaging(k))
+
+    def averaging(self, k: int) -> bool:
+        """Whether frame ``k`` enters the long-exposure averages (known before its plan)."""
+        return k >= self.timing.conv_frame
 
     def after_frame(self, k: int, residual_rad: float) -> FrameEvent:
         """Tell the residual RMS phase [rad at 1600 nm] of frame ``k``; returns what follows."""

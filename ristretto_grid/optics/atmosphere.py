@@ -573,27 +573,35 @@ class Atmosphere:
         off[..., 1] = self._origin[:, None, 1] + shift[..., 0]
         return off
 
-    def opd_m(self, t_s: float, out: Optional[np.ndarray] = None) -> np.ndarray:
+    def opd_m(self, t_s: float, out: Optional[np.ndarray] = None, n_rows: Optional[int] = None) -> np.ndarray:
         """OPD [m] at time t [s] for each wavelength: float32 (n_wavelengths, n_px * n_px).
 
         Row w is the sum over layers of the screen seen at wavelength w's DAR footprint
         (pupil pixel order of ``pupil.grid``: x fastest), times ``index_ratio[w]`` with
         ``index_chromatism``.  Phase = 2 pi OPD / lambda.
+
+        ``n_rows``: compute only the first ``n_rows`` wavelength rows (the loop's sensor rows in
+        a frame without science outputs); the other rows of ``out`` are left as they were. The
+        computed rows are the same numbers as in a call for all rows.
         """
         n2 = self.n_px * self.n_px
         if out is None:
             out = np.empty((self.n_wavelengths, n2), dtype=np.float32)
         elif out.shape != (self.n_wavelengths, n2) or out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError(f"out must be a C-contiguous float32 array of shape {(self.n_wavelengths, n2)}")
+        n = self.n_wavelengths if n_rows is None else int(n_rows)
+        if not 1 <= n <= self.n_wavelengths:
+            raise ValueError(f"n_rows={n_rows}: between 1 and {self.n_wavelengths}")
         if not self.enabled or self.n_layers == 0:
             if not (-1e-12 <= t_s <= self.duration_s * (1 + 1e-9) + 1e-12):
                 raise ValueError(f"t_s={t_s}: outside [0, {self.duration_s}] s")
-            out[...] = 0.0
+            out[:n] = 0.0
             return out
+        rows = out if n == self.n_wavelengths else out[:n]
         _accumulate_layers(self._data, self._bases, self._plane_ny, self._plane_nx, self.oversampling,
-                           self.fine_offsets(t_s), self.n_px, out)
+                           np.ascontiguousarray(self.fine_offsets(t_s)[:, :n]), self.n_px, rows)
         if self.index_chromatism:
-            out *= self._index_ratio32
+            rows *= self._index_ratio32[:n]
         return out
 
     def fine_screen(self, layer: int) -> np.ndarray:
