@@ -252,6 +252,9 @@ class PyramidWFS(IntensityWFS):
         self._win_rows = rows.astype(np.intp)
         self._win_row0 = np.array([int(np.searchsorted(rows, oy * b)) for oy, _ in self.pupil_origins], dtype=np.intp)
         self._win_oy = np.ascontiguousarray(self.pupil_origins[:, 0], dtype=np.intp)
+        cut = np.nonzero(np.diff(rows) != 1)[0] + 1
+        self._win_blocks = [(int(r[0]), int(r[-1]) + 1) for r in np.split(rows, cut)]   # contiguous row runs
+        self._win_row_full = np.ascontiguousarray(rows[self._win_row0], dtype=np.intp)   # window starts in N x N
         self._win_ox = np.ascontiguousarray(self.pupil_origins[:, 1], dtype=np.intp)
         self._init_signals(valid_threshold)
 
@@ -305,9 +308,9 @@ class PyramidWFS(IntensityWFS):
             scale = float(w) / (len(masks) * self._flux)
             for mask in masks:
                 if windows_only:
-                    g = self._windowed_fields(f, mask)
-                    _accumulate_windows(g, g, self._win_row0, self._win_oy, self._win_ox,
-                                        self.n_subap, self.bin, scale, out)
+                    g = self._windowed_fields_inplace(f, mask)
+                    _accumulate_windows_rows(g, self._win_row_full, g, self._win_row_full, self._win_oy,
+                                             self._win_ox, self.n_subap, self.bin, scale, out)
                 else:
                     np.multiply(f, mask, out=buf)
                     g = sfft.ifft2(buf, workers=1, overwrite_x=True)
@@ -321,6 +324,22 @@ class PyramidWFS(IntensityWFS):
         np.multiply(spectrum, mask, out=buf)
         g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
         return sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
+
+    def _windowed_fields_inplace(self, spectrum: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """:meth:`_windowed_fields` in the ``N x N`` focal buffer (returned): the row transforms
+        on the contiguous blocks of window rows in place, no gathered copy. Per row the same
+        transforms of the same numbers, so the same window fields (the other rows hold the
+        column transform only)."""
+        buf = self._focal_buf
+        np.multiply(spectrum, mask, out=buf)
+        g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
+        if g is not buf and not np.shares_memory(g, buf):     # an FFT that did not work in place
+            buf[...] = g
+        for a, b in self._win_blocks:
+            h = sfft.ifft(buf[a:b], axis=1, workers=1, overwrite_x=True)
+            if not np.shares_memory(h, buf):
+                buf[a:b] = h
+        return buf
 
     def _spectrum(self, field: np.ndarray) -> np.ndarray:
         """Focal-plane spectrum of an ``n x n`` pupil field, zero-padded to ``N x N``: pruned
@@ -358,10 +377,7 @@ class PyramidWFS(IntensityWFS):
         # the windowed propagation of _windowed_fields done in place in one N x N buffer: the
         # row transforms on the (contiguous) blocks of window rows, no gathered copy; per row
         # the same transforms of the same numbers, so the same D (tests/test_calibration.py)
-        rows = self._win_rows
-        cut = np.nonzero(np.diff(rows) != 1)[0] + 1
-        blocks = [(int(r[0]), int(r[-1]) + 1) for r in np.split(rows, cut)]
-        row_full = np.ascontiguousarray(rows[self._win_row0], dtype=np.intp)   # window starts in N x N
+        blocks, row_full = self._win_blocks, self._win_row_full
         buf = np.empty((self.n_fft, self.n_fft), dtype=np.complex64)
         for i in range(n_modes):
             dimg[:] = 0.0
