@@ -346,3 +346,28 @@ def test_shadowing_files_are_found(tmp_path):
     (tmp_path / "inspect.py").write_text("")
     (tmp_path / "mine.py").write_text("")
     assert _shadowing_files(tmp_path) == ["inspect.py"]
+
+
+def test_sweep_submits_the_longest_runs_first():
+    """Longest-processing-time-first order (grid/sweeper.py): 4 kHz before 2 kHz, stronger
+    turbulence (seeing x airmass^0.6) first, equal costs in grid order."""
+    from ristretto_grid.grid.expand import expand
+    from ristretto_grid.grid.sweeper import expected_cost, longest_first
+
+    plan = expand(["grid=paper60"])
+    order = longest_first(plan.points)
+    assert sorted(p.run_id for p in order) == sorted(p.run_id for p in plan.points)
+    costs = [expected_cost(p) for p in order]
+    assert costs == sorted(costs, reverse=True)
+    first, last = order[0].config, order[-1].config
+    assert order[0].coords["condition"] == "p90"
+    assert first["xao"]["rate_hz"] == 4000.0 and first["airmass"] == 2.0
+    assert last["xao"]["rate_hz"] == 2000.0 and last["airmass"] == 1.0
+    # a 4 kHz run costs twice the same 2 kHz run
+    by = {(p.coords["condition"], p.coords["airmass"], p.coords["rate_hz"], p.coords["delay_frames"]): expected_cost(p)
+          for p in plan.points}
+    assert by[("p50", 1.0, 4000.0, 1)] == 2 * by[("p50", 1.0, 2000.0, 1)]
+    # equal costs (the two delay settings) keep the grid order
+    same = [p for p in order if p.coords["condition"] == "p90" and p.coords["airmass"] == 2.0
+            and p.coords["rate_hz"] == 4000.0]
+    assert [p.coords["delay_frames"] for p in same] == [1, 2]

@@ -312,7 +312,7 @@ class Sweep:
         version = code_version()[0]
         max_attempts = int(c["max_attempts"])
         prepare = resolve_prepare(c)
-        pending = collections.deque(todo)
+        pending = collections.deque(longest_first(todo))
         attempts: Dict[str, int] = collections.Counter()
         ready = set()
         prep_futs: Dict[Any, str] = {}
@@ -454,6 +454,32 @@ class Sweep:
             finally:
                 _postfix(bar, res, 0, 0)
                 bar.close()
+
+
+def expected_cost(p: Point) -> float:
+    """Relative expected wall time of a run, for the submission order: its frames
+    (``duration_s * xao.rate_hz``) times ``seeing * airmass**0.6`` (proportional to 1 / r0 on
+    the line of sight: the strong-turbulence runs lose lock and re-acquire on the modulated
+    pyramid, ~6x the cost of a frame at paper; measured at paper, p90 / airmass 2 / 4 kHz took
+    456 s against 125-160 s for the other 4 kHz runs). Missing keys count 1."""
+    c = p.config
+    try:
+        dur = c.get("duration_s") or c["fidelity"]["duration_s"]
+        frames = float(dur) * float(c["xao"]["rate_hz"])
+    except (KeyError, TypeError, ValueError):
+        frames = 1.0
+    try:
+        turb = float(c["condition"]["seeing_arcsec"]) * float(c.get("airmass", 1.0)) ** 0.6
+    except (KeyError, TypeError, ValueError):
+        turb = 1.0
+    return frames * turb
+
+
+def longest_first(points: List[Point]) -> List[Point]:
+    """``points`` by decreasing :func:`expected_cost` (stable: equal costs keep the grid order).
+    Submitting the longest runs first keeps them from making a tail on an otherwise idle
+    cluster at the end of a sweep (longest-processing-time-first scheduling)."""
+    return sorted(points, key=lambda p: -expected_cost(p))
 
 
 def _worker_threadpools(client: Any) -> Dict[str, Any]:
