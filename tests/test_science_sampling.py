@@ -32,14 +32,30 @@ def test_atmosphere_first_rows_are_those_of_the_full_call():
         atm.opd_m(0.004, out=out, n_rows=0)
 
 
+def test_science_stride_is_coprime_with_the_offload_period():
+    from ristretto_grid.control.loop import LoopSettings, science_stride
+
+    assert science_stride(0.0, 4000.0, 8) == 1
+    assert science_stride(1e-3, 4000.0, 8) == 3        # 4 shares a factor with the 8-frame cycle
+    assert science_stride(1e-3, 2000.0, 4) == 1        # 2 and 4: every frame
+    assert science_stride(1.5e-3, 2000.0, 4) == 3
+    assert science_stride(1e-3, 4000.0, 0) == 4        # no LODM: no cycle
+    assert science_stride(2e-3, 4000.0, 8) == 7
+    cfg = as_structured(compose(["fidelity=paper"]))
+    inst = Instrument.build(compose([]))                # the quick instrument has the LODM too
+    st = LoopSettings.from_config(cfg, inst)
+    assert st.offload_every == 8 and st.science_every == 3
+
+
 def test_sampled_science_leaves_the_loop_identical_and_samples_the_couplings():
-    """Every 4th frame (science_sample_s = 1 ms at 4 kHz) against every frame: the same loop
-    (WFE, its time series, the per-mode residuals, the gains: the science rows feed nothing
-    back), and couplings equal, to rounding, to those of the same frames taken from a run
-    that computes every frame's science rows (``piaan.decimation=4``)."""
+    """One frame in 3 (science_sample_s = 1 ms at 4 kHz, coprime with the 8-frame offload
+    cycle) against every frame: the same loop (WFE, its time series, the per-mode residuals, the
+    gains: the science rows feed nothing back), and couplings equal, to rounding, to those of
+    the same frames taken from a run that computes every frame's science rows
+    (``piaan.decimation=3``)."""
     every = _run([])
     sampled = _run(["fidelity.science_sample_s=1e-3"])
-    ref_dec = _run(["piaan.decimation=4"])
+    ref_dec = _run(["piaan.decimation=3"])
     for key in ("wfe_nm", "wfe_low_order_nm", "wfe_open_loop_nm"):
         assert sampled[key] == every[key], key
     for key in ("wfe_nm_t", "mode_residual_var", "gain_rwfs"):
@@ -47,7 +63,7 @@ def test_sampled_science_leaves_the_loop_identical_and_samples_the_couplings():
     np.testing.assert_allclose(sampled["rho_star"], ref_dec["rho_star"], rtol=1e-6)
     np.testing.assert_allclose(sampled["rho_planet"][1:], ref_dec["rho_planet"][1:], rtol=1e-6)
     np.testing.assert_allclose(sampled["psf_730"], every["psf_730"], rtol=1e-6)   # PSF: every 2.5 ms as before
-    # the Strehl of one frame in four: the same average to a few per cent over 0.025 s
+    # the Strehl of one frame in three: the same average to a few per cent over 0.025 s
     np.testing.assert_allclose(sampled["strehl"], every["strehl"], rtol=0.03)
     assert not np.array_equal(sampled["strehl"], every["strehl"])
 

@@ -11,11 +11,14 @@ n_modes: 1200
 duration_s: 5.0
 pyramid_padding: 3
 reconstructor_dtype: int16   # loop matvec storage: int16 (row-scaled, control/reconstructor.py) | float32
-# couplings and Strehl sampled every 1 ms (4 frames at 4 kHz, 2 at 2 kHz), not every frame: the
-# science rows feed nothing back (the loop is the same frame by frame). The cost is a sampling
-# error of the time average. Measured (pipelines/science_sampling.py, p50, X1.25, 4 kHz, delay 1,
-# 1 s, every frame recorded): the 4 one-in-4 means spread by 1.8 % RMS over the 0.88 s average,
-# i.e. ~0.8 % for a 5 s run, against >= 1.2 % for the standard error of the run's own time
-# average (batch means): it raises a run's standard error by <= ~20 % (1 in 2: 0.54 % / 0.24 %,
-# <= 2 %). 0 = every frame.
+# couplings and Strehl sampled at most every 1 ms, not every frame: every 3 frames at 4 kHz and
+# every frame at 2 kHz (control/loop.py science_stride: the stride is coprime with the 500 Hz
+# LODM offload cycle, 8 frames at 4 kHz, 4 at 2 kHz). The science rows feed nothing back (the
+# loop is the same frame by frame). Why coprime: the star coupling follows the offload cycle
+# (its 8 phases span -13 % .. +14 % of the mean at p50 / 4 kHz / delay 2, measured with
+# pipelines/science_sampling.py); 1 frame in 4 saw only 2 of them and biased rho_star by -3 to
+# -9 % (delay 2) and +1 % (delay 1) over 30 paper runs, against every frame. 1 in 3: the 3
+# sampling phases agree to 0.5-0.6 % RMS over 0.88 s (p50, delay 1 and 2), noise-like; ~0.25 %
+# for a 5 s run, against >= 1.2 % for the standard error of the run's own time average.
+# 0 = every frame.
 science_sample_s: 1.0e-3

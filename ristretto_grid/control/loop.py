@@ -22,8 +22,9 @@ One time step is one loop frame at ``xao.rate_hz``. In frame k:
    Strehl, residual WFE, decimated time series, long-exposure PSF at 730 nm. The science
    rows feed nothing back, so the atmosphere computes them (and the DMs are subtracted from
    them) only in the frames whose outputs read them: with ``fidelity.science_sample_s`` > 0
-   the couplings and the Strehl are sampled every ``round(science_sample_s * rate_hz)``
-   frames (and the PSF every 2.5 ms as always); the sensors, the loop and its R-WFS
+   the couplings and the Strehl are sampled every :func:`science_stride` frames (at most
+   ``round(science_sample_s * rate_hz)``, coprime with the LODM offload period so that every
+   phase of the offload cycle is sampled alike; the PSF every 2.5 ms as always); the sensors, the loop and its R-WFS
    statistics are the same frame by frame (the science rows of the other frames are stale,
    ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
    has its science rows.
@@ -209,10 +210,27 @@ class LoopSettings:
     def from_config(cls, cfg: Any, inst: Any) -> "LoopSettings":
         x = cfg.xao
         rate = float(x.rate_hz)
-        return cls(rate_hz=rate, offload_every=max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0,
+        offload = max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0
+        return cls(rate_hz=rate, offload_every=offload,
                    offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
                    lag_free=bool(cfg.ablation.lag_free),
-                   science_every=max(1, int(round(float(cfg.fidelity.science_sample_s) * rate))))
+                   science_every=science_stride(float(cfg.fidelity.science_sample_s), rate, offload))
+
+
+def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
+    """Frames between science samples: the largest stride <= ``round(sample_s * rate_hz)`` that
+    is coprime with the LODM offload period ``offload_every`` [frames] (0: no LODM), at least 1.
+
+    The residual follows the offload cycle (the HODM releases the offloaded modes as the LODM
+    rises): at paper, p50, 4 kHz, the star coupling of the 8 phases of the 2 ms cycle spans
+    -6.5 % .. +7.1 % of its mean. A stride sharing a factor with the period samples only some
+    phases and biases the average (1 frame in 4 against 8-frame cycles: rho_star -3 .. -9 %
+    over 30 paper runs with delay 2); a coprime stride visits every phase equally often.
+    """
+    s = max(1, int(round(sample_s * rate_hz)))
+    while s > 1 and offload_every and math.gcd(s, offload_every) != 1:
+        s -= 1
+    return s
 
 
 def ideal_sensors(cfg: Any, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
