@@ -247,7 +247,11 @@ class PiaanConfig:
     fiber_separation_lod: float = 2.0    # at lambda0
     lambda0_m: float = 730e-9
     planet_separation_lod: Optional[float] = None   # null: planet centred on each outer fiber
-    decimation: int = 1                  # couplings every `decimation` frames
+    # couplings every `decimation` frames. Caution: a stride sharing a factor with the LODM
+    # offload period (rate / xao.offload_rate_hz frames) samples only some phases of the offload
+    # cycle and biases rho_star (control/loop.py science_stride); fidelity.science_sample_s picks
+    # a coprime stride by itself
+    decimation: int = 1
     wavelengths_m: List[float] = field(default_factory=lambda: list(SCIENCE_WAVELENGTHS_M))
 
 
