@@ -19,9 +19,9 @@ updates run inside ``Controller.step``, which the loop times in the ``control`` 
 Machine floor (``floor_ms``, measured in the same process, one thread): the frame's
 irreducible operations on this machine at this sampling - the R-WFS pyramid's forward and
 inverse 2-D FFTs of its focal-plane field (complex64, ``n_fft`` square), one read of the R-WFS
-loop reconstructor's bytes, and the PIAAN coupling of a flat phase once per science sample
-(every ``round(fidelity.science_sample_s * rate_hz)`` frames: a quarter of a coupling per frame
-at paper and 4 kHz). ``ms_per_frame / floor_ms``
+loop reconstructor's bytes, and the PIAAN coupling of a flat phase once per coupling sample
+(every ``LoopSettings.coupling_every`` frames: a third of a coupling per frame at paper and
+4 kHz, control/loop.py ``science_stride``). ``ms_per_frame / floor_ms``
 (``floor_ratio``) is a speed figure that holds across machines and days, where ms do not.
 
 ``run_simulate_bench`` (``bench --run``) times a whole ``simulate`` of the config (default
@@ -68,7 +68,7 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
 
         out = loop.run(progress=start_clock)
         elapsed = time.perf_counter() - state["t"]
-        floor = machine_floor_ms(inst, max(loop.settings.piaan_decimation, loop.settings.science_every))
+        floor = machine_floor_ms(inst, loop.settings.coupling_every)
     timed = loop.n_frames - k0
     breakdown = {k: round(v, 4) for k, v in timer.breakdown_ms().items()}
     ms = 1e3 * elapsed / timed
@@ -157,7 +157,7 @@ def _best_ms(f, repeats: int = 7, number: int = 5) -> float:
 def machine_floor_ms(inst: Any, coupling_every: int = 1) -> Dict[str, float]:
     """The frame's irreducible operations on this machine, one thread [ms] (module docstring);
     the PIAAN coupling counts ``1 / coupling_every`` of a product per frame (the loop couples
-    every ``max(piaan.decimation, round(fidelity.science_sample_s * rate_hz))`` frames)."""
+    every ``LoopSettings.coupling_every`` frames)."""
     import numpy as np
     import scipy.fft as sfft
 
@@ -202,7 +202,7 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
         record.make_record({**vals, "status": "ok", "reason": ""}, list(cfg.piaan.wavelengths_m),
                            coords={"time": out["_time"]})
         record_s = time.perf_counter() - rec_t0
-        floor = machine_floor_ms(inst, max(loop.settings.piaan_decimation, loop.settings.science_every))
+        floor = machine_floor_ms(inst, loop.settings.coupling_every)
     n = loop.n_frames
     d = timer.details
     mod_s = d.get("modulated_frames", 0.0)

@@ -93,9 +93,10 @@ class FidelityConfig:
     # half the memory traffic, relative error ~1e-5; control/reconstructor.py) | float32
     reconstructor_dtype: str = "int16"
     # sampling interval of the science outputs (PIAAN couplings, Marechal Strehl) [s]: they, and
-    # the atmosphere's science-wavelength rows they read, are computed every
-    # max(1, round(science_sample_s * rate_hz)) frames (0: every frame). The sensors and the
-    # loop run every frame either way (the science rows do not feed back); see control/loop.py
+    # the atmosphere's science-wavelength rows they read, are computed every s frames, s the
+    # largest stride <= round(science_sample_s * rate_hz) coprime with the LODM offload period
+    # (control/loop.py science_stride; 0: every frame). The sensors and the loop run every frame
+    # either way (the science rows do not feed back)
     science_sample_s: float = 0.0
 
 

@@ -11,8 +11,8 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
   KL mode every 5 ms, HODM clipping, and the decimated time series;
 - :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
-  wavelength every ``max(piaan.decimation, science_every)`` frames (the mean of the
-  instantaneous couplings).
+  wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
+  stride; the mean of the instantaneous couplings).
 
 Averages run over the frames with ``frame.averaging`` (from ``t_converged_s`` on, see
 control/sequence.py). The science outputs (Strehl, PSF, couplings) read the science rows

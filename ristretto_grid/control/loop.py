@@ -24,8 +24,8 @@ One time step is one loop frame at ``xao.rate_hz``. In frame k:
    them) only in the frames whose outputs read them: with ``fidelity.science_sample_s`` > 0
    the couplings and the Strehl are sampled every :func:`science_stride` frames (at most
    ``round(science_sample_s * rate_hz)``, coprime with the LODM offload period so that every
-   phase of the offload cycle is sampled alike; the PSF every 2.5 ms as always); the sensors, the loop and its R-WFS
-   statistics are the same frame by frame (the science rows of the other frames are stale,
+   phase of the offload cycle is sampled alike; the PSF every 2.5 ms as always); the sensors,
+   the loop and its R-WFS statistics are the same frame by frame (the science rows of the other frames are stale,
    ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
    has its science rows.
 
@@ -206,6 +206,11 @@ class LoopSettings:
     lag_free: bool = False         # ablation: a frame's command acts on that same frame
     science_every: int = 1         # science outputs every ... frames (fidelity.science_sample_s)
 
+    @property
+    def coupling_every(self) -> int:
+        """Frames between PIAAN couplings: ``piaan.decimation`` or the science stride, the larger."""
+        return max(self.piaan_decimation, self.science_every)
+
     @classmethod
     def from_config(cls, cfg: Any, inst: Any) -> "LoopSettings":
         x = cfg.xao
@@ -383,8 +388,7 @@ class Loop:
         last_dm = np.zeros(N, dtype=np.float32)                    # lag-free ablation: the DM shape of k - 1
         stats = ResidualStatistics(inst, s.rate_hz, self.n_frames, s.science_every)
         psf = PsfAccumulator(inst, s.rate_hz)
-        couplings = (CouplingAccumulator(inst, max(s.piaan_decimation, s.science_every))
-                     if inst.ifu is not None else None)
+        couplings = CouplingAccumulator(inst, s.coupling_every) if inst.ifu is not None else None
         science_users = [a for a in (stats, psf, couplings) if a is not None]
         n_sensor = rows.science.start                           # rows before the science rows
         every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows

@@ -69,7 +69,7 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.fft as sfft
 
-from .base import (IntensityWFS, _accumulate_abs2_binned, _accumulate_windows, _accumulate_windows_rows,
+from .base import (IntensityWFS, _accumulate_abs2_binned, _accumulate_windows_rows,
                    pupil_field)
 
 
@@ -325,12 +325,13 @@ class PyramidWFS(IntensityWFS):
         g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
         return sfft.ifft(g[self._win_rows], axis=1, workers=1, overwrite_x=True)
 
-    def _windowed_fields_inplace(self, spectrum: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """:meth:`_windowed_fields` in the ``N x N`` focal buffer (returned): the row transforms
-        on the contiguous blocks of window rows in place, no gathered copy. Per row the same
-        transforms of the same numbers, so the same window fields (the other rows hold the
-        column transform only)."""
-        buf = self._focal_buf
+    def _windowed_fields_inplace(self, spectrum: np.ndarray, mask: np.ndarray,
+                                 buf: Optional[np.ndarray] = None) -> np.ndarray:
+        """:meth:`_windowed_fields` in an ``N x N`` buffer (returned; default the focal buffer):
+        the row transforms on the contiguous blocks of window rows in place, no gathered copy.
+        Per row the same transforms of the same numbers, so the same window fields (the other
+        rows hold the column transform only); the window rows start at ``_win_row_full``."""
+        buf = self._focal_buf if buf is None else buf
         np.multiply(spectrum, mask, out=buf)
         g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
         if g is not buf and not np.shares_memory(g, buf):     # an FFT that did not work in place
@@ -374,10 +375,8 @@ class PyramidWFS(IntensityWFS):
         S = Iv.sum()
         D = np.empty((self.n_signals, n_modes), dtype=np.float32)
         dimg = np.zeros(self.detector_shape, dtype=np.float64)
-        # the windowed propagation of _windowed_fields done in place in one N x N buffer: the
-        # row transforms on the (contiguous) blocks of window rows, no gathered copy; per row
-        # the same transforms of the same numbers, so the same D (tests/test_calibration.py)
-        blocks, row_full = self._win_blocks, self._win_row_full
+        # the windowed propagation in place in one N x N buffer (_windowed_fields_inplace): per
+        # row the same transforms of the same numbers, so the same D (tests/test_calibration.py)
         buf = np.empty((self.n_fft, self.n_fft), dtype=np.complex64)
         for i in range(n_modes):
             dimg[:] = 0.0
@@ -385,15 +384,8 @@ class PyramidWFS(IntensityWFS):
             for (k, scale, e0, E0s), masks in zip(ref_fields, self._masks):
                 dF = self._spectrum((1j * k * m * e0).astype(np.complex64))
                 for mask, E0 in zip(masks, E0s):
-                    np.multiply(dF, mask, out=buf)
-                    g = sfft.ifft(buf, axis=0, workers=1, overwrite_x=True)
-                    if g is not buf and not np.shares_memory(g, buf):   # an FFT that did not work in place
-                        buf[...] = g
-                    for a, b in blocks:
-                        h = sfft.ifft(buf[a:b], axis=1, workers=1, overwrite_x=True)
-                        if not np.shares_memory(h, buf):
-                            buf[a:b] = h
-                    _accumulate_windows_rows(E0, self._win_row0, buf, row_full, self._win_oy, self._win_ox,
+                    self._windowed_fields_inplace(dF, mask, buf)
+                    _accumulate_windows_rows(E0, self._win_row0, buf, self._win_row_full, self._win_oy, self._win_ox,
                                              self.n_subap, self.bin, 2.0 * scale, dimg)
             dIv = np.take(dimg.ravel(), self.valid_index)
             D[:, i] = self._norm * (dIv / S - Iv * (dIv.sum() / (S * S)))
