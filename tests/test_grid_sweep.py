@@ -77,6 +77,25 @@ def test_smoke_sweep_writes_a_store_that_reopens(client, fake_dir, tmp_path):
     assert sum(markers(fake_dir).values()) == 8 and ds.attrs["cube_dims"][-1] == "seed"
 
 
+def test_run_processes_do_not_inherit_the_nannys_malloc_trim_threshold(client):
+    # Dask's nanny gives its worker MALLOC_TRIM_THRESHOLD_=65536; inherited by the run process,
+    # every temporary array over 128 KiB got fresh pages (a paper frame 1.35x slower on a sweep's
+    # worker than in a plain simulate). The run processes start without it (grid/executor.py).
+    worker_env = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert set(worker_env.values()) == {"65536"}        # the premise: what the nanny sets
+    workers = sorted(worker_env)
+    for iso in ("forkserver", "spawn"):
+        futs = [client.submit(gexec.execute, gexec.Task("run", "ristretto_grid.grid.testing:allocation_page_faults",
+                                                         {}, run_id=f"{iso}-{i}", isolation=iso),
+                              pure=False, workers=[w]) for i, w in enumerate(workers)]
+        for r in client.gather(futs):
+            assert r.outcome == "returned", r.error
+            assert r.record["malloc_trim_threshold"] is None
+            assert r.record["faults_per_mib"] < 16, r.record    # inherited: 257 (every page of every MiB)
+    # the worker keeps its own setting
+    assert set(client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_")).values()) == {"65536"}
+
+
 def test_raising_and_diverging_runs_are_stored_and_the_sweep_goes_on(client, fake_dir, tmp_path):
     store = tmp_path / "f.zarr"
     # p90 raises; gain 2.0 diverges (fake); the rest is ok

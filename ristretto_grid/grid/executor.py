@@ -20,6 +20,14 @@ whatever the child does.  ``cluster.isolation``:
 Children die with their parent (``PR_SET_PDEATHSIG`` on Linux; the fork server exits when
 its worker dies), so killing a worker or the whole sweep leaves nothing running.
 
+The run processes start with the worker's environment less ``RUN_PROCESS_UNSET_ENV``: Dask's
+nanny gives its worker ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``),
+which keeps a worker's memory small but, by fixing glibc's thresholds, hands every temporary
+array over 128 KiB fresh pages from the kernel (a paper frame's ~1 MB focal planes: ~1.5 MB of
+page faults per frame). Runs inherited it until 2026-12: a paper frame on a sweep's worker took
+1.35x its time in a plain ``simulate`` (15.0 s against 11.1 s for the same 0.5 s of loop,
+``tests/test_grid_sweep.py::test_run_processes_do_not_inherit_the_nannys_malloc_trim_threshold``).
+
 A task is a :class:`Task` and comes back as a :class:`TaskResult` (dataclasses, picklable).
 Outcomes of a task (``TaskResult.outcome``): ``returned`` (a record; its own status may be
 ok/diverged/failed), ``raised`` (the runner raised: stored failed, not retried),
@@ -54,6 +62,7 @@ import threading
 import time
 import traceback
 import dataclasses
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional
@@ -63,6 +72,9 @@ from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
 MEMORY_POLL_S = 0.2        # how often a run's resident memory is sampled (when limited)
+#: worker environment variables that the run processes do not inherit (see the module docstring):
+#: a run process allocates with glibc's defaults, as a plain ``simulate`` does
+RUN_PROCESS_UNSET_ENV = ("MALLOC_TRIM_THRESHOLD_",)
 
 
 class ClusterStartError(RuntimeError):
@@ -276,6 +288,31 @@ def _release_fork_server() -> bool:
     return True
 
 
+_ENV_LOCK = threading.Lock()
+
+
+@contextmanager
+def _run_process_environ(**set_vars: str):
+    """``os.environ`` as a new run process (or the fork server) must see it at its start: less
+    ``RUN_PROCESS_UNSET_ENV``, plus ``set_vars``; restored on exit. The child copies the
+    environment when it starts, so the change lasts only while it starts (under a lock: a
+    worker may have several task threads)."""
+    with _ENV_LOCK:
+        keys = (*RUN_PROCESS_UNSET_ENV, *set_vars)
+        saved = {k: os.environ.get(k) for k in keys}
+        for k in RUN_PROCESS_UNSET_ENV:
+            os.environ.pop(k, None)
+        os.environ.update(set_vars)
+        try:
+            yield
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+
 def _allow_children() -> None:
     """Let this (possibly daemonic) process start children.
 
@@ -437,10 +474,9 @@ class _RunServer:
         _allow_children()
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_server_main, args=(child,), daemon=True, name="ristretto-run-server")
-        old = os.environ.get("PYTHONSAFEPATH")
-        os.environ["PYTHONSAFEPATH"] = "1"       # read by the fork server's interpreter only
         try:
-            self.proc.start()
+            with _run_process_environ(PYTHONSAFEPATH="1"):    # PYTHONSAFEPATH: read by the fork server's interpreter only
+                self.proc.start()
         except (EOFError, OSError) as exc:       # the fork server died while starting
             why = _import_error(list(preload))
             shadow = _shadowing_files()
@@ -451,10 +487,6 @@ class _RunServer:
                 msg += f"; the working directory {os.getcwd()} has {', '.join(shadow)}, named like a standard module"
             raise ServerStartError(msg) from exc
         finally:
-            if old is None:
-                os.environ.pop("PYTHONSAFEPATH", None)
-            else:
-                os.environ["PYTHONSAFEPATH"] = old
             child.close()
 
     def alive(self) -> bool:
@@ -513,7 +545,8 @@ def _run_in_child(task: Task) -> TaskResult:
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child_main, args=(task, send, os.getpid()), daemon=True,
                        name=f"run-{task.run_id}")
-    proc.start()
+    with _run_process_environ():
+        proc.start()
     send.close()
     try:
         result = _wait(recv, proc, task.timeout_s, task.memory_limit_bytes, str(task.memory_limit))

@@ -220,3 +220,22 @@ def probe_daemon_children(conn: Any) -> None:
     p.join(60)
     conn.send((refused, p.exitcode))
     conn.close()
+
+
+def allocation_page_faults(config: Dict[str, Any], progress: Optional[Any] = None) -> Dict[str, Any]:
+    """In a run process: the minor page faults per allocation of a fresh 1 MiB array (written,
+    then freed, 200 times, as a frame's temporaries are) and the process's
+    ``MALLOC_TRIM_THRESHOLD_`` (None: unset). glibc's defaults reuse the freed memory (a few
+    faults per allocation after the first); with the Dask nanny's ``MALLOC_TRIM_THRESHOLD_=65536``
+    every allocation is a new mapping: 256 faults per MiB."""
+    import resource
+
+    a = np.ones(2**17)            # the first allocation raises glibc's dynamic mmap threshold
+    del a
+    n = 200
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(n):
+        a = np.ones(2**17)        # 1 MiB, every page written
+        del a
+    f1 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    return {"faults_per_mib": (f1 - f0) / n, "malloc_trim_threshold": os.environ.get("MALLOC_TRIM_THRESHOLD_")}
