@@ -372,7 +372,9 @@ class ClusterConfig:
     dashboard_address: Optional[str] = None   # local: e.g. ":8787" (null: no dashboard)
     runner: str = "ristretto_grid.simulate:simulate"   # module:function(config dict) -> record
     prepare: str = "auto"                # auto: <runner module>:prepare_instrument if it exists | none | module:function
-    isolation: str = "forkserver"        # each run in a child process: forkserver | spawn | none (in the worker)
+    # each run in a child process: forkserver | spawn | none (in the worker, with the nanny's
+    # allocator setting: grid/executor.py)
+    isolation: str = "forkserver"
     max_attempts: int = 3                # tries of a run whose process died, then stored failed
     run_timeout_s: Optional[float] = None   # a run taking longer is killed and stored failed
     cache_dir: Optional[str] = None      # RISTRETTO_CACHE for the workers (null: the client's)

@@ -348,6 +348,27 @@ def test_shadowing_files_are_found(tmp_path):
     assert _shadowing_files(tmp_path) == ["inspect.py"]
 
 
+def test_progress_eta_weights_the_runs_by_their_expected_cost():
+    """The longest runs go first, so the ETA scales the elapsed time by the expected cost still
+    to run, not by the run count: after the costliest of the paper60 runs it must not say
+    59 x its time."""
+    from ristretto_grid.grid.expand import expand
+    from ristretto_grid.grid.sweeper import _ProgressLines, expected_cost, longest_first
+
+    order = longest_first(expand(["grid=paper60"]).points)
+    costs = {p.run_id: expected_cost(p) for p in order}
+    lines = _ProgressLines(len(order), lambda _m: None, costs=costs)
+    first = order[0]
+    lines.done, lines.cost_done = 1, costs[first.run_id]
+    total = sum(costs.values())
+    assert lines._eta_s(100.0) == pytest.approx(100.0 * (total - costs[first.run_id]) / costs[first.run_id])
+    assert lines._eta_s(100.0) < 0.5 * 100.0 * 59      # the count-based ETA
+    # without costs: by count
+    plain = _ProgressLines(4, lambda _m: None)
+    plain.done = 1
+    assert plain._eta_s(10.0) == pytest.approx(30.0)
+
+
 def test_sweep_submits_the_longest_runs_first():
     """Longest-processing-time-first order (grid/sweeper.py): 4 kHz before 2 kHz, stronger
     turbulence (seeing x airmass^0.6) first, equal costs in grid order."""

@@ -15,7 +15,8 @@ whatever the child does.  ``cluster.isolation``:
   worker's runs one after the other (what the runner caches in its process, e.g. a built
   instrument, carries over) and is replaced when it dies;
 * ``spawn``: a fresh interpreter per run (~1-3 s of imports per run);
-* ``none``: in the worker itself (debugging only: a GIL-holding run gets the worker killed).
+* ``none``: in the worker itself (debugging only: a GIL-holding run gets the worker killed,
+  and the run allocates with the nanny's ``MALLOC_TRIM_THRESHOLD_``, see below).
 
 Children die with their parent (``PR_SET_PDEATHSIG`` on Linux; the fork server exits when
 its worker dies), so killing a worker or the whole sweep leaves nothing running.

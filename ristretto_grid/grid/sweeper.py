@@ -319,7 +319,8 @@ class Sweep:
         inflight: Dict[Any, tuple] = {}
         prior = stored_attempts(store)      # starts by earlier sweeps (a killed client's included)
         bar = _bar(len(todo), store.path.name, progress)
-        lines = _ProgressLines(len(todo), log, self.heartbeat_s) if progress_lines else None
+        lines = (_ProgressLines(len(todo), log, self.heartbeat_s, costs={q.run_id: expected_cost(q) for q in todo})
+                 if progress_lines else None)
         batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
         batch_t0 = [0.0]
         write_s = [0.0]                # duration of the last write
@@ -529,12 +530,25 @@ def _duration(s: float) -> str:
 
 class _ProgressLines:
     """Progress for batch logs (no TTY): a line per finished run, and a line every
-    ``heartbeat_s`` while nothing finishes (calibration, long runs)."""
+    ``heartbeat_s`` while nothing finishes (calibration, long runs).
 
-    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0) -> None:
+    ETA: the elapsed time scaled by the :func:`expected_cost` still to run over that of the
+    finished runs (``costs``, by run id; without it, by run count). The longest runs go first, so
+    a count-based ETA said 7 h after the first paper run of a 50-minute grid."""
+
+    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0,
+                 costs: Optional[Dict[str, float]] = None) -> None:
         self.total, self.log, self.heartbeat_s = total, log, heartbeat_s
         self.t0 = self.last = time.monotonic()
         self.done = 0
+        self.costs = dict(costs or {})
+        self.cost_total = sum(self.costs.values())
+        self.cost_done = 0.0
+
+    def _eta_s(self, elapsed_s: float) -> float:
+        if self.costs and self.cost_done > 0:
+            return elapsed_s * max(self.cost_total - self.cost_done, 0.0) / self.cost_done
+        return elapsed_s / self.done * (self.total - self.done)
 
     def _counts(self, res: SweepResult, running: int, calibrating: int) -> str:
         c = res.counts
@@ -548,12 +562,13 @@ class _ProgressLines:
         el = time.monotonic() - self.t0
         parts.append(f"elapsed {_duration(el)}")
         if 0 < self.done < self.total:
-            parts.append(f"ETA {_duration(el / self.done * (self.total - self.done))}")
+            parts.append(f"ETA {_duration(self._eta_s(el))}")
         return ", ".join(parts)
 
     def finished(self, res: SweepResult, p: Point, status: str, wall_s: float, running: int,
                  calibrating: int) -> None:
         self.done += 1
+        self.cost_done += self.costs.get(p.run_id, 0.0)
         self.last = time.monotonic()
         wall = f" in {wall_s:.1f} s" if wall_s == wall_s else ""
         self.log(f"[{self.done}/{self.total}] {status} {p.label}{wall}; {self._counts(res, running, calibrating)}")
