@@ -351,22 +351,38 @@ def test_shadowing_files_are_found(tmp_path):
 def test_progress_eta_weights_the_runs_by_their_expected_cost():
     """The longest runs go first, so the ETA scales the elapsed time by the expected cost still
     to run, not by the run count: after the costliest of the paper60 runs it must not say
-    59 x its time."""
+    59 x its time. The progress lines and the bar read the same estimate."""
     from ristretto_grid.grid.expand import expand
-    from ristretto_grid.grid.sweeper import _ProgressLines, expected_cost, longest_first
+    from ristretto_grid.grid.sweeper import SweepResult, _CostEta, _postfix, _ProgressLines, expected_cost, longest_first
 
     order = longest_first(expand(["grid=paper60"]).points)
     costs = {p.run_id: expected_cost(p) for p in order}
-    lines = _ProgressLines(len(order), lambda _m: None, costs=costs)
-    first = order[0]
-    lines.done, lines.cost_done = 1, costs[first.run_id]
+    eta = _CostEta(len(order), costs)
+    assert eta.eta_s(100.0) is None                     # nothing finished yet
+    eta.finished(order[0].run_id)
     total = sum(costs.values())
-    assert lines._eta_s(100.0) == pytest.approx(100.0 * (total - costs[first.run_id]) / costs[first.run_id])
-    assert lines._eta_s(100.0) < 0.5 * 100.0 * 59      # the count-based ETA
-    # without costs: by count
-    plain = _ProgressLines(4, lambda _m: None)
-    plain.done = 1
-    assert plain._eta_s(10.0) == pytest.approx(30.0)
+    c0 = costs[order[0].run_id]
+    assert eta.eta_s(100.0) == pytest.approx(100.0 * (total - c0) / c0)
+    assert eta.eta_s(100.0) < 0.5 * 100.0 * 59          # the count-based ETA
+    # the progress lines show it
+    got = []
+    lines = _ProgressLines(len(order), got.append, eta=eta)
+    lines.finished(SweepResult(Path("x"), 60), order[0], "ok", 100.0, 2, 0)
+    assert got and "[1/60] ok" in got[0] and "ETA" in got[0]
+    # and the bar's postfix
+    class Bar:
+        def set_postfix(self, post, refresh=False):
+            self.post = post
+    bar = Bar()
+    _postfix(bar, SweepResult(Path("x"), 60), 2, 0, eta)
+    assert "ETA" in bar.post
+    # without costs: by count; after the last run: none
+    plain = _CostEta(4)
+    plain.finished("a")
+    assert plain.eta_s(10.0) == pytest.approx(30.0)
+    for r in "bcd":
+        plain.finished(r)
+    assert plain.eta_s(10.0) is None
 
 
 def test_sweep_submits_the_longest_runs_first():

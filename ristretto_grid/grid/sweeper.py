@@ -319,8 +319,8 @@ class Sweep:
         inflight: Dict[Any, tuple] = {}
         prior = stored_attempts(store)      # starts by earlier sweeps (a killed client's included)
         bar = _bar(len(todo), store.path.name, progress)
-        lines = (_ProgressLines(len(todo), log, self.heartbeat_s, costs={q.run_id: expected_cost(q) for q in todo})
-                 if progress_lines else None)
+        eta = _CostEta(len(todo), {q.run_id: expected_cost(q) for q in todo})
+        lines = _ProgressLines(len(todo), log, self.heartbeat_s, eta=eta) if progress_lines else None
         batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
         batch_t0 = [0.0]
         write_s = [0.0]                # duration of the last write
@@ -345,6 +345,7 @@ class Sweep:
                 raise StoreWriteError(store.path, exc, n_lost) from exc
             for (p, rec, meta), status in zip(batch, statuses):
                 res.stored += 1
+                eta.finished(p.run_id)
                 res.counts[status] = res.counts.get(status, 0) + 1
                 if status != rrec.STATUS_OK:
                     reason = str(rec["reason"].values) if "reason" in rec else ""
@@ -395,7 +396,7 @@ class Sweep:
                         note_attempt(store, index[p.run_id], prior[index[p.run_id]] + a)
                         f = ex.submit(self._task("run", c["runner"], p, a, run_env), key=_key("run", p.run_id, a))
                         inflight[f] = (p, a)
-                    _postfix(bar, res, len(inflight), len(prep_futs))
+                    _postfix(bar, res, len(inflight), len(prep_futs), eta)
                     if lines:
                         lines.tick(res, len(inflight), len(prep_futs))
                     futs = list(inflight) + list(prep_futs)
@@ -461,8 +462,8 @@ def expected_cost(p: Point) -> float:
     """Relative expected wall time of a run, for the submission order: its frames
     (``duration_s * xao.rate_hz``) times ``seeing * airmass**0.6`` (proportional to 1 / r0 on
     the line of sight: the strong-turbulence runs lose lock and re-acquire on the modulated
-    pyramid, ~6x the cost of a frame at paper; measured at paper, p90 / airmass 2 / 4 kHz took
-    456 s against 125-160 s for the other 4 kHz runs). Missing keys count 1."""
+    pyramid, ~6x the cost of a frame at paper; measured at paper on 2026-12-16, p90 / airmass 2 /
+    4 kHz took 409-512 s against 103-121 s for the other 4 kHz runs). Missing keys count 1."""
     c = p.config
     try:
         dur = c.get("duration_s") or c["fidelity"]["duration_s"]
@@ -528,31 +529,46 @@ def _duration(s: float) -> str:
     return f"{int(s // 3600)}h{int(s % 3600 // 60):02d}m"
 
 
-class _ProgressLines:
-    """Progress for batch logs (no TTY): a line per finished run, and a line every
-    ``heartbeat_s`` while nothing finishes (calibration, long runs).
+class _CostEta:
+    """ETA of a sweep: the elapsed time scaled by the :func:`expected_cost` still to run over that
+    of the finished runs (``costs``, by run id; without them, by run count). The longest runs go
+    first, so a count-based ETA said 7 h after the first paper run of a 53-minute grid."""
 
-    ETA: the elapsed time scaled by the :func:`expected_cost` still to run over that of the
-    finished runs (``costs``, by run id; without it, by run count). The longest runs go first, so
-    a count-based ETA said 7 h after the first paper run of a 50-minute grid."""
-
-    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0,
-                 costs: Optional[Dict[str, float]] = None) -> None:
-        self.total, self.log, self.heartbeat_s = total, log, heartbeat_s
-        self.t0 = self.last = time.monotonic()
+    def __init__(self, total: int, costs: Optional[Dict[str, float]] = None) -> None:
+        self.total = total
+        self.t0 = time.monotonic()
         self.done = 0
         self.costs = dict(costs or {})
         self.cost_total = sum(self.costs.values())
         self.cost_done = 0.0
 
-    def _eta_s(self, elapsed_s: float) -> float:
+    def finished(self, run_id: str) -> None:
+        self.done += 1
+        self.cost_done += self.costs.get(run_id, 0.0)
+
+    def eta_s(self, elapsed_s: Optional[float] = None) -> Optional[float]:
+        """Seconds still to go (None before the first run or after the last)."""
+        if not 0 < self.done < self.total:
+            return None
+        el = time.monotonic() - self.t0 if elapsed_s is None else elapsed_s
         if self.costs and self.cost_done > 0:
-            return elapsed_s * max(self.cost_total - self.cost_done, 0.0) / self.cost_done
-        return elapsed_s / self.done * (self.total - self.done)
+            return el * max(self.cost_total - self.cost_done, 0.0) / self.cost_done
+        return el / self.done * (self.total - self.done)
+
+
+class _ProgressLines:
+    """Progress for batch logs (no TTY): a line per finished run, and a line every
+    ``heartbeat_s`` while nothing finishes (calibration, long runs); the ETA is ``eta``'s."""
+
+    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0,
+                 eta: Optional[_CostEta] = None) -> None:
+        self.total, self.log, self.heartbeat_s = total, log, heartbeat_s
+        self.t0 = self.last = time.monotonic()
+        self.eta = eta if eta is not None else _CostEta(total)
 
     def _counts(self, res: SweepResult, running: int, calibrating: int) -> str:
         c = res.counts
-        parts = [f"{self.done}/{self.total} done", f"{c.get('ok', 0)} ok"]
+        parts = [f"{self.eta.done}/{self.total} done", f"{c.get('ok', 0)} ok"]
         for k in ("failed", "diverged"):
             if c.get(k):
                 parts.append(f"{c[k]} {k}")
@@ -561,17 +577,16 @@ class _ProgressLines:
             parts.append(f"{calibrating} calibrating")
         el = time.monotonic() - self.t0
         parts.append(f"elapsed {_duration(el)}")
-        if 0 < self.done < self.total:
-            parts.append(f"ETA {_duration(self._eta_s(el))}")
+        left = self.eta.eta_s()
+        if left is not None:
+            parts.append(f"ETA {_duration(left)}")
         return ", ".join(parts)
 
     def finished(self, res: SweepResult, p: Point, status: str, wall_s: float, running: int,
                  calibrating: int) -> None:
-        self.done += 1
-        self.cost_done += self.costs.get(p.run_id, 0.0)
         self.last = time.monotonic()
         wall = f" in {wall_s:.1f} s" if wall_s == wall_s else ""
-        self.log(f"[{self.done}/{self.total}] {status} {p.label}{wall}; {self._counts(res, running, calibrating)}")
+        self.log(f"[{self.eta.done}/{self.total}] {status} {p.label}{wall}; {self._counts(res, running, calibrating)}")
 
     def tick(self, res: SweepResult, running: int, calibrating: int) -> None:
         if time.monotonic() - self.last >= self.heartbeat_s:
@@ -596,16 +611,22 @@ def _bar(total: int, desc: str, enabled: bool):
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="run", dynamic_ncols=True)
+    # tqdm's own remaining time counts runs; the postfix carries the cost-weighted ETA (_CostEta)
+    return tqdm(total=total, desc=desc, unit="run", dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
 
-def _postfix(bar: Any, res: SweepResult, running: int, calibrating: int) -> None:
+def _postfix(bar: Any, res: SweepResult, running: int, calibrating: int,
+             eta: Optional[_CostEta] = None) -> None:
     post = {"ok": res.counts.get("ok", 0), "failed": res.counts.get("failed", 0),
             "diverged": res.counts.get("diverged", 0), "running": running}
     if calibrating:
         post["calibrating"] = calibrating
     if res.retries:
         post["retried"] = res.retries
+    left = eta.eta_s() if eta is not None else None
+    if left is not None:
+        post["ETA"] = _duration(left)
     bar.set_postfix(post, refresh=False)
 
 
