@@ -353,7 +353,8 @@ def test_progress_eta_weights_the_runs_by_their_expected_cost():
     to run, not by the run count: after the costliest of the paper60 runs it must not say
     59 x its time. The progress lines and the bar read the same estimate."""
     from ristretto_grid.grid.expand import expand
-    from ristretto_grid.grid.sweeper import SweepResult, _CostEta, _postfix, _ProgressLines, expected_cost, longest_first
+    from ristretto_grid.grid.sweeper import (SweepResult, _CostEta, _postfix, _ProgressLines, expected_cost,
+                                             longest_first)
 
     order = longest_first(expand(["grid=paper60"]).points)
     costs = {p.run_id: expected_cost(p) for p in order}

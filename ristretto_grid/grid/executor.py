@@ -476,7 +476,8 @@ class _RunServer:
         self.conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_server_main, args=(child,), daemon=True, name="ristretto-run-server")
         try:
-            with _run_process_environ(PYTHONSAFEPATH="1"):    # PYTHONSAFEPATH: read by the fork server's interpreter only
+            # PYTHONSAFEPATH: read by the fork server's interpreter only
+            with _run_process_environ(PYTHONSAFEPATH="1"):
                 self.proc.start()
         except (EOFError, OSError) as exc:       # the fork server died while starting
             why = _import_error(list(preload))
