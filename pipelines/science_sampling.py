@@ -20,31 +20,30 @@ import sys
 import numpy as np
 
 from ristretto_grid.config import as_structured, compose
-from ristretto_grid.control import accumulators as acc
+from ristretto_grid.control.accumulators import CouplingAccumulator
 from ristretto_grid.control.loop import Loop
 from ristretto_grid.instrument import Instrument
 from ristretto_grid.simulate import _threads_one
 
 
 def record_couplings(duration_s: float, overrides: list) -> tuple:
-    """Frame indices and instantaneous outer-fiber star couplings (n_frames, n_wavelengths)."""
+    """Frame indices and instantaneous outer-fiber star couplings (n_frames, n_wavelengths):
+    a loop observer couples every averaged frame with its own :class:`CouplingAccumulator`."""
     cfg = as_structured(compose(list(overrides) + ["fidelity.science_sample_s=0"]))
     rows = []
-    orig = acc.CouplingAccumulator.add
+    with _threads_one():
+        inst = Instrument.build(cfg)
+        loop = Loop.from_config(inst, cfg, duration_s)
+        one = CouplingAccumulator(inst, 1)
 
-    def add(self, f):
-        n0, s0 = self.n, self.star.copy()
-        orig(self, f)
-        if self.n > n0:
-            rows.append((f.k, (self.star - s0)[1:].mean(axis=0)))
+        def observe(f) -> None:
+            s0 = one.star.copy()
+            one.add(f)
+            if f.averaging:
+                rows.append((f.k, (one.star - s0)[1:].mean(axis=0)))
 
-    acc.CouplingAccumulator.add = add
-    try:
-        with _threads_one():
-            inst = Instrument.build(cfg)
-            Loop.from_config(inst, cfg, duration_s).run()
-    finally:
-        acc.CouplingAccumulator.add = orig
+        loop.observers.append(observe)
+        loop.run()
     return np.array([k for k, _ in rows]), np.array([v for _, v in rows]), float(cfg.xao.rate_hz)
 
 

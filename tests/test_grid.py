@@ -367,7 +367,7 @@ def test_progress_eta_weights_the_runs_by_their_expected_cost():
     assert eta.eta_s(100.0) < 0.5 * 100.0 * 59          # the count-based ETA
     # the progress lines show it
     got = []
-    lines = _ProgressLines(len(order), got.append, eta=eta)
+    lines = _ProgressLines(eta, got.append)
     lines.finished(SweepResult(Path("x"), 60), order[0], "ok", 100.0, 2, 0)
     assert got and "[1/60] ok" in got[0] and "ETA" in got[0]
     # and the bar's postfix

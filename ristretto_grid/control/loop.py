@@ -25,8 +25,8 @@ One time step is one loop frame at ``xao.rate_hz``. In frame k:
    the couplings and the Strehl are sampled every :func:`science_stride` frames (at most
    ``round(science_sample_s * rate_hz)``, coprime with the LODM offload period so that every
    phase of the offload cycle is sampled alike; the PSF every 2.5 ms as always); the sensors,
-   the loop and its R-WFS statistics are the same frame by frame (the science rows of the other frames are stale,
-   ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
+   the loop and its R-WFS statistics are the same frame by frame (the science rows of the
+   other frames are stale, ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
    has its science rows.
 
 Every 1/offload_rate_hz the HODM's first ``offload_modes`` KL modes are offloaded to the LODM

@@ -320,7 +320,7 @@ class Sweep:
         prior = stored_attempts(store)      # starts by earlier sweeps (a killed client's included)
         bar = _bar(len(todo), store.path.name, progress)
         eta = _CostEta(len(todo), {q.run_id: expected_cost(q) for q in todo})
-        lines = _ProgressLines(len(todo), log, self.heartbeat_s, eta=eta) if progress_lines else None
+        lines = _ProgressLines(eta, log, self.heartbeat_s) if progress_lines else None
         batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
         batch_t0 = [0.0]
         write_s = [0.0]                # duration of the last write
@@ -558,13 +558,12 @@ class _CostEta:
 
 class _ProgressLines:
     """Progress for batch logs (no TTY): a line per finished run, and a line every
-    ``heartbeat_s`` while nothing finishes (calibration, long runs); the ETA is ``eta``'s."""
+    ``heartbeat_s`` while nothing finishes (calibration, long runs); the counts, the elapsed time
+    and the ETA are ``eta``'s (the sweep tells it of each finished run)."""
 
-    def __init__(self, total: int, log: Callable[[str], None], heartbeat_s: float = 60.0,
-                 eta: Optional[_CostEta] = None) -> None:
-        self.total, self.log, self.heartbeat_s = total, log, heartbeat_s
-        self.t0 = self.last = time.monotonic()
-        self.eta = eta if eta is not None else _CostEta(total)
+    def __init__(self, eta: _CostEta, log: Callable[[str], None], heartbeat_s: float = 60.0) -> None:
+        self.eta, self.total, self.log, self.heartbeat_s = eta, eta.total, log, heartbeat_s
+        self.last = time.monotonic()
 
     def _counts(self, res: SweepResult, running: int, calibrating: int) -> str:
         c = res.counts
@@ -575,9 +574,9 @@ class _ProgressLines:
         parts.append(f"{running} running")
         if calibrating:
             parts.append(f"{calibrating} calibrating")
-        el = time.monotonic() - self.t0
+        el = time.monotonic() - self.eta.t0
         parts.append(f"elapsed {_duration(el)}")
-        left = self.eta.eta_s()
+        left = self.eta.eta_s(el)
         if left is not None:
             parts.append(f"ETA {_duration(left)}")
         return ", ".join(parts)
