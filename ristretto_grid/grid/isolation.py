@@ -1,4 +1,4 @@
-"""Executing runs on Dask distributed, one run per worker at a time, each in a child process.
+"""Running each task in a child process of its Dask worker (``cluster.isolation``).
 
 Heartbeats by construction
 --------------------------
@@ -24,10 +24,8 @@ its worker dies), so killing a worker or the whole sweep leaves nothing running.
 The run processes start with the worker's environment less ``RUN_PROCESS_UNSET_ENV``: Dask's
 nanny gives its worker ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``),
 which keeps a worker's memory small but, by fixing glibc's thresholds, hands every temporary
-array over 128 KiB fresh pages from the kernel (a paper frame's ~1 MB focal planes: ~1.5 MB of
-page faults per frame). Runs inherited it until 2026-12: a paper frame on a sweep's worker took
-1.35x its time in a plain ``simulate`` (15.0 s against 11.1 s for the same 0.5 s of loop,
-``tests/test_grid_sweep.py::test_run_processes_do_not_inherit_the_nannys_malloc_trim_threshold``).
+array over 128 KiB fresh pages from the kernel. A run process allocates with glibc's defaults,
+as a plain ``simulate`` does (the measurement: ``docs/findings/executor.md``).
 
 A task is a :class:`Task` and comes back as a :class:`TaskResult` (dataclasses, picklable).
 Outcomes of a task (``TaskResult.outcome``): ``returned`` (a record; its own status may be
@@ -40,35 +38,38 @@ with the reason "memory limit ...", not retried; the worker lives on and takes t
 Memory limit
 ------------
 ``cluster.memory_limit`` bounds the resident memory (RSS) of each run's process (with its
-children, re-listed every 5 s), where the simulation lives, not that of the Dask worker (which Dask's own memory
-monitor watches and which stays ~100 MB).  The worker thread that waits for the run samples
-it every ``MEMORY_POLL_S`` and kills the run process when it is over, so a run can exceed
-the limit by what it allocates in that time.  Values: ``auto`` (the Dask worker's own memory
-limit: ``dask worker --memory-limit``, by default the host's memory divided by its workers;
-``cluster.slurm.memory`` for SLURM jobs), a size (``2GB``, ``1500MiB``, bytes), a fraction
-of the host's memory (``0.25``), or ``none``.  It does not apply with ``isolation=none``.
+children, re-listed every 5 s), where the simulation lives, not that of the Dask worker (which
+Dask's own memory monitor watches and which stays ~100 MB).  The worker thread that waits for
+the run samples it every ``MEMORY_POLL_S`` and kills the run process when it is over, so a run
+can exceed the limit by what it allocates in that time.  Values: ``auto`` (the Dask worker's own
+memory limit: ``dask worker --memory-limit``, by default the host's memory divided by its
+workers; ``cluster.slurm.memory`` for SLURM jobs), a size (``2GB``, ``1500MiB``, bytes), a
+fraction of the host's memory (``0.25``), or ``none``.  It does not apply with ``isolation=none``.
 
-Clusters (``cluster.kind``): ``local`` (an embedded LocalCluster with one single-threaded
-worker process per core), ``address`` (join a running scheduler), ``slurm``
-(dask-jobqueue SLURMCluster, one single-threaded worker per job).
+The fork server preloads this module (through ``grid.executor``), so Dask and psutil are
+imported only inside the worker-side functions that use them, never by a run process.
 """
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 import importlib
 import logging
 import multiprocessing as mp
 import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 import traceback
-import dataclasses
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from multiprocessing import forkserver, util
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional
 
-from ..config import ConfigError
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
@@ -76,11 +77,6 @@ MEMORY_POLL_S = 0.2        # how often a run's resident memory is sampled (when 
 #: worker environment variables that the run processes do not inherit (see the module docstring):
 #: a run process allocates with glibc's defaults, as a plain ``simulate`` does
 RUN_PROCESS_UNSET_ENV = ("MALLOC_TRIM_THRESHOLD_",)
-
-
-class ClusterStartError(RuntimeError):
-    """The cluster never gave the sweep a worker (no ``sbatch``, jobs refused or never
-    started within ``cluster.slurm.wait_s``, scheduler unreachable): the CLI exits 4."""
 
 log = logging.getLogger(__name__)
 
@@ -143,17 +139,6 @@ def function_exists(path: str) -> bool:
         return False
 
 
-def resolve_prepare(cluster: Mapping[str, Any]) -> Optional[str]:
-    """Dotted path of the calibration pre-warm function, or None."""
-    prep = cluster.get("prepare") or "none"
-    if prep == "none":
-        return None
-    if prep == "auto":
-        cand = cluster["runner"].split(":", 1)[0] + ":prepare_instrument"
-        return cand if function_exists(cand) else None
-    return prep
-
-
 def task_env(cluster: Mapping[str, Any]) -> Dict[str, str]:
     """Environment a run needs on the worker: every RISTRETTO_* variable of the client,
     with RISTRETTO_CACHE set so that all workers share one calibration cache."""
@@ -166,7 +151,7 @@ def task_env(cluster: Mapping[str, Any]) -> Dict[str, str]:
 
 
 def _total_memory() -> int:
-    import psutil
+    import psutil   # local: worker side only (module docstring)
 
     return int(psutil.virtual_memory().total)
 
@@ -188,7 +173,7 @@ def parse_memory_limit(value: Any, worker_limit: Optional[int] = None) -> Option
         try:
             value = float(v)
         except ValueError:
-            from dask.utils import parse_bytes
+            from dask.utils import parse_bytes   # local: Dask stays out of the fork server
 
             n = int(parse_bytes(value))
             if n <= 0:
@@ -206,7 +191,7 @@ def parse_memory_limit(value: Any, worker_limit: Optional[int] = None) -> Option
 
 def _worker_memory_limit() -> Optional[int]:
     try:
-        from distributed import get_worker
+        from distributed import get_worker   # local: Dask stays out of the fork server
 
         w = get_worker()
         lim = getattr(getattr(w, "memory_manager", None), "memory_limit", None)
@@ -217,7 +202,7 @@ def _worker_memory_limit() -> Optional[int]:
 
 def _children(pid: int) -> List[Any]:
     """The descendants of a process (psutil scans every process: done every few seconds only)."""
-    import psutil
+    import psutil   # local: worker side only (module docstring)
 
     try:
         return psutil.Process(pid).children(recursive=True)
@@ -227,7 +212,7 @@ def _children(pid: int) -> List[Any]:
 
 def _tree_rss(pid: int, children: Optional[List[Any]] = None) -> int:
     """Resident bytes of a process and of ``children`` (0 if it is gone)."""
-    import psutil
+    import psutil   # local: worker side only (module docstring)
 
     try:
         procs = [psutil.Process(pid)] + list(children or [])
@@ -249,9 +234,6 @@ def _fmt_mb(n: float) -> str:
 def _die_with_parent() -> None:
     """Linux: get SIGKILL when the parent dies (so orphaned runs never linger)."""
     try:
-        import ctypes
-        import signal
-
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
     except (OSError, AttributeError) as exc:   # pragma: no cover - not Linux
@@ -270,8 +252,6 @@ def _release_fork_server() -> bool:
     pins it. Returns whether the pipe was closed (False: not a forkserver child, or another
     Python whose internals differ; logged, and the child then ends with the fork server).
     """
-    from multiprocessing import forkserver
-
     fs = getattr(forkserver, "_forkserver", None)
     if fs is None or not hasattr(fs, "_forkserver_alive_fd"):   # pragma: no cover - other Pythons
         log.warning("multiprocessing.forkserver has no _forkserver_alive_fd in this Python: "
@@ -422,10 +402,6 @@ def _import_error(preload: List[str]) -> str:
     """Why the fork server could not start: its preload imported in a fresh interpreter
     (same flags, working directory and ``sys.path`` as the fork server), the last line of its
     error; "" if it imports."""
-    import subprocess
-    import sys
-    from multiprocessing import util
-
     code = "".join(f"import {m}\n" for m in preload) or "pass\n"
     env = dict(os.environ, PYTHONSAFEPATH="1", PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
     try:
@@ -443,8 +419,6 @@ def _shadowing_files(directory: Optional[Path] = None) -> List[str]:
     """``*.py`` files or packages of ``directory`` (default: the working directory) named like a
     standard-library module (``inspect.py``): imported instead of it by a process that has the
     directory on its path."""
-    import sys
-
     d = Path(directory or os.getcwd())
     names = getattr(sys, "stdlib_module_names", ())
     try:
@@ -464,9 +438,9 @@ class _RunServer:
     built instrument) from one run to the next. Its parent is the fork server, which exits
     when this worker dies, and the child then gets SIGKILL (PR_SET_PDEATHSIG).
 
-    The fork server is started with ``PYTHONSAFEPATH=1`` (its ``python -c`` would otherwise
-    put the working directory first on its path, and a user's ``inspect.py`` there broke
-    every run with "EOFError: unexpected EOF").
+    The fork server is started with ``PYTHONSAFEPATH=1``: its ``python -c`` would otherwise
+    put the working directory first on its path, where a file named like a standard module
+    (a user's ``inspect.py``) shadows that module and the fork server dies at its start.
     """
 
     def __init__(self, preload: List[str]) -> None:
@@ -562,7 +536,7 @@ def _run_in_child(task: Task) -> TaskResult:
 
 
 def _worker_address() -> str:
-    from distributed import get_worker
+    from distributed import get_worker   # local: Dask stays out of the fork server
 
     try:
         return get_worker().address
@@ -591,350 +565,3 @@ def execute(task: Task) -> TaskResult:
     return replace(result, host=socket.gethostname(), worker=worker, start_time=start_iso, end_time=now_iso(),
                    wall_s=time.time() - t0, kind=task.kind, run_id=task.run_id, attempt=task.attempt)
 
-
-# --------------------------------------------------------------------------- clusters
-def check_cluster(cluster: Mapping[str, Any]) -> None:
-    """ConfigError for a cluster configuration that cannot work (before anything starts)."""
-    kind = cluster.get("kind")
-    if kind not in ("local", "address", "slurm"):
-        raise ConfigError(f"cluster.kind={kind!r}: one of local, address, slurm")
-    if kind == "address" and not cluster.get("address"):
-        raise ConfigError("cluster=address needs cluster.address=tcp://HOST:PORT")
-    if cluster.get("isolation") not in ("forkserver", "spawn", "none"):
-        raise ConfigError(f"cluster.isolation={cluster.get('isolation')!r}: one of forkserver, spawn, none")
-    if cluster.get("n_workers") is not None and int(cluster["n_workers"]) < 1:
-        raise ConfigError("cluster.n_workers must be >= 1 (or null: one per core)")
-    if int(cluster.get("max_attempts", 1)) < 1:
-        raise ConfigError("cluster.max_attempts must be >= 1")
-    if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
-        raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
-    wait_s = (cluster.get("slurm") or {}).get("wait_s")
-    if kind == "slurm" and wait_s is not None and float(wait_s) <= 0:
-        raise ConfigError("cluster.slurm.wait_s must be > 0 s")
-    try:
-        parse_memory_limit(cluster.get("memory_limit"))
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"cluster.memory_limit={cluster.get('memory_limit')!r}: a size (2GB, 512MiB), a "
-                          f"fraction of the host's memory (0.25), auto or none ({exc})") from None
-    if ":" not in str(cluster.get("runner", "")):
-        raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
-
-
-class _SigintHeld:
-    """Hold Ctrl-C while the cluster starts its processes (main thread only).
-
-    SIGINT is blocked (not lost: it stays pending) while the worker processes are spawned, so
-    that they inherit the blocked mask: a Ctrl-C (sent by the terminal to the whole process
-    group) then reaches only this client, which stops the sweep and closes the cluster, instead
-    of every worker and run printing its own KeyboardInterrupt traceback. A Ctrl-C pressed
-    meanwhile is raised as KeyboardInterrupt once the cluster is up (``interrupted``)."""
-
-    def __enter__(self) -> "_SigintHeld":
-        import signal
-
-        self.active = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
-        self.interrupted = False
-        if self.active:
-            # multiprocessing's resource tracker, when it starts, unblocks SIGINT in the thread
-            # that starts it (the cluster's event loop): start it now, before blocking
-            from multiprocessing import resource_tracker
-
-            resource_tracker.ensure_running()
-            self._old_handler = signal.signal(signal.SIGINT, self._note)
-            self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        return self
-
-    def _note(self, signum: int, frame: Any) -> None:
-        self.interrupted = True
-
-    def __exit__(self, *exc: Any) -> None:
-        import signal
-
-        if self.active:
-            signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)   # a pending SIGINT -> _note
-            signal.signal(signal.SIGINT, self._old_handler)
-
-
-class SigintDeferred:
-    """Turn a Ctrl-C into a flag while the client waits on its futures (main thread only).
-
-    A KeyboardInterrupt raised inside distributed's ``Client.sync`` (``wait``, ``result``) races
-    its event loop, which then logs a traceback of its own (a NameError in ``sync.cancel``,
-    distributed 2024-2025). So the first Ctrl-C only sets :attr:`requested`; the sweep loop, which
-    never blocks more than about a second, sees it between two waits and stops cleanly. A second
-    Ctrl-C raises KeyboardInterrupt at once (the user insists)."""
-
-    def __enter__(self) -> "SigintDeferred":
-        import signal
-
-        self.requested = False
-        self.active = threading.current_thread() is threading.main_thread()
-        if self.active:
-            self._old = signal.signal(signal.SIGINT, self._note)
-        return self
-
-    def _note(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def check(self) -> None:
-        """Raise KeyboardInterrupt here, outside any Dask call, if Ctrl-C was pressed."""
-        if self.requested:
-            raise KeyboardInterrupt
-
-    def __exit__(self, *exc: Any) -> None:
-        import signal
-
-        if self.active:
-            signal.signal(signal.SIGINT, self._old)
-
-
-def local_cluster(cluster: Mapping[str, Any]):
-    """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
-    is held: see :class:`_SigintHeld`)."""
-    import dask
-    from distributed import LocalCluster
-
-    n = int(cluster.get("n_workers") or os.cpu_count() or 1)
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
-                          "distributed.worker.daemon": False}):
-        with _SigintHeld() as held:
-            lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                              memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
-                              dashboard_address=cluster.get("dashboard_address") or ":0",
-                              silence_logs=logging.ERROR)
-    if held.interrupted:
-        lc.close(timeout=20)
-        raise KeyboardInterrupt
-    return lc
-
-
-def dashboard_line(client: Any) -> str:
-    """Where the Dask dashboard of ``client``'s cluster is, or why there is none."""
-    import importlib.util
-
-    try:
-        services = client.scheduler_info().get("services", {})
-    except (OSError, TimeoutError) as exc:
-        return f"Dask dashboard: unknown ({type(exc).__name__}: {exc})"
-    bokeh = importlib.util.find_spec("bokeh") is not None
-    if "dashboard" in services:
-        need = "" if bokeh else " (its plots need bokeh: pip install 'bokeh>=3.1', or pip install -e '.[dashboard]')"
-        return f"Dask dashboard: {client.dashboard_link}{need}"
-    if not bokeh:
-        return ("Dask dashboard: not available (it needs bokeh: pip install 'bokeh>=3.1', or "
-                "pip install -e '.[dashboard]'; a fixed port with cluster.dashboard_address=:8787)")
-    return "Dask dashboard: off on this cluster"
-
-
-def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] = None):
-    """A dask-jobqueue SLURMCluster from ``cluster.slurm``: one worker per job (with
-    ``cluster.slurm.cores`` threads; the sweep still gives each worker one run at a time).
-
-    The scheduler starts locally; nothing is submitted until ``.scale()``.
-    """
-    from dask_jobqueue import SLURMCluster
-
-    s = dict(cluster.get("slurm") or {})
-    prologue = list(s.get("job_script_prologue") or [])
-    for k, v in sorted((env or {}).items()):
-        prologue.append(f"export {k}={_shell_quote(v)}")
-    kwargs: Dict[str, Any] = dict(
-        cores=int(s.get("cores") or 1), processes=1, memory=s.get("memory") or "8GB",
-        walltime=s.get("walltime"), queue=s.get("queue"), account=s.get("account"),
-        job_extra_directives=list(s.get("job_extra_directives") or []),
-        job_script_prologue=prologue,
-        local_directory=s.get("local_directory"), log_directory=s.get("log_directory"),
-        interface=s.get("interface"),
-    )
-    if s.get("python"):
-        kwargs["python"] = s["python"]
-    kwargs = {k: v for k, v in kwargs.items() if v is not None}
-    return SLURMCluster(**kwargs)
-
-
-class _SubmitErrors(logging.Filter):
-    """Catches what dask-jobqueue logs when a job submission fails.
-
-    ``SpecCluster`` submits jobs in background tasks: a failing ``sbatch`` is logged (by
-    tornado, and again by asyncio as "Task exception was never retrieved") with its
-    traceback, once per attempt, for ever.  Installed on those loggers, this keeps the
-    errors (for one clear message) and drops the records after the first of each kind."""
-
-    LOGGERS = ("tornado.application", "asyncio", "distributed.deploy.spec")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.errors: List[str] = []
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        try:
-            text = record.getMessage()
-        except Exception:
-            return True
-        if "_correct_state" not in text and "sbatch" not in text:
-            return True
-        exc = record.exc_info[1] if record.exc_info else None
-        self.errors.append(_submit_error_text(exc) if exc is not None else text.splitlines()[0])
-        return False
-
-    def install(self) -> "_SubmitErrors":
-        for name in self.LOGGERS:
-            logging.getLogger(name).addFilter(self)
-        return self
-
-    def remove(self) -> None:
-        for name in self.LOGGERS:
-            logging.getLogger(name).removeFilter(self)
-
-
-def _submit_error_text(exc: BaseException) -> str:
-    """The useful part of a dask-jobqueue submission error: the command's stderr."""
-    text = str(exc)
-    if "stderr:" in text:
-        err = text.split("stderr:", 1)[1].strip()
-        cmd = text.split("Command:", 1)[1].split("stdout:", 1)[0].strip() if "Command:" in text else ""
-        return f"{err or '(no stderr)'} (exit status of `{cmd.split(' ')[0] or 'sbatch'}` non-zero)"
-    return f"{type(exc).__name__}: {text}"
-
-
-def _squeue_states(job_ids: List[str]) -> str:
-    import subprocess
-
-    if not job_ids:
-        return ""
-    try:
-        r = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T %r"], capture_output=True,
-                           text=True, timeout=10)
-        lines = [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]
-        return "; ".join(lines) if lines else "squeue lists none of them (finished or failed: see their logs)"
-    except Exception as exc:
-        return f"squeue failed: {exc}"
-
-
-def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
-    """Submit ``cluster.n_workers`` SLURM jobs and wait until one worker has joined.
-
-    ClusterStartError, with one message, when ``sbatch`` is missing or refuses the jobs, or
-    when no worker joined within ``cluster.slurm.wait_s`` (the jobs are then cancelled).
-    Returns ``(cluster, client, catcher)``."""
-    import shutil
-
-    from distributed import Client
-
-    s = dict(cfg.get("slurm") or {})
-    wait_s = float(s.get("wait_s") or 900)
-    if shutil.which("sbatch") is None:
-        raise ClusterStartError("cluster=slurm: `sbatch` is not on PATH: no SLURM here (run the sweep on "
-                                "a login node of the cluster, or use cluster=local or cluster=address)")
-    catcher = _SubmitErrors().install()
-    cluster = client = None
-    try:
-        cluster = slurm_cluster(cfg, task_env(cfg))
-        n = int(cfg.get("n_workers") or 1)
-        cluster.scale(jobs=n)
-        client = Client(cluster)
-        t0 = time.monotonic()
-        while True:
-            if client.nthreads():
-                if catcher.errors:
-                    log(f"cluster=slurm: some worker jobs could not be submitted: {catcher.errors[0]}")
-                return cluster, client, catcher
-            if catcher.errors:
-                raise ClusterStartError(f"cluster=slurm: the batch system refused the worker jobs: "
-                                        f"{catcher.errors[0]}")
-            if time.monotonic() - t0 > wait_s:
-                ids = [str(j.job_id) for j in cluster.workers.values() if getattr(j, "job_id", None)]
-                raise ClusterStartError(
-                    f"cluster=slurm: no worker joined within cluster.slurm.wait_s={wait_s:g} s "
-                    f"({len(ids)} of {n} jobs submitted{': ' + ', '.join(ids) if ids else ''}; "
-                    f"{_squeue_states(ids) or 'none queued'}); they were cancelled. Raise "
-                    "cluster.slurm.wait_s for a busy queue, or check cluster.slurm (queue, account, "
-                    "memory, walltime) and the job logs (cluster.slurm.log_directory)")
-            time.sleep(0.5)
-    except BaseException:
-        for obj in (client, cluster):
-            try:
-                if obj is not None:
-                    obj.close(timeout=20)
-            except Exception:
-                pass
-        catcher.remove()
-        raise
-
-
-def _shell_quote(v: str) -> str:
-    import shlex
-
-    return shlex.quote(str(v))
-
-
-class Executor:
-    """A Dask client for a sweep (context manager): starts/joins the cluster, submits tasks."""
-
-    def __init__(self, cluster: Mapping[str, Any], client: Any = None,
-                 log: Optional[Callable[[str], None]] = None) -> None:
-        self.cfg = dict(cluster)
-        self.client = client
-        self.cluster = None
-        self._own_client = client is None
-        self.log = log or (lambda s: None)
-        self._slots = 1
-        self._slots_t = 0.0
-        self._catcher: Optional[_SubmitErrors] = None
-
-    def __enter__(self) -> "Executor":
-        from distributed import Client
-
-        if self.client is None:
-            kind = self.cfg["kind"]
-            if kind == "local":
-                self.cluster = local_cluster(self.cfg)
-                self.client = Client(self.cluster)
-            elif kind == "address":
-                try:
-                    self.client = Client(self.cfg["address"], timeout="30s")
-                except OSError as exc:
-                    raise ClusterStartError(f"cluster=address: cannot reach the scheduler at "
-                                            f"{self.cfg['address']} ({exc})") from None
-            else:
-                self.cluster, self.client, self._catcher = start_slurm(self.cfg, self.log)
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    def dashboard_line(self) -> str:
-        return dashboard_line(self.client)
-
-    def close(self) -> None:
-        if self._own_client and self.client is not None:
-            try:
-                self.client.close(timeout=10)
-            except Exception as exc:   # shutting down: what is stored is stored
-                log.warning("closing the Dask client: %s: %s", type(exc).__name__, exc)
-            self.client = None
-        if self.cluster is not None:
-            try:
-                self.cluster.close(timeout=20)
-            except Exception as exc:
-                log.warning("closing the Dask cluster: %s: %s", type(exc).__name__, exc)
-            self.cluster = None
-        if self._catcher is not None:
-            self._catcher.remove()
-            self._catcher = None
-
-    def slots(self) -> int:
-        """Runs that may be in flight: one per worker (re-read every 2 s)."""
-        now = time.monotonic()
-        if now - self._slots_t > 2.0:
-            try:
-                self._slots = max(1, len(self.client.nthreads()))
-            except (OSError, TimeoutError) as exc:   # scheduler briefly unreachable: keep the last count
-                log.debug("reading the workers of the cluster: %s", exc)
-            self._slots_t = now
-        return self._slots
-
-    def submit(self, task: Task, key: str):
-        return self.client.submit(execute, task, key=key, pure=False, retries=0)

@@ -1,0 +1,293 @@
+"""Starting the Dask cluster of a sweep, and Ctrl-C while it starts and runs.
+
+``cluster.kind``: ``local`` (an embedded LocalCluster with one single-threaded worker process
+per core), ``address`` (join a running scheduler: :class:`~.executor.Executor`), ``slurm``
+(dask-jobqueue SLURMCluster, one single-threaded worker per job). :func:`check_cluster`
+refuses a configuration that cannot work before anything starts; a cluster that never gives
+the sweep a worker raises :class:`ClusterStartError` (the CLI exits 4).
+
+Dask is imported inside the functions that start a cluster: the fork server of the run
+processes preloads ``grid.executor`` (which imports this module) and needs no Dask.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from multiprocessing import resource_tracker
+from typing import Any, Callable, Dict, List, Mapping, Optional
+
+from ..config import ConfigError
+from .isolation import parse_memory_limit, task_env
+
+log = logging.getLogger(__name__)
+
+
+class ClusterStartError(RuntimeError):
+    """The cluster never gave the sweep a worker (no ``sbatch``, jobs refused or never
+    started within ``cluster.slurm.wait_s``, scheduler unreachable): the CLI exits 4."""
+
+
+def check_cluster(cluster: Mapping[str, Any]) -> None:
+    """ConfigError for a cluster configuration that cannot work (before anything starts)."""
+    kind = cluster.get("kind")
+    if kind not in ("local", "address", "slurm"):
+        raise ConfigError(f"cluster.kind={kind!r}: one of local, address, slurm")
+    if kind == "address" and not cluster.get("address"):
+        raise ConfigError("cluster=address needs cluster.address=tcp://HOST:PORT")
+    if cluster.get("isolation") not in ("forkserver", "spawn", "none"):
+        raise ConfigError(f"cluster.isolation={cluster.get('isolation')!r}: one of forkserver, spawn, none")
+    if cluster.get("n_workers") is not None and int(cluster["n_workers"]) < 1:
+        raise ConfigError("cluster.n_workers must be >= 1 (or null: one per core)")
+    if int(cluster.get("max_attempts", 1)) < 1:
+        raise ConfigError("cluster.max_attempts must be >= 1")
+    if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
+        raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
+    wait_s = (cluster.get("slurm") or {}).get("wait_s")
+    if kind == "slurm" and wait_s is not None and float(wait_s) <= 0:
+        raise ConfigError("cluster.slurm.wait_s must be > 0 s")
+    try:
+        parse_memory_limit(cluster.get("memory_limit"))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"cluster.memory_limit={cluster.get('memory_limit')!r}: a size (2GB, 512MiB), a "
+                          f"fraction of the host's memory (0.25), auto or none ({exc})") from None
+    if ":" not in str(cluster.get("runner", "")):
+        raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
+
+
+class _SigintHeld:
+    """Hold Ctrl-C while the cluster starts its processes (main thread only).
+
+    SIGINT is blocked (not lost: it stays pending) while the worker processes are spawned, so
+    that they inherit the blocked mask: a Ctrl-C (sent by the terminal to the whole process
+    group) then reaches only this client, which stops the sweep and closes the cluster, instead
+    of every worker and run printing its own KeyboardInterrupt traceback. A Ctrl-C pressed
+    meanwhile is raised as KeyboardInterrupt once the cluster is up (``interrupted``)."""
+
+    def __enter__(self) -> "_SigintHeld":
+        self.active = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
+        self.interrupted = False
+        if self.active:
+            # multiprocessing's resource tracker, when it starts, unblocks SIGINT in the thread
+            # that starts it (the cluster's event loop): start it now, before blocking
+            resource_tracker.ensure_running()
+            self._old_handler = signal.signal(signal.SIGINT, self._note)
+            self._old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        self.interrupted = True
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.active:
+            signal.pthread_sigmask(signal.SIG_SETMASK, self._old_mask)   # a pending SIGINT -> _note
+            signal.signal(signal.SIGINT, self._old_handler)
+
+
+class SigintDeferred:
+    """Turn a Ctrl-C into a flag while the client waits on its futures (main thread only).
+
+    A KeyboardInterrupt raised inside distributed's ``Client.sync`` (``wait``, ``result``) races
+    its event loop, which then logs a traceback of its own. So the first Ctrl-C only sets
+    :attr:`requested`; the sweep loop, which never blocks more than about a second, sees it
+    between two waits and stops cleanly. A second Ctrl-C raises KeyboardInterrupt at once."""
+
+    def __enter__(self) -> "SigintDeferred":
+        self.requested = False
+        self.active = threading.current_thread() is threading.main_thread()
+        if self.active:
+            self._old = signal.signal(signal.SIGINT, self._note)
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt here, outside any Dask call, if Ctrl-C was pressed."""
+        if self.requested:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.active:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def local_cluster(cluster: Mapping[str, Any]):
+    """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
+    is held: see :class:`_SigintHeld`)."""
+    import dask   # local: Dask stays out of the fork server (module docstring)
+    from distributed import LocalCluster   # local: Dask stays out of the fork server
+
+    n = int(cluster.get("n_workers") or os.cpu_count() or 1)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
+                          "distributed.worker.daemon": False}):
+        with _SigintHeld() as held:
+            lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                              memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
+                              dashboard_address=cluster.get("dashboard_address") or ":0",
+                              silence_logs=logging.ERROR)
+    if held.interrupted:
+        lc.close(timeout=20)
+        raise KeyboardInterrupt
+    return lc
+
+
+def dashboard_line(client: Any) -> str:
+    """Where the Dask dashboard of ``client``'s cluster is, or why there is none."""
+    try:
+        services = client.scheduler_info().get("services", {})
+    except (OSError, TimeoutError) as exc:
+        return f"Dask dashboard: unknown ({type(exc).__name__}: {exc})"
+    bokeh = importlib.util.find_spec("bokeh") is not None
+    if "dashboard" in services:
+        need = "" if bokeh else " (its plots need bokeh: pip install 'bokeh>=3.1', or pip install -e '.[dashboard]')"
+        return f"Dask dashboard: {client.dashboard_link}{need}"
+    if not bokeh:
+        return ("Dask dashboard: not available (it needs bokeh: pip install 'bokeh>=3.1', or "
+                "pip install -e '.[dashboard]'; a fixed port with cluster.dashboard_address=:8787)")
+    return "Dask dashboard: off on this cluster"
+
+
+def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] = None):
+    """A dask-jobqueue SLURMCluster from ``cluster.slurm``: one worker per job (with
+    ``cluster.slurm.cores`` threads; the sweep still gives each worker one run at a time).
+
+    The scheduler starts locally; nothing is submitted until ``.scale()``.
+    """
+    from dask_jobqueue import SLURMCluster   # local: Dask stays out of the fork server
+
+    s = dict(cluster.get("slurm") or {})
+    prologue = list(s.get("job_script_prologue") or [])
+    for k, v in sorted((env or {}).items()):
+        prologue.append(f"export {k}={_shell_quote(v)}")
+    kwargs: Dict[str, Any] = dict(
+        cores=int(s.get("cores") or 1), processes=1, memory=s.get("memory") or "8GB",
+        walltime=s.get("walltime"), queue=s.get("queue"), account=s.get("account"),
+        job_extra_directives=list(s.get("job_extra_directives") or []),
+        job_script_prologue=prologue,
+        local_directory=s.get("local_directory"), log_directory=s.get("log_directory"),
+        interface=s.get("interface"),
+    )
+    if s.get("python"):
+        kwargs["python"] = s["python"]
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}
+    return SLURMCluster(**kwargs)
+
+
+class _SubmitErrors(logging.Filter):
+    """Catches what dask-jobqueue logs when a job submission fails.
+
+    ``SpecCluster`` submits jobs in background tasks: a failing ``sbatch`` is logged (by
+    tornado, and again by asyncio as "Task exception was never retrieved") with its
+    traceback, once per attempt, for ever.  Installed on those loggers, this keeps the
+    errors (for one clear message) and drops the records after the first of each kind."""
+
+    LOGGERS = ("tornado.application", "asyncio", "distributed.deploy.spec")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.errors: List[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:
+            return True
+        if "_correct_state" not in text and "sbatch" not in text:
+            return True
+        exc = record.exc_info[1] if record.exc_info else None
+        self.errors.append(_submit_error_text(exc) if exc is not None else text.splitlines()[0])
+        return False
+
+    def install(self) -> "_SubmitErrors":
+        for name in self.LOGGERS:
+            logging.getLogger(name).addFilter(self)
+        return self
+
+    def remove(self) -> None:
+        for name in self.LOGGERS:
+            logging.getLogger(name).removeFilter(self)
+
+
+def _submit_error_text(exc: BaseException) -> str:
+    """The useful part of a dask-jobqueue submission error: the command's stderr."""
+    text = str(exc)
+    if "stderr:" in text:
+        err = text.split("stderr:", 1)[1].strip()
+        cmd = text.split("Command:", 1)[1].split("stdout:", 1)[0].strip() if "Command:" in text else ""
+        return f"{err or '(no stderr)'} (exit status of `{cmd.split(' ')[0] or 'sbatch'}` non-zero)"
+    return f"{type(exc).__name__}: {text}"
+
+
+def _squeue_states(job_ids: List[str]) -> str:
+    if not job_ids:
+        return ""
+    try:
+        r = subprocess.run(["squeue", "-h", "-j", ",".join(job_ids), "-o", "%i %T %r"], capture_output=True,
+                           text=True, timeout=10)
+        lines = [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]
+        return "; ".join(lines) if lines else "squeue lists none of them (finished or failed: see their logs)"
+    except Exception as exc:
+        return f"squeue failed: {exc}"
+
+
+def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
+    """Submit ``cluster.n_workers`` SLURM jobs and wait until one worker has joined.
+
+    ClusterStartError, with one message, when ``sbatch`` is missing or refuses the jobs, or
+    when no worker joined within ``cluster.slurm.wait_s`` (the jobs are then cancelled).
+    Returns ``(cluster, client, catcher)``."""
+    from distributed import Client   # local: Dask stays out of the fork server
+
+    s = dict(cfg.get("slurm") or {})
+    wait_s = float(s.get("wait_s") or 900)
+    if shutil.which("sbatch") is None:
+        raise ClusterStartError("cluster=slurm: `sbatch` is not on PATH: no SLURM here (run the sweep on "
+                                "a login node of the cluster, or use cluster=local or cluster=address)")
+    catcher = _SubmitErrors().install()
+    cluster = client = None
+    try:
+        cluster = slurm_cluster(cfg, task_env(cfg))
+        n = int(cfg.get("n_workers") or 1)
+        cluster.scale(jobs=n)
+        client = Client(cluster)
+        t0 = time.monotonic()
+        while True:
+            if client.nthreads():
+                if catcher.errors:
+                    log(f"cluster=slurm: some worker jobs could not be submitted: {catcher.errors[0]}")
+                return cluster, client, catcher
+            if catcher.errors:
+                raise ClusterStartError(f"cluster=slurm: the batch system refused the worker jobs: "
+                                        f"{catcher.errors[0]}")
+            if time.monotonic() - t0 > wait_s:
+                ids = [str(j.job_id) for j in cluster.workers.values() if getattr(j, "job_id", None)]
+                raise ClusterStartError(
+                    f"cluster=slurm: no worker joined within cluster.slurm.wait_s={wait_s:g} s "
+                    f"({len(ids)} of {n} jobs submitted{': ' + ', '.join(ids) if ids else ''}; "
+                    f"{_squeue_states(ids) or 'none queued'}); they were cancelled. Raise "
+                    "cluster.slurm.wait_s for a busy queue, or check cluster.slurm (queue, account, "
+                    "memory, walltime) and the job logs (cluster.slurm.log_directory)")
+            time.sleep(0.5)
+    except BaseException:
+        for obj in (client, cluster):
+            try:
+                if obj is not None:
+                    obj.close(timeout=20)
+            except Exception:
+                pass
+        catcher.remove()
+        raise
+
+
+def _shell_quote(v: str) -> str:
+    return shlex.quote(str(v))
+
