@@ -79,8 +79,8 @@ def test_smoke_sweep_writes_a_store_that_reopens(client, fake_dir, tmp_path):
 
 def test_run_processes_do_not_inherit_the_nannys_malloc_trim_threshold(client):
     # Dask's nanny gives its worker MALLOC_TRIM_THRESHOLD_=65536; inherited by the run process,
-    # every temporary array over 128 KiB got fresh pages (a paper frame 1.35x slower on a sweep's
-    # worker than in a plain simulate). The run processes start without it (grid/executor.py).
+    # every temporary array over 128 KiB gets fresh pages (docs/findings/executor.md). The run
+    # processes start without it (grid/isolation.py, RUN_PROCESS_UNSET_ENV).
     worker_env = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
     assert set(worker_env.values()) == {"65536"}        # the premise: what the nanny sets
     workers = sorted(worker_env)
@@ -254,7 +254,7 @@ def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(cli
             np.testing.assert_array_equal(ds["rho_star"].values[i], kept[r])
     assert not lock_path(store).exists()
     # every start counts, across the interrupted, the killed and the resuming client: a run whose
-    # runner was called twice (in flight when its client died) shows attempts >= 2 (issue 16 item 16)
+    # runner was called twice (in flight when its client died) shows attempts >= 2
     calls = {r: markers(tmp_path / "fake1").get(r, 0) + markers(tmp_path / "fake2").get(r, 0)
              for r in ds["run"].values}
     attempts = dict(zip(ds["run"].values, ds["attempts"].values.tolist()))
@@ -302,7 +302,7 @@ def test_sigkill_of_the_client_leaves_no_run_process_behind(tmp_path):
     _wait_for(gone, timeout=20)
 
 
-# --------------------------------------------------------------------------- issue 16: batch use, retries
+# --------------------------------------------------------------------------- batch use, retries
 def test_progress_lines_and_the_dashboard_link_in_the_log(client, fake_dir, tmp_path):
     logs = []
     sw = Sweep(["grid=smoke", RUNNER + "fake_simulate", f"store={tmp_path / 'p.zarr'}"], heartbeat_s=0.0)
@@ -435,9 +435,9 @@ def test_memory_limit_values_parse_or_fail_before_anything_runs():
         Sweep(["grid=smoke", RUNNER + "fake_simulate", "cluster.memory_limit=lots"])
 
 
-# --------------------------------------------------------------------------- store faults (issue 16)
+# --------------------------------------------------------------------------- store faults
 def test_a_damaged_stored_run_is_recomputed_by_the_next_sweep(client, fake_dir, tmp_path, monkeypatch):
-    # issue 16 item 11: overwrite 8 bytes of rho_star_mean's chunk of ok runs
+    # overwrite 8 bytes of rho_star_mean's chunk of ok runs
     store = tmp_path / "d.zarr"
     ov = ["grid=smoke", "seed=1,2", RUNNER + "fake_simulate", f"store={store}"]
     sw = Sweep(ov)
@@ -480,7 +480,7 @@ def _enospc_writes(monkeypatch, fail_on):
 
 
 def test_a_transient_write_error_stops_the_sweep_and_the_runs_resume(client, fake_dir, tmp_path, monkeypatch):
-    # issue 16 item 12 (injected ENOSPC in the write path): not done, never failed; resumed
+    # injected ENOSPC in the write path: not done, never failed; resumed
     from ristretto_grid.grid import sweeper as gsweep
 
     store = tmp_path / "e.zarr"
@@ -511,7 +511,7 @@ def _tmpfs(path, size):
 
 
 def test_a_full_file_system_stops_the_sweep_with_one_message_and_resumes(client, fake_dir, tmp_path):
-    # issue 16 items 12 and 13 on a real 2 MiB tmpfs that fills up
+    # the same on a real 2 MiB tmpfs that fills up
     mnt = tmp_path / "mnt"
     _tmpfs(mnt, "2m")
     try:

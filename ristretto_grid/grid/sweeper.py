@@ -32,13 +32,18 @@ from __future__ import annotations
 
 import collections
 import datetime as _dt
+import errno
 import logging
 import os
 import time
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+from distributed import KilledWorker, wait
+from tqdm import tqdm
 
 from .. import record as rrec
 from ..config import ConfigError, flatten, physics_dict
@@ -46,7 +51,7 @@ from .executor import Executor, SigintDeferred, Task, TaskResult, check_cluster,
 from .expand import Plan, Point, expand
 from .lock import StoreLock, describe
 from .paths import check_writable
-from .provenance import code_version, provenance
+from .provenance import code_version, provenance, threadpools
 from .store import DONE_STATUSES, Store, load_config_yaml, note_attempt, stored_attempts
 
 RESULTS_DIR = Path("results")
@@ -74,9 +79,7 @@ class StoreWriteError(RuntimeError):
     is lost and the runs not written are not done (the same command resumes them)."""
 
     def __init__(self, store: Path, exc: OSError, not_written: int = 0) -> None:
-        import errno as _errno
-
-        code = _errno.errorcode.get(exc.errno, "") if exc.errno else ""
+        code = errno.errorcode.get(exc.errno, "") if exc.errno else ""
         what = f"{exc.strerror or exc}" + (f" ({code})" if code else "")
         lost = (f"; {not_written} finished run(s) could not be stored and are not done" if not_written else "")
         super().__init__(f"cannot write the store {store}: {what}{lost}. The runs stored before are "
@@ -305,165 +308,247 @@ class Sweep:
 
     def _compute(self, store: Store, index: Dict[str, int], todo: List[Point], res: SweepResult,
                  client: Any, progress: bool, progress_lines: bool, log: Callable[[str], None]) -> None:
-        from distributed import wait
+        _Scheduler(self, store, index, todo, res, progress, progress_lines, log).run(client)
 
-        c = self.plan.cluster
-        env = task_env(c)
-        version = code_version()[0]
-        max_attempts = int(c["max_attempts"])
-        prepare = resolve_prepare(c)
-        pending = collections.deque(longest_first(todo))
-        attempts: Dict[str, int] = collections.Counter()
-        ready = set()
-        prep_futs: Dict[Any, str] = {}
-        inflight: Dict[Any, tuple] = {}
-        prior = stored_attempts(store)      # starts by earlier sweeps (a killed client's included)
-        bar = _bar(len(todo), store.path.name, progress)
-        eta = _CostEta(len(todo), {q.run_id: expected_cost(q) for q in todo})
-        lines = _ProgressLines(eta, log, self.heartbeat_s) if progress_lines else None
-        batch: List[tuple] = []        # finished runs not written yet: (point, record, meta)
-        batch_t0 = [0.0]
-        write_s = [0.0]                # duration of the last write
 
-        def batch_wait() -> float:
-            """Seconds the current batch may still wait before it is written."""
-            limit = min(BATCH_S, max(BATCH_MIN_S, BATCH_WRITE_FACTOR * write_s[0]))
-            return limit - (time.monotonic() - batch_t0[0])
+class _Scheduler:
+    """The compute loop of one sweep: submits the runs (one per worker slot, each after the
+    calibration pre-warm of its instrument), collects them as they finish, retries those whose
+    process died, and writes the finished ones to the store in batches (status last).
 
-        def flush() -> None:
-            """Write the batch (status last); an OSError stops the sweep (runs stay not done)."""
-            if not batch:
-                return
-            items = [(index[p.run_id], rec, meta) for p, rec, meta in batch]
-            t0 = time.monotonic()
+    Each pass of :meth:`_loop` writes a batch that is due, or else tops up the slots, shows the
+    progress and collects what finished within a short wait (Ctrl-C is seen between waits)."""
+
+    def __init__(self, sweep: "Sweep", store: Store, index: Dict[str, int], todo: List[Point],
+                 res: SweepResult, progress: bool, progress_lines: bool, log: Callable[[str], None]) -> None:
+        c = sweep.plan.cluster
+        self.sweep, self.cluster, self.store, self.index, self.todo = sweep, c, store, index, todo
+        self.res, self.log = res, log
+        self.env = task_env(c)
+        self.version = code_version()[0]
+        self.max_attempts = int(c["max_attempts"])
+        self.prepare = resolve_prepare(c)
+        self.pending = collections.deque(longest_first(todo))
+        self.attempts: Dict[str, int] = collections.Counter()
+        self.ready: set = set()                    # instruments whose runs may start
+        self.prep_futs: Dict[Any, str] = {}        # calibration pre-warms in flight: future -> instrument
+        self.inflight: Dict[Any, tuple] = {}       # runs in flight: future -> (point, attempt)
+        self.prior = stored_attempts(store)        # starts by earlier sweeps (a killed client's included)
+        self.bar = _bar(len(todo), store.path.name, progress)
+        self.eta = _CostEta(len(todo), {q.run_id: expected_cost(q) for q in todo})
+        self.lines = _ProgressLines(self.eta, log, sweep.heartbeat_s) if progress_lines else None
+        self.batch: List[tuple] = []               # finished runs not written yet: (point, record, meta)
+        self.batch_t0 = 0.0                        # when the first run of the batch finished
+        self.write_s = 0.0                         # duration of the last write
+        self.run_env: Dict[str, str] = dict(self.env)
+        self.prep_env: Dict[str, str] = dict(self.env)
+        self.ex: Any = None
+        self.sigint: Any = None
+
+    # -- the sweep
+    def run(self, client: Any) -> None:
+        """Start (or join) the cluster and compute every run; on Ctrl-C the finished runs are
+        written and the runs in flight cancelled; a failed write cancels them too."""
+        with Executor(self.cluster, client=client, log=self.log) as ex, SigintDeferred() as sigint:
+            self.ex, self.sigint = ex, sigint
+            self.log(ex.dashboard_line())
             try:
-                statuses = store.write_runs(items)
-                write_s[0] = time.monotonic() - t0
-            except OSError as exc:
-                n_lost = len(batch)
-                batch.clear()
-                raise StoreWriteError(store.path, exc, n_lost) from exc
-            for (p, rec, meta), status in zip(batch, statuses):
-                res.stored += 1
-                eta.finished(p.run_id)
-                res.counts[status] = res.counts.get(status, 0) + 1
-                if status != rrec.STATUS_OK:
-                    reason = str(rec["reason"].values) if "reason" in rec else ""
-                    log(f"run {p.run_id} ({p.label}): {status}: {reason[:200]}")
-                if lines:
-                    lines.finished(res, p, status, meta["run_wall_s"], len(inflight), len(prep_futs))
-            bar.update(len(batch))
-            batch.clear()
-
-        with Executor(c, client=client, log=log) as ex, SigintDeferred() as sigint:
-            log(ex.dashboard_line())
-            try:
-                run_env, prep_env = dict(env), dict(env)
-                pools = _worker_threadpools(ex.client)
-                if pools:
-                    try:
-                        store.update_last_command(worker_threadpools=pools)
-                    except OSError as exc:
-                        raise StoreWriteError(store.path, exc) from exc
-                if prepare:
-                    first = {}
-                    for p in todo:
-                        first.setdefault(p.instrument_id, p)
-                    if CALIB_JOBS_ENV not in env:
-                        run_env[CALIB_JOBS_ENV] = "1"
-                        prep_env[CALIB_JOBS_ENV] = str(max(1, ex.slots() // len(first)))
-                    for iid, p in first.items():
-                        f = ex.submit(self._task("prepare", prepare, p, 1, prep_env), key=_key("prepare", iid, 1))
-                        prep_futs[f] = iid
-                    log(f"calibrating {len(first)} instrument(s) before their runs ({prepare}, "
-                        f"{prep_env.get(CALIB_JOBS_ENV, 'all usable CPUs')} process(es) each)")
-                else:
-                    ready = {p.instrument_id for p in todo}
-                while pending or inflight or prep_futs or batch:
-                    sigint.check()
-                    if batch and (len(batch) >= BATCH_RUNS or batch_wait() <= 0
-                                  or not (pending or inflight or prep_futs)):
-                        flush()
-                        continue
-                    slots = ex.slots()
-                    while pending and len(inflight) + len(prep_futs) < slots:
-                        p = next((q for q in pending if q.instrument_id in ready), None)
-                        if p is None:
-                            break
-                        pending.remove(p)
-                        attempts[p.run_id] += 1
-                        a = attempts[p.run_id]
-                        note_attempt(store, index[p.run_id], prior[index[p.run_id]] + a)
-                        f = ex.submit(self._task("run", c["runner"], p, a, run_env), key=_key("run", p.run_id, a))
-                        inflight[f] = (p, a)
-                    _postfix(bar, res, len(inflight), len(prep_futs), eta)
-                    if lines:
-                        lines.tick(res, len(inflight), len(prep_futs))
-                    futs = list(inflight) + list(prep_futs)
-                    if not futs:
-                        continue
-                    wait_s = 0.25 if not batch else min(0.25, max(0.0, batch_wait()))   # Ctrl-C is seen between waits
-                    try:
-                        done, _ = wait(futs, timeout=wait_s, return_when="FIRST_COMPLETED")
-                    except TimeoutError:
-                        continue
-                    for f in done:
-                        if f in prep_futs:
-                            iid = prep_futs.pop(f)
-                            out = _result(f)
-                            ready.add(iid)
-                            res.prepared += 1
-                            if out.outcome != "returned":
-                                log(f"calibration pre-warm of instrument {iid} failed ({out.error}); "
-                                    "its runs calibrate themselves")
-                            continue
-                        p, a = inflight.pop(f)
-                        out = _result(f)
-                        if out.outcome == "crashed" and a < max_attempts:
-                            res.retries += 1
-                            log(f"run {p.run_id} ({p.label}): {out.error}; retrying "
-                                f"(attempt {a + 1} of {max_attempts})")
-                            pending.appendleft(p)
-                            continue
-                        rec = self._record_of(store, p, out, a)
-                        meta = {"host": out.host, "worker": out.worker,
-                                "start_time": out.start_time, "end_time": out.end_time,
-                                "run_wall_s": out.wall_s, "attempts": prior[index[p.run_id]] + a,
-                                "traceback": out.traceback, "code_version": version}
-                        if not batch:
-                            batch_t0[0] = time.monotonic()
-                        # a record the store cannot hold is stored failed by write_runs
-                        batch.append((p, rec, meta))
+                self._start()
+                self._loop()
             except KeyboardInterrupt:
-                res.interrupted = True
-                for name in ("distributed", "tornado", "asyncio"):   # Dask's own shutdown noise (a
-                    logging.getLogger(name).setLevel(logging.CRITICAL)   # second Ctrl-C inside sync())
-                try:
-                    ex.client.cancel(list(inflight) + list(prep_futs))
-                except Exception as exc:   # the cluster is being torn down anyway
-                    _log.debug("cancelling the runs in flight: %s", exc)
-                try:
-                    flush()            # the runs that finished are kept
-                except Exception as exc:   # noqa: BLE001 - interrupted anyway; the runs stay not done
-                    log(f"could not write the last finished runs: {type(exc).__name__}: {exc}")
+                self._interrupted()
                 raise
             except StoreWriteError:
-                try:
-                    ex.client.cancel(list(inflight) + list(prep_futs))
-                except Exception as exc:   # the cluster is being torn down anyway
-                    _log.debug("cancelling the runs in flight: %s", exc)
+                self._cancel()
                 raise
             finally:
-                _postfix(bar, res, 0, 0)
-                bar.close()
+                _postfix(self.bar, self.res, 0, 0)
+                self.bar.close()
+
+    def _start(self) -> None:
+        """Note the workers' BLAS setup in the store; submit the calibration pre-warms."""
+        pools = _worker_threadpools(self.ex.client)
+        if pools:
+            try:
+                self.store.update_last_command(worker_threadpools=pools)
+            except OSError as exc:
+                raise StoreWriteError(self.store.path, exc) from exc
+        if self.prepare:
+            self._submit_prepares()
+        else:
+            self.ready = {p.instrument_id for p in self.todo}
+
+    def _loop(self) -> None:
+        while self.pending or self.inflight or self.prep_futs or self.batch:
+            self.sigint.check()
+            if self._batch_due():
+                self._write_batch()
+                continue
+            self._submit_runs()
+            self._show_progress()
+            for f in self._wait_finished():
+                self._collect(f)
+
+    # -- submit
+    def _submit_prepares(self) -> None:
+        """One pre-warm per instrument, sharing the slots (``CALIB_JOBS_ENV``, module docstring)."""
+        first: Dict[str, Point] = {}
+        for p in self.todo:
+            first.setdefault(p.instrument_id, p)
+        if CALIB_JOBS_ENV not in self.env:
+            self.run_env[CALIB_JOBS_ENV] = "1"
+            self.prep_env[CALIB_JOBS_ENV] = str(max(1, self.ex.slots() // len(first)))
+        for iid, p in first.items():
+            f = self.ex.submit(self.sweep._task("prepare", self.prepare, p, 1, self.prep_env),
+                               key=_key("prepare", iid, 1))
+            self.prep_futs[f] = iid
+        self.log(f"calibrating {len(first)} instrument(s) before their runs ({self.prepare}, "
+                 f"{self.prep_env.get(CALIB_JOBS_ENV, 'all usable CPUs')} process(es) each)")
+
+    def _submit_runs(self) -> None:
+        """Fill the free slots with the next pending runs whose instrument is ready."""
+        slots = self.ex.slots()
+        while self.pending and len(self.inflight) + len(self.prep_futs) < slots:
+            p = next((q for q in self.pending if q.instrument_id in self.ready), None)
+            if p is None:
+                break
+            self.pending.remove(p)
+            self._submit_run(p)
+
+    def _submit_run(self, p: Point) -> None:
+        """Submit the next attempt of ``p``, counted in the store first (``note_attempt``)."""
+        self.attempts[p.run_id] += 1
+        a = self.attempts[p.run_id]
+        i = self.index[p.run_id]
+        note_attempt(self.store, i, self.prior[i] + a)
+        f = self.ex.submit(self.sweep._task("run", self.cluster["runner"], p, a, self.run_env),
+                           key=_key("run", p.run_id, a))
+        self.inflight[f] = (p, a)
+
+    # -- collect
+    def _wait_finished(self) -> List[Any]:
+        """The futures that finished within a short wait (at most until the batch is due)."""
+        futs = list(self.inflight) + list(self.prep_futs)
+        if not futs:
+            return []
+        wait_s = 0.25 if not self.batch else min(0.25, max(0.0, self._batch_wait()))   # Ctrl-C is seen between waits
+        try:
+            done, _ = wait(futs, timeout=wait_s, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            return []
+        return done
+
+    def _collect(self, f: Any) -> None:
+        if f in self.prep_futs:
+            self._prepared(f)
+        else:
+            self._finished(f)
+
+    def _prepared(self, f: Any) -> None:
+        """A pre-warm ended: its instrument's runs may start (a failed one: they calibrate themselves)."""
+        iid = self.prep_futs.pop(f)
+        out = _result(f)
+        self.ready.add(iid)
+        self.res.prepared += 1
+        if out.outcome != "returned":
+            self.log(f"calibration pre-warm of instrument {iid} failed ({out.error}); "
+                     "its runs calibrate themselves")
+
+    def _finished(self, f: Any) -> None:
+        """A run ended: retried if its process died (attempts left), else added to the batch."""
+        p, a = self.inflight.pop(f)
+        out = _result(f)
+        if out.outcome == "crashed" and a < self.max_attempts:
+            self._retry(p, a, out)
+            return
+        rec = self.sweep._record_of(self.store, p, out, a)
+        meta = {"host": out.host, "worker": out.worker,
+                "start_time": out.start_time, "end_time": out.end_time,
+                "run_wall_s": out.wall_s, "attempts": self.prior[self.index[p.run_id]] + a,
+                "traceback": out.traceback, "code_version": self.version}
+        if not self.batch:
+            self.batch_t0 = time.monotonic()
+        # a record the store cannot hold is stored failed by write_runs
+        self.batch.append((p, rec, meta))
+
+    def _retry(self, p: Point, a: int, out: TaskResult) -> None:
+        self.res.retries += 1
+        self.log(f"run {p.run_id} ({p.label}): {out.error}; retrying "
+                 f"(attempt {a + 1} of {self.max_attempts})")
+        self.pending.appendleft(p)
+
+    # -- write
+    def _batch_wait(self) -> float:
+        """Seconds the current batch may still wait before it is written."""
+        limit = min(BATCH_S, max(BATCH_MIN_S, BATCH_WRITE_FACTOR * self.write_s))
+        return limit - (time.monotonic() - self.batch_t0)
+
+    def _batch_due(self) -> bool:
+        """A batch is written when full, when it has waited long enough, or when nothing else
+        is left to wait for."""
+        return bool(self.batch) and (len(self.batch) >= BATCH_RUNS or self._batch_wait() <= 0
+                                     or not (self.pending or self.inflight or self.prep_futs))
+
+    def _write_batch(self) -> None:
+        """Write the batch (status last); an OSError stops the sweep (runs stay not done)."""
+        if not self.batch:
+            return
+        items = [(self.index[p.run_id], rec, meta) for p, rec, meta in self.batch]
+        t0 = time.monotonic()
+        try:
+            statuses = self.store.write_runs(items)
+            self.write_s = time.monotonic() - t0
+        except OSError as exc:
+            n_lost = len(self.batch)
+            self.batch.clear()
+            raise StoreWriteError(self.store.path, exc, n_lost) from exc
+        for (p, rec, meta), status in zip(self.batch, statuses):
+            self._stored(p, rec, meta, status)
+        self.bar.update(len(self.batch))
+        self.batch.clear()
+
+    def _stored(self, p: Point, rec: Any, meta: Mapping[str, Any], status: str) -> None:
+        """Count a written run, say why when it is not ok, and print its progress line."""
+        res = self.res
+        res.stored += 1
+        self.eta.finished(p.run_id)
+        res.counts[status] = res.counts.get(status, 0) + 1
+        if status != rrec.STATUS_OK:
+            reason = str(rec["reason"].values) if "reason" in rec else ""
+            self.log(f"run {p.run_id} ({p.label}): {status}: {reason[:200]}")
+        if self.lines:
+            self.lines.finished(res, p, status, meta["run_wall_s"], len(self.inflight), len(self.prep_futs))
+
+    # -- progress and failures
+    def _show_progress(self) -> None:
+        _postfix(self.bar, self.res, len(self.inflight), len(self.prep_futs), self.eta)
+        if self.lines:
+            self.lines.tick(self.res, len(self.inflight), len(self.prep_futs))
+
+    def _cancel(self) -> None:
+        try:
+            self.ex.client.cancel(list(self.inflight) + list(self.prep_futs))
+        except Exception as exc:   # the cluster is being torn down anyway
+            _log.debug("cancelling the runs in flight: %s", exc)
+
+    def _interrupted(self) -> None:
+        """Ctrl-C: quiet Dask's shutdown, cancel the runs in flight, keep the finished runs."""
+        self.res.interrupted = True
+        for name in ("distributed", "tornado", "asyncio"):   # Dask's own shutdown noise (a
+            logging.getLogger(name).setLevel(logging.CRITICAL)   # second Ctrl-C inside sync())
+        self._cancel()
+        try:
+            self._write_batch()            # the runs that finished are kept
+        except Exception as exc:   # noqa: BLE001 - interrupted anyway; the runs stay not done
+            self.log(f"could not write the last finished runs: {type(exc).__name__}: {exc}")
 
 
 def expected_cost(p: Point) -> float:
     """Relative expected wall time of a run, for the submission order: its frames
     (``duration_s * xao.rate_hz``) times ``seeing * airmass**0.6`` (proportional to 1 / r0 on
     the line of sight: the strong-turbulence runs lose lock and re-acquire on the modulated
-    pyramid, ~6x the cost of a frame at paper; measured at paper on 2026-12-16, p90 / airmass 2 /
-    4 kHz took 409-512 s against 103-121 s for the other 4 kHz runs). Missing keys count 1."""
+    pyramid, which costs several times a frame; measured: ``docs/findings/executor.md``).
+    Missing keys count 1."""
     c = p.config
     try:
         dur = c.get("duration_s") or c["fidelity"]["duration_s"]
@@ -487,8 +572,6 @@ def longest_first(points: List[Point]) -> List[Point]:
 def _worker_threadpools(client: Any) -> Dict[str, Any]:
     """BLAS/LAPACK builds and thread counts of every worker ({} when they cannot be asked)."""
     try:
-        from .provenance import threadpools
-
         return dict(client.run(threadpools, wait=True))
     except Exception:
         return {}
@@ -501,16 +584,12 @@ def _key(kind: str, ident: str, attempt: int) -> str:
 
 
 def _failed_record(status: str, reason: str, wavelengths_m: Sequence[float]):
-    import warnings
-
     with warnings.catch_warnings():   # record.make_record averages all-NaN couplings
         warnings.simplefilter("ignore", RuntimeWarning)
         return rrec.failed_record(status, reason, wavelengths_m)
 
 
 def _result(fut: Any) -> TaskResult:
-    from distributed import KilledWorker
-
     try:
         out = fut.result()
         return out if isinstance(out, TaskResult) else TaskResult("crashed", error=f"task returned {out!r}")
@@ -532,7 +611,7 @@ def _duration(s: float) -> str:
 class _CostEta:
     """ETA of a sweep: the elapsed time scaled by the :func:`expected_cost` still to run over that
     of the finished runs (``costs``, by run id; without them, by run count). The longest runs go
-    first, so a count-based ETA said 7 h after the first paper run of a 53-minute grid."""
+    first, so a count-based ETA would be far too long early in the sweep."""
 
     def __init__(self, total: int, costs: Optional[Dict[str, float]] = None) -> None:
         self.total = total
@@ -608,8 +687,6 @@ class _NoBar:
 def _bar(total: int, desc: str, enabled: bool):
     if not enabled:
         return _NoBar()
-    from tqdm import tqdm
-
     # tqdm's own remaining time counts runs; the postfix carries the cost-weighted ETA (_CostEta)
     return tqdm(total=total, desc=desc, unit="run", dynamic_ncols=True,
                 bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
