@@ -196,6 +196,48 @@ def _done(store: Path) -> dict:
         return {}
 
 
+def _kill_wb_while_it_computes(hosts, sched: str, store: Path, env: dict, t0: float):
+    """The runs in flight on host wb, then SIGKILL of every process of wb (nanny, worker,
+    fork server, run process) at once: ``(line, killed, t_kill, done_before)``."""
+    watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", WATCH, sched,
+                              hosts.addr("wb")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = watch.stdout.readline()            # the watcher gives up after 240 s
+        killed = hosts.kill_host("wb")            # at once, while wb computes those runs
+        t_kill = time.time() - t0
+        done_before = set(_done(store))
+        assert line.strip(), watch.communicate(timeout=60)[1]
+    finally:
+        watch.kill()
+        watch.wait(30)
+    return line, killed, t_kill, done_before
+
+
+def _check_calibrations_built_at_once(cache: Path, src_cache: Path) -> List[str]:
+    """The calibrations both hosts built at the same time: one valid file per artefact
+    (returns their names)."""
+    files = sorted(p.name for p in cache.iterdir())
+    assert not [f for f in files if "tmp" in f], files
+    built = [f for f in files if f.startswith(REBUILT)]
+    assert sorted(f.split("-")[0] for f in built) == ["calib", "kl"], files   # one entry each
+    for f in built:
+        with np.load(cache / f, allow_pickle=False) as z:
+            assert z.files and all(np.isfinite(z[k]).all() for k in z.files if z[k].dtype.kind == "f"), f
+            if (src_cache / f).exists():        # bit-identical to the client's own build (but its timing)
+                with np.load(src_cache / f, allow_pickle=False) as ref:
+                    assert sorted(z.files) == sorted(ref.files), f
+                    timing = ("calibration_s", "calibration_cpu_s", "calibration_jobs")
+                    for k in ref.files:
+                        if k in timing:
+                            continue
+                        if k == "R":    # the reconstructor's eigen-solve rounds with the BLAS thread count
+                            np.testing.assert_allclose(z[k], ref[k], rtol=0, atol=1e-5 * np.abs(ref[k]).max(),
+                                                       err_msg=f)
+                        else:
+                            assert np.array_equal(z[k], ref[k]), (f, k)
+    return built
+
+
 @pytest.mark.timeout(480)
 def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_path):
     cache = tmp_path / "shared-cache"            # RISTRETTO_CACHE on the "shared file system"
@@ -218,19 +260,7 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     client = hosts.start("client", "client", sweep, env)
     _wait_for(lambda: len(_done(store)) >= 2 or client.poll() is not None, 400, "2 runs stored", tmp_path)
     assert client.poll() is None, (tmp_path / "client.log").read_text()
-    # the runs in flight on host wb, then SIGKILL of every process of wb (nanny, worker,
-    # fork server, run process) at once
-    watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", WATCH, sched,
-                              hosts.addr("wb")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        line = watch.stdout.readline()            # the watcher gives up after 240 s
-        killed = hosts.kill_host("wb")            # at once, while wb computes those runs
-        t_kill = time.time() - t0
-        done_before = set(_done(store))
-        assert line.strip(), watch.communicate(timeout=60)[1]
-    finally:
-        watch.kill()
-        watch.wait(30)
+    line, killed, t_kill, done_before = _kill_wb_while_it_computes(hosts, sched, store, env, t0)
     in_flight = {k.split("-")[1] for k in json.loads(line)} - done_before
     assert len(killed) >= 3 and not hosts.pids("wb")          # nanny, worker, its run processes
     rc = client.wait(300)
@@ -260,26 +290,7 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     status_cmd = subprocess.run([sys.executable, "-m", "ristretto_grid.cli", "status", str(store)],
                                 capture_output=True, text=True, env=env, timeout=120)
     assert "6/6 done: 6 ok" in status_cmd.stdout and "none running" in status_cmd.stdout, status_cmd.stdout
-    # the calibrations both hosts built at the same time: one valid file per artefact
-    files = sorted(p.name for p in cache.iterdir())
-    assert not [f for f in files if "tmp" in f], files
-    built = [f for f in files if f.startswith(REBUILT)]
-    assert sorted(f.split("-")[0] for f in built) == ["calib", "kl"], files   # one entry each
-    for f in built:
-        with np.load(cache / f, allow_pickle=False) as z:
-            assert z.files and all(np.isfinite(z[k]).all() for k in z.files if z[k].dtype.kind == "f"), f
-            if (src_cache / f).exists():        # bit-identical to the client's own build (but its timing)
-                with np.load(src_cache / f, allow_pickle=False) as ref:
-                    assert sorted(z.files) == sorted(ref.files), f
-                    timing = ("calibration_s", "calibration_cpu_s", "calibration_jobs")
-                    for k in ref.files:
-                        if k in timing:
-                            continue
-                        if k == "R":    # the reconstructor's eigen-solve rounds with the BLAS thread count
-                            np.testing.assert_allclose(z[k], ref[k], rtol=0, atol=1e-5 * np.abs(ref[k]).max(),
-                                                       err_msg=f)
-                        else:
-                            assert np.array_equal(z[k], ref[k]), (f, k)
+    built = _check_calibrations_built_at_once(cache, src_cache)
     print(f"\nmulti-host sweep: {stored} runs stored ({by_host['wa']} by host wa, {by_host['wb']} by host wb, "
           f"killed after {len(done_before)} stored, at {t_kill:.0f} s), in flight on the killed host and "
           f"retried on wa: {len(in_flight)}, duplicated: {duplicated}; {len(killed)} processes of wb killed; "
