@@ -95,8 +95,8 @@ import numpy as np
 import xarray as xr
 import yaml
 
-from .. import record as rrec
-from ..config import ConfigError
+from ... import record as rrec
+from ...config import ConfigError
 
 STORE_FORMAT = 2
 RUN = "run"
@@ -718,7 +718,7 @@ class Store:
         self._write_rows("instrument_id", idx, [p.instrument_id for p in points])
         run_coords = list(attrs.get("run_coords", []))
         paths = dict(attrs.get("coord_paths", {}))
-        from .expand import coord_value
+        from ..expand import coord_value
 
         for name, cpath in plan.coord_names.items():
             new_vals = [p.coords[name] for p in points]
