@@ -1,0 +1,157 @@
+"""Reading a store: run statuses and bookkeeping, the store as an xarray Dataset, the cube.
+
+:func:`open_store` is what notebooks and the analysis use (any number of readers may open a
+store while its sweep writes); :class:`_StoreReading` gives :class:`~.core.Store` the
+statuses, identities and configs of the runs.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+from .layout import DONE_STATUSES, PENDING, RUN, _is_store, _quiet, _str_list, load_config_yaml
+
+
+class _StoreReading:
+    """Mixin of :class:`~.core.Store`: the runs' identities, statuses and configs."""
+
+    @property
+    def attrs(self) -> Dict[str, Any]:
+        return dict(self.group.attrs)
+
+    def __len__(self) -> int:
+        return int(self.group[RUN].shape[0])
+
+    @property
+    def run_ids(self) -> List[str]:
+        return _str_list(self.group[RUN][:])
+
+    def strings(self, name: str) -> List[str]:
+        """A string variable along ``run`` as a list of ``str``."""
+        return _str_list(self.group[name][:])
+
+    def statuses(self) -> List[str]:
+        """Status of every run ("" = not done); an unreadable chunk counts as not done."""
+        values, bad = self._read_rows(self.arrays()["status"])
+        out = _str_list(values)
+        return [PENDING if b else s for s, b in zip(out, bad)]
+
+    def done(self) -> Dict[str, str]:
+        """run_id -> status of the runs that are done."""
+        return {r: s for r, s in zip(self.run_ids, self.statuses()) if s in DONE_STATUSES}
+
+    def configs(self) -> List[Dict[str, Any]]:
+        return [load_config_yaml(s) for s in self.strings("config_yaml")]
+
+
+def open_store(path: Any, chunks: Any = None) -> xr.Dataset:
+    """Open a results store as an xarray Dataset.
+
+    Data variables are loaded lazily on access (``chunks=None``, fastest for a grid's worth
+    of runs); pass ``chunks={}`` for Dask arrays chunked as stored (one run per chunk).
+
+    Run coordinates (swept parameters) are coordinates; a per-run coordinate ``run_time``
+    etc. becomes the 1-D coordinate ``time`` when all done runs share it.
+    """
+    path = Path(path)
+    if not _is_store(path):
+        raise FileNotFoundError(f"no results store at {path}")
+    with _quiet():
+        try:
+            ds = xr.open_zarr(str(path), consolidated=True, chunks=chunks)
+        except (KeyError, ValueError, FileNotFoundError):
+            ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks)
+    if "ristretto_store" not in ds.attrs:
+        raise ValueError(f"{path} is not a ristretto_grid results store")
+    names = [n for n in list(ds.attrs.get("run_coords", [])) + list(ds.attrs.get("shared_coords", []))
+             if n in ds.data_vars]
+    ds = ds.set_coords(names)
+    ds = _plain_strings(ds)
+    return _collapse_run_coords(ds)
+
+
+def _plain_strings(ds: xr.Dataset) -> xr.Dataset:
+    """Variable-length strings come back as numpy StringDType; hand out plain object arrays
+    of str (what most code expects: .astype(str), pandas, yaml). They are small."""
+    strs = {n: v for n, v in ds.variables.items() if v.dtype.kind == "T"}
+    for n, v in strs.items():
+        conv = xr.Variable(v.dims, _col(v.values), v.attrs)
+        if n in ds.indexes:
+            ds = ds.assign_coords({n: conv})
+        elif n in ds.coords:
+            ds = ds.assign_coords({n: conv})
+        else:
+            ds[n] = conv
+    return ds
+
+
+def _collapse_run_coords(ds: xr.Dataset) -> xr.Dataset:
+    """Turn each per-run coordinate ``run_<dim>(run, dim)`` into the 1-D coordinate ``dim``
+    when every done run that has the dimension shares it (else keep it, as a coordinate)."""
+    status = np.asarray(_str_list(ds["status"].values), dtype=object)
+    done = np.isin(status, list(DONE_STATUSES))
+    for name in list(ds.variables):
+        if not name.startswith("run_") or name == "run_wall_s":
+            continue
+        dim = name[4:]
+        var = ds[name]
+        if var.dims != (RUN, dim):
+            continue
+        vals_all = _col(var.values)
+        if vals_all.dtype.kind == "O":
+            has = np.array([any(x != "" for x in row) for row in vals_all], dtype=bool)
+        else:
+            has = np.isfinite(vals_all).any(axis=1)
+        rows = vals_all[done & has]          # runs that have this dimension (not failed ones)
+        attrs = dict(var.attrs)
+        attrs["long_name"] = attrs.get("long_name", dim).replace(" (per run)", "")
+        if rows.dtype.kind == "O":
+            same = (len(rows) > 0 and bool(np.all(rows == rows[0]))
+                    and not any(x == "" for x in rows[0].ravel()))
+        else:
+            same = len(rows) > 0 and bool(np.all(np.isfinite(rows))) and bool(np.all(rows == rows[0]))
+        if same:
+            vals = rows[0]
+            if vals.dtype.kind == "f" and np.all(vals == np.round(vals)):
+                vals = vals.astype(np.int64)
+            ds = ds.drop_vars(name).assign_coords({dim: (dim, vals, attrs)})
+        else:
+            ds = ds.set_coords(name)
+    return ds
+
+
+def _col(values: Any) -> np.ndarray:
+    """Values as an array, strings as an object array of ``str``."""
+    v = np.asarray(values)
+    return np.asarray(_str_list(v), dtype=object).reshape(v.shape) if v.dtype.kind in "OUT" else v
+
+
+def cube(ds: xr.Dataset, dims: Optional[Iterable[str]] = None) -> xr.Dataset:
+    """The store as a cube: one dimension per sweep axis instead of ``run``.
+
+    ``dims`` defaults to the store's ``cube_dims`` (the first key of every sweep axis, e.g.
+    condition x airmass x rate_hz x delay_frames for paper60; zipped keys such as ``gain``
+    become coordinates on those dimensions).  Combinations the grid does not have are NaN.
+    Raises ``ValueError`` when ``dims`` do not identify the runs uniquely.
+    """
+    dims = list(dims) if dims is not None else list(ds.attrs.get("cube_dims", []))
+    if not dims:
+        raise ValueError("the store has no sweep axes; pass dims=[...] (run coordinates)")
+    missing = [d for d in dims if d not in ds.coords]
+    if missing:
+        raise ValueError(f"no run coordinate {missing}; available: {list(ds.attrs.get('run_coords', []))}")
+    cols = [_col(ds[d].values) for d in dims]
+    idx = pd.MultiIndex.from_arrays(cols, names=dims)
+    if not idx.is_unique:
+        dup = idx[idx.duplicated()][0]
+        raise ValueError(f"runs are not unique on {dims} (e.g. {dict(zip(dims, dup))}); "
+                         "pass dims= with more run coordinates")
+    out = ds.assign_coords(run_id=(RUN, _col(ds[RUN].values))).drop_vars(RUN)
+    for d, c in zip(dims, cols):
+        out = out.assign_coords({d: (RUN, c, ds[d].attrs)})
+    out = out.set_index({RUN: dims}).unstack(RUN)
+    return out.transpose(*dims, ...)
