@@ -185,7 +185,7 @@ def test_float32_variables_roundtrip_with_nan_padding(plan, tmp_path):
     assert np.isnan(ds["psf_730"].values[1]).all()          # a run not written yet: NaN
 
 
-# --------------------------------------------------------------------------- format 2 (issues 15, 16)
+# --------------------------------------------------------------------------- format 2: shards, fixed-width strings, checksums
 def _full_store(path, plan, run_chunk=None, n=None):
     st = Store.create(path, plan, provenance(), run_chunk=run_chunk)
     pts = plan.points[:n] if n else plan.points
@@ -194,7 +194,7 @@ def _full_store(path, plan, run_chunk=None, n=None):
 
 
 def test_plain_xarray_opens_filters_and_groups_a_store(tmp_path):
-    # issue 16 item 7: only xarray + zarr, not open_store
+    # only xarray + zarr, not open_store
     plan = expand(["grid=smoke", "seed=1,2"])
     path = tmp_path / "s.zarr"
     st = _full_store(path, plan)
@@ -242,7 +242,7 @@ UDUNITS = {"1", "s", "m", "Hz", "arcsec", "m s-1", "degree", "nm", "rad", "ms"}
 
 
 def test_cf_attributes_on_every_swept_coordinate(tmp_path):
-    # issue 16 item 8
+    # CF units and long names
     plan = expand(["grid=smoke", "airmass=1.0,2.0", "xao.rate_hz=2000.0,4000.0", "xao.leak=0.0,0.01",
                    "condition.wind_mps=10.0,20.0"])
     path = tmp_path / "s.zarr"
@@ -263,7 +263,7 @@ def test_cf_attributes_on_every_swept_coordinate(tmp_path):
 
 
 def test_thread_pools_are_in_the_provenance(tmp_path):
-    # issue 16 item 9
+    # BLAS/OpenMP thread pools of the creating client
     prov = provenance()
     blas = [p for p in prov["threadpools"] if p.get("user_api") == "blas"]
     assert blas and all(isinstance(p["num_threads"], int) and p["num_threads"] >= 1 for p in blas)
@@ -280,7 +280,7 @@ def _shard(path, name):
 
 
 def test_damaged_runs_are_found_by_their_checksums(tmp_path, capsys):
-    # issue 16 item 11: overwrite 8 bytes of a chunk; delete a chunk
+    # overwrite 8 bytes of a chunk; delete a chunk
     import argparse
 
     from ristretto_grid.grid.commands import show_main, status_main
@@ -391,7 +391,7 @@ def test_a_writer_killed_while_widening_leaves_a_store_that_reopens(plan, tmp_pa
 
 
 def test_file_count_grows_with_variables_not_runs(tmp_path):
-    # issue 15 item 4: 24 and 200 runs have the same files (one shard per variable)
+    # 24 and 200 runs have the same files (one shard per variable)
     counts = {}
     for n in (24, 200):
         plan = expand(["grid=smoke", f"seed=range(1,{n // 4 + 1})"])
@@ -422,7 +422,7 @@ while True:          # rewrite the same runs over and over, batch after batch, u
 
 
 def test_sigkill_while_rewriting_shards_loses_no_stored_run(tmp_path):
-    # issue 15 item 4: shards are rewritten whole; a writer killed at any moment leaves every
+    # shards are rewritten whole; a writer killed at any moment leaves every
     # stored run intact (each shard is replaced atomically, the status is written last)
     import os
     import signal
@@ -463,8 +463,8 @@ def test_sigkill_while_rewriting_shards_loses_no_stored_run(tmp_path):
 
 
 def test_store_format_1_stays_readable_and_resumable(tmp_path):
-    # a format-1 store (tests/data: the nightly baseline until Dec 2026; vlen strings, one chunk per run) reads as
-    # before, and a sweep can still write into such a store
+    # a format-1 store (tests/data: vlen strings, one chunk per run) is readable, and a sweep can
+    # still write into such a store
     import shutil
     from pathlib import Path
 

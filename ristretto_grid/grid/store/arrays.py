@@ -16,7 +16,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import zarr
 
-from .layout import (META_WIDTH, RUN, STR_MIN_WIDTH, _codecs, _encode, _fill, _quiet, _str_list,
+from .layout import (META_WIDTH, RUN, STR_MIN_WIDTH, _compressors, _encode, _fill, _quiet, _str_list,
                      _width_for, _width_of, consolidate)
 
 
@@ -45,9 +45,6 @@ class _ArrayIO:
             for d, s in zip(self._dims(arr), arr.shape):
                 sizes[d] = max(sizes.get(d, 0), s)
         return sizes
-
-    def _codecs(self) -> Dict[str, Any]:
-        return _codecs(self.format)
 
     # ----------------------------------------------------------------- structure
     def _create(self, name: str, dims: tuple, shape: tuple, kind: str, attrs: Mapping[str, Any],
@@ -78,7 +75,7 @@ class _ArrayIO:
         with _quiet():
             return self.group.create_array(name, shape=shape, chunks=chunks, shards=shards, dtype=dt,
                                            fill_value=fill, dimension_names=dims, attributes=at,
-                                           **self._codecs())
+                                           **_compressors(self.format))
 
     def _write_new(self, name: str, values: Any, kind: str, attrs: Mapping[str, Any]) -> Any:
         """Create a 1-D array along run holding ``values``."""
@@ -119,7 +116,7 @@ class _ArrayIO:
                 new = zarr.create_array(str(side), shape=old.shape, chunks=old.chunks, shards=old.shards,
                                         dtype=f"S{width}", fill_value=b"", zarr_format=3,
                                         dimension_names=self._dims(old), attributes=dict(old.attrs),
-                                        **self._codecs())
+                                        **_compressors(self.format))
                 new[...] = _encode(_str_list(values), width).reshape(old.shape)
         except BaseException:
             shutil.rmtree(side, ignore_errors=True)

@@ -118,7 +118,7 @@ def _run_shard(n_runs: int, chunk: int) -> int:
     return min(max(chunk, -(-n_runs // chunk) * chunk), max(chunk, RUN_SHARD_MAX // chunk * chunk))
 
 
-def _codecs(store_format: int) -> Dict[str, Any]:
+def _compressors(store_format: int) -> Dict[str, Any]:
     """Compressors of a store's arrays: zstd and a CRC-32C (format 2), Zarr's default before."""
     if store_format < 2:
         return {}

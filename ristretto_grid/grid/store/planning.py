@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Type, TypeVar
 
 import numpy as np
 import zarr
@@ -23,13 +23,15 @@ from .layout import (META, RUN, RUN_CHUNK, SKELETON, STORE_FORMAT, _coord_array,
 _RUN_LONG_NAME = "run identity (hash of the resolved physics configuration)"
 _STATUS_LONG_NAME = "run status: empty (not done), ok, diverged or failed"
 
+_S = TypeVar("_S", bound="_PlannedRuns")
+
 
 class _PlannedRuns:
     """Mixin of :class:`~.core.Store`: creating a store from a plan and extending it."""
 
     @classmethod
-    def create(cls, path: Path, plan: Any, prov: Mapping[str, Any], command: str = "",
-               run_chunk: Optional[int] = None) -> Any:
+    def create(cls: Type[_S], path: Path, plan: Any, prov: Mapping[str, Any], command: str = "",
+               run_chunk: Optional[int] = None) -> _S:
         """Create the store with every planned run pending (status empty).
 
         ``run_chunk``: runs per chunk along ``run`` (default :data:`RUN_CHUNK`)."""
