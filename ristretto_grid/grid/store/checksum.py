@@ -1,6 +1,6 @@
 """Per-run checksums: a digest of everything the store wrote for a run, and its verification.
 
-``checksum(run)`` (uint64) is written just before ``status``; :meth:`_Integrity.verify`
+``checksum(run)`` (uint64) is written just before ``status``; :meth:`Store.verify`
 recomputes it from the stored values, so a run whose data were deleted or overwritten is
 reported *damaged* (``ristretto-grid status --verify``) and recomputed by the next sweep.
 """
