@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""Error budget of one seeing / airmass for the 4 loop settings of paper60, e2e beside Fourier
-(issue 17 item 4): the ablation set of each loop setting (``ristretto-grid budget``) into one
+"""Error budget of one seeing / airmass for the 4 loop settings of paper60, e2e beside Fourier:
+the ablation set of each loop setting (``ristretto-grid budget``) into one
 store, then one Markdown table of every term per loop setting and the per-KL-mode-bin ratio
 e2e / Fourier.
 

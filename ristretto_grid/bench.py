@@ -100,7 +100,7 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
 
 
 def adaptive_steady_state(cfg: Any, t_steady_s: float, span_s: float) -> Tuple[float, float]:
-    """When to start the clock and for how long [s] so that the control laws of issue 12 are
+    """When to start the clock and for how long [s] so that the adaptive control laws are
     timed in their steady state: an optimized-gain or predictive controller trains on the
     telemetry recorded since the last hand-over (the B-WFS switch, else the end of the
     bootstrap ramp) after ``control_settle_s``, for a window; before its first update it costs

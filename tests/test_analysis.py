@@ -147,7 +147,7 @@ def test_plot_command_writes_the_pngs(smoke_path, tmp_path, capsys):
     assert main(["plot", str(tmp_path / "nope.zarr")]) == 2
 
 
-# --------------------------------------------------------------------------- issue 16 item 10: figure defects
+# --------------------------------------------------------------------------- shared limits, readable log axes, colour bars
 def test_rho_star_panels_share_their_y_limits(wide):
     fig = F.rho_star_vs_seeing(wide)
     axes = [ax for ax in fig.axes if ax.get_title().startswith("airmass")]

@@ -182,7 +182,7 @@ def test_von_karman_theory_limits():
 
 @pytest.mark.parametrize("frac", [(0.0, 0.5), (0.5, 0.5), (0.125, 0.125), (0.375, 0.125), (0.3, 0.7)])
 def test_subpixel_translation_keeps_structure_function(paper_sampled, frac):
-    # Requirement (issue 2, part 4): the translated screens' structure function within 5 %
+    # Requirement: the translated screens' structure function within 5 %
     # of theory at 2, 4, 8 px for arbitrary sub-pixel offsets.  x4-oversampled screens with
     # bilinear weights: worst offset (1/8, 1/8) gives -2.6 / -1.0 / -0.4 %.
     ens, _ = paper_sampled

@@ -1,4 +1,4 @@
-"""``ristretto-grid bench``: it times the real run at steady state (issue 11 item 2) and the
+"""``ristretto-grid bench``: it times the real run at steady state and the
 whole-run split (``--run``); these tests check what is timed, never how fast."""
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def test_bench_times_the_real_sequence_at_steady_state():
 
 
 def test_bench_times_the_adaptive_laws_after_their_first_update():
-    # Issue 12 item 6: the optimized gains and the predictor are timed in their steady state:
+    # The optimized gains and the predictor are timed in their steady state:
     # the clock starts one frame after their first update (B-WFS switch 20 ms + settle 5 ms +
     # window 30 ms) and runs one update period (20 ms) + 2 frames, so exactly one update of each
     # falls in the timed frames, inside Controller.step (the control share).

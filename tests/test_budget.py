@@ -1,4 +1,4 @@
-"""The error budget of one configuration (issue 17 items 2 and 4): terms by removal paired by
+"""The error budget of one configuration: terms by removal paired by
 seed, and the per-mode-bin comparison with the Fourier model's modal projection."""
 from __future__ import annotations
 

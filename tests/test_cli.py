@@ -1,4 +1,4 @@
-"""The command line as a Hydra / xarray user meets it (issue 16): complete config errors, one-line
+"""The command line as a Hydra / xarray user meets it: complete config errors, one-line
 path errors checked before any work, --version / --cfg / help texts, output for every accepted
 configuration, validation before work, compare's number formatting. No Dask here (see
 test_grid_sweep.py for the sweep's progress lines, dashboard, Ctrl-C and --retry-failed)."""

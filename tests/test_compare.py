@@ -251,7 +251,7 @@ def test_nightly_grid_is_small_and_representative():
     assert all(c["xao"]["bwfs"]["enabled"] for c in cfgs)
     div = [c for c in cfgs if c["xao"]["gain"] >= 2.0]                              # the must-diverge case
     assert div and all(c["xao"]["delay_frames"] == 2 for c in div)
-    # the control laws of issue 12, one step each: optimized gains and the predictor
+    # the adaptive control laws, one step each: optimized gains and the predictor
     laws = {(c["xao"]["gain_mode"], c["xao"]["controller"]) for c in cfgs}
     assert laws == {("fixed", "integrator"), ("optimized", "integrator"), ("fixed", "predictive")}
     frames = sum(c["duration_s"] * c["xao"]["rate_hz"] for c in cfgs if c not in div)

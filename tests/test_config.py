@@ -1,4 +1,4 @@
-"""Config tree and schema (issue 2, item 2; SPEC section 10): names, overrides, clear errors."""
+"""Config tree and schema (SPEC section 10): names, overrides, clear errors."""
 from __future__ import annotations
 
 import numpy as np
@@ -70,7 +70,7 @@ def test_vlt_pupil():
     assert np.all(p.segments.sum(axis=0) <= p.transmission + 1e-9)
 
 
-# ------------------------------------------------------------------ one home for every default (issue 11)
+# ------------------------------------------------------------------ one home for every default
 def test_constructor_defaults_are_the_schemas():
     """The schema is the only place defaults live: the physics classes' keyword defaults are
     read from it (a changed schema default changes them too)."""

@@ -1,4 +1,4 @@
-"""The controllers figure and table (issue 12, item 5) on a fake controllers store with known
+"""The controllers figure and table on a fake controllers store with known
 values: means and standard errors over the seeds exactly, error bars drawn, gaps and statuses."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Dead HODM actuators and their consequences (issue 13 item 3; optics/dm.py, optics/modes.py)."""
+"""Dead HODM actuators and their consequences (optics/dm.py, optics/modes.py)."""
 from __future__ import annotations
 
 import numpy as np

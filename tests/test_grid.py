@@ -131,7 +131,7 @@ def test_lock_refuses_a_live_sweep_and_takes_over_a_dead_one(tmp_path):
 
 
 def test_an_empty_or_unreadable_lock_is_stale(tmp_path):
-    # issue 16 item 13: a 0-byte lock (created on a full file system) blocked a store for ever
+    # a 0-byte lock (created on a full file system) is stale, not a lock held for ever
     from ristretto_grid.grid import lock as glock
 
     store = tmp_path / "s.zarr"
@@ -300,7 +300,7 @@ def test_allow_children_lets_a_daemon_start_a_child():
     assert "daemonic processes are not allowed to have children" in refused and exitcode == 0
 
 
-# --------------------------------------------------------------------------- the run process (issue 16 item 15)
+# --------------------------------------------------------------------------- the run process
 PROBE = '''import sys
 from ristretto_grid.config import compose, to_plain
 from ristretto_grid.grid.executor import Task, execute

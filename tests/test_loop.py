@@ -1,4 +1,4 @@
-"""Closed-loop behaviour (issue 3, item 10) at fidelity=quick.
+"""Closed-loop behaviour at fidelity=quick.
 
 Tolerances: "converges to ~0" means the residual falls below 1 % of the static aberration;
 stability means status ok with a residual well below the open-loop WFE; the Strehl and
@@ -74,7 +74,7 @@ def test_goal_loop_median_seeing_performance():
     assert str(ds.status.values) == "ok", str(ds.reason.values)
     ol, cl = float(ds.wfe_open_loop_nm), float(ds.wfe_nm)
     assert ol / cl > 10, (ol, cl)
-    # Strehl at 1600 nm from the residual WFE (Marechal), issue 3: > 0.8
+    # Strehl at 1600 nm from the residual WFE (Marechal): > 0.8
     s1600 = np.exp(-(2 * np.pi * cl * 1e-9 / 1600e-9) ** 2)
     assert s1600 > 0.8, (cl, s1600)
 
@@ -99,7 +99,7 @@ def test_same_seed_same_result_other_seed_other():
 
 
 def test_optical_gain_compensation_brings_modal_response_to_set_gain():
-    """Closed-loop modal response (optical gain x compensation) within 20 % of 1 (issue 3, item 5).
+    """Closed-loop modal response (optical gain x compensation) within 20 % of 1.
 
     Measured with push-pull probes around the final closed-loop residual on modes that are
     not among the tracker's probe modes, so the check is not the estimate compared with itself.

@@ -1,4 +1,4 @@
-"""The LWE comparison (issue 13 item 6): ristretto_grid/analysis/lwe.py on fake stores of the LWE
+"""The LWE comparison: ristretto_grid/analysis/lwe.py on fake stores of the LWE
 grids with known rho_star and injected divergences (the numbers are not physics)."""
 from __future__ import annotations
 

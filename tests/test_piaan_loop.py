@@ -1,4 +1,4 @@
-"""PIAAN couplings inside the closed loop (issue 4, items 3-5) at fidelity=quick."""
+"""PIAAN couplings inside the closed loop at fidelity=quick."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Science outputs sampled every ``fidelity.science_sample_s`` (issue 14): the atmosphere's
+"""Science outputs sampled every ``fidelity.science_sample_s``: the atmosphere's
 science rows only in the frames that read them, the loop itself unchanged frame by frame."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Seed ensembles (issue 17 item 5): ``points_frame``, ``show`` and every figure give the mean and
+"""Seed ensembles: ``points_frame``, ``show`` and every figure give the mean and
 the standard error over the ok seeds of a grid point (ristretto_grid/analysis/tables.py,
 figures.py, grid/commands.py).
 

@@ -1,4 +1,4 @@
-"""The study pipeline (issue 17 item 6): per-point budget by removal, paired by seed, against
+"""The study pipeline: per-point budget by removal, paired by seed, against
 numbers built into the runs; the report folder from the command line."""
 from __future__ import annotations
 
@@ -155,7 +155,7 @@ def test_a_budget_store_reports_as_a_study_of_its_three_variants(tmp_path):
 
 
 def test_a_study_with_an_lwe_axis_gains_the_lwe_comparison(tmp_path):
-    """`ristretto-grid study lwe=disabled,petal ...` (issue 13 item 6): the report gets the LWE
+    """`ristretto-grid study lwe=disabled,petal ...`: the report gets the LWE
     figure and table, with a no-atmosphere LWE-only point beside the turbulent ones."""
     def modify(point, rec):
         if point.config["lwe"]["name"] == "petal":

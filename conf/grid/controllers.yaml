@@ -1,4 +1,4 @@
-# Issue 12: control laws side by side. The 4 loop settings of paper60 (2 rates x 2 (delay, gain)
+# The control laws side by side. The 4 loop settings of paper60 (2 rates x 2 (delay, gain)
 # pairs) x xao.gain_mode (fixed | optimized) x xao.controller (integrator | predictive) at p10 / p50 /
 # p90, airmass 1.25 = 48 runs (one seed; add `seed=1,2,3` on the command line for the closing
 # note's mean and standard error). predictive + optimized: the predictor's fall-back integrator

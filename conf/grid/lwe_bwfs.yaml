@@ -1,4 +1,4 @@
-# The B-WFS variants the low-wind effect stresses (issue 13 item 4): under the petal LWE
+# The B-WFS variants the low-wind effect stresses: under the petal LWE
 # (conf/lwe/petal.yaml) at p50, airmass 1.25, 2 kHz: B-WFS type (Zernike pi/8, Zernike pi/2,
 # unmodulated 3-sided pyramid) x the modes it takes (KL 1-50, 1-100) x the hand-over gate
 # (`xao.bwfs.min_optical_gain` 0.3, the default, and 0 = off, so that the divergences the gate

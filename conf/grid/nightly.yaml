@@ -8,7 +8,7 @@
 # The third (delay, gain) step, gain 2.5 at 2 frames of delay, is far beyond the stability limit
 # of an integrator with 2 frames of delay (gain < 1): it must diverge, and one that stops
 # diverging is a regression (any status change is). The fourth and fifth steps are the control
-# laws of issue 12 at 2 frames of delay: optimized modal gains (xao.gain_mode=optimized, starting
+# adaptive laws at 2 frames of delay: optimized modal gains (xao.gain_mode=optimized, starting
 # from gain 0.5) and the predictive controller (xao.controller=predictive, its integrator and
 # fall-back gain 0.6); their gains differ from the fixed steps' only so that `gain` still tells
 # every step apart. 5 steps x 2 conditions x 2 rates x 3 seeds = 60 runs. Same format as paper60.yaml.

@@ -1,4 +1,4 @@
-"""The control laws side by side (issue 12, item 5): a store of ``conf/grid/controllers.yaml``.
+"""The control laws side by side: a store of ``conf/grid/controllers.yaml``.
 
 The grid: condition (p10 / p50 / p90) x ``xao.rate_hz`` x (``xao.delay_frames``, ``xao.gain``)
 x ``xao.gain_mode`` (fixed | optimized) x ``xao.controller`` (integrator | predictive) at

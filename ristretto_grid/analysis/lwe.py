@@ -1,4 +1,4 @@
-"""The low-wind-effect comparison (issue 13 item 6): rho_star with and without the LWE per grid point.
+"""The low-wind-effect comparison: rho_star with and without the LWE per grid point.
 
 Reads a store of ``conf/grid/lwe.yaml`` (LWE off / petal / cooling x conditions, the no-atmosphere
 LWE-only points x loop rates x B-WFS types) or ``conf/grid/lwe_bwfs.yaml`` (the B-WFS variants: modes

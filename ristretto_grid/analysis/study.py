@@ -394,7 +394,7 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
         save("e2e_vs_fourier", lambda: F.e2e_vs_fourier(sub_full))
     lwe_modes = sorted(set(str_values(sub_full["lwe"].values))) if "lwe" in sub_full.coords else []
     lwe_text = ""
-    if len(lwe_modes) > 1:            # `ristretto-grid study lwe=disabled,petal,cooling`: issue 13's comparison
+    if len(lwe_modes) > 1:            # `ristretto-grid study lwe=disabled,petal,cooling`: the LWE comparison
         from . import lwe as L
 
         save("lwe", lambda: L.lwe_figure(sub_full))
