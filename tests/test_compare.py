@@ -255,7 +255,7 @@ def test_nightly_grid_is_small_and_representative():
     laws = {(c["xao"]["gain_mode"], c["xao"]["controller"]) for c in cfgs}
     assert laws == {("fixed", "integrator"), ("optimized", "integrator"), ("fixed", "predictive")}
     frames = sum(c["duration_s"] * c["xao"]["rate_hz"] for c in cfgs if c not in div)
-    assert frames <= 72000          # ~5 ms/frame at quick (bench, Dec 2026): ~6 min of CPU, 2 cores
+    assert frames <= 72000          # the nightly grid's frame budget (its CPU time: docs/findings/tests.md)
 
 
 def test_nightly_pipeline_runs_blesses_and_flags_a_regression(tmp_path):

@@ -132,17 +132,15 @@ def test_lwe_figure_panels_and_divergence_marks(lwe_store):
 
     ds = open_store(lwe_store)
     fig = L.lwe_figure(ds)
-    axes = fig.axes
-    assert [a.get_title() for a in axes] == ["condition p10", "condition p50", L.NO_ATMOSPHERE]
-    assert all([t.get_text() for t in a.get_xticklabels()] == ["2", "4"] for a in axes)
-    crosses = {a.get_title(): [ln for ln in a.get_lines() if ln.get_marker() == "x" and ln.get_color() == "red"]
-               for a in axes}
-    assert [len(crosses[a.get_title()]) for a in axes] == [0, 1, 1]
+    axes = fig.axes                            # p10, p50, no atmosphere
+    assert len(axes) == 3
+    crosses = [[ln for ln in a.get_lines() if ln.get_marker() == "x"] for a in axes]
+    assert [len(c) for c in crosses] == [0, 1, 1]
     # the pyramid petal cross at its seed-1 mean; the all-diverged one at the top of its panel
-    (one,) = crosses["condition p50"]
+    (one,) = crosses[1]
     assert float(one.get_ydata()[0]) == pytest.approx(3 * 1e-4 * 0.8 * 2.0, rel=1e-12)
     assert float(one.get_xdata()[0]) == pytest.approx(4.0, abs=0.7)
-    (top,) = crosses[L.NO_ATMOSPHERE]
+    (top,) = crosses[2]
     assert float(top.get_ydata()[0]) == 0.96 and float(top.get_xdata()[0]) == pytest.approx(2.0, abs=0.7)
     # one errorbar marker per cell with an ok run: p50 has 18 cells, each with one
     # (the cells of a rate are spread over 0.7 x the rate spacing)

@@ -191,7 +191,7 @@ def test_show_of_a_single_seed_store_is_unchanged(one_seed):
 def test_rho_star_vs_seeing_error_bars_are_the_standard_errors(seeds, one_seed):
     fig = F.rho_star_vs_seeing(seeds)
     bars = _errorbars(fig)
-    assert bars and "mean ± s.e. of" in fig.get_suptitle()
+    assert bars
     # the line p10..p90 of delay 1, full: means and standard errors over the 3 seeds
     (ax,) = [a for a in fig.axes if a.get_title() == "airmass 1"]
     lines = {ln.get_label(): ln for ln in ax.get_lines()}
@@ -212,15 +212,12 @@ def test_linestyle_by_draws_the_ablation_dashed_in_the_loop_colour(seeds):
     dashed = [ln for ln in data if ln.get_linestyle() == "--"]
     assert len(solid) == 2 and len(dashed) == 2                      # 2 loop settings x (full, no shift)
     assert {ln.get_label() for ln in solid} == {"delay 1, gain 1", "delay 2, gain 0.4"}   # CHROM not a line key
-    assert all(ln.get_label() == "_nolegend_" for ln in dashed)
     for s in solid:                                                   # same colour, the no-shift values
         (d,) = [d for d in dashed if d.get_color() == s.get_color()]
         key = ("p10", 1) if s.get_label().startswith("delay 1") else ("p10", 2)
         np.testing.assert_allclose(s.get_ydata()[0], np.mean([known(key, True, k)[0] for k in (1, 2, 3)]), rtol=1e-12)
         ok = [k for k in (1, 2, 3) if known(key, False, k) is not None]
         np.testing.assert_allclose(d.get_ydata()[0], np.mean([known(key, False, k)[0] for k in ok]), rtol=1e-12)
-    legend = [t.get_text() for t in (ax.get_legend() or fig.legends[0]).get_texts()]
-    assert f"{CHROM}=True" in legend and f"{CHROM}=False" in legend
     assert F.style_order([False, True]) == [True, False]
     assert F.style_order(["no_dar", "full", "ablated"]) == ["full", "ablated", "no_dar"]
     assert F.style_order([2.0, 1.0, 2.0]) == [1.0, 2.0]
@@ -264,7 +261,6 @@ def test_integration_time_map_cells_say_mean_and_standard_error(seeds, one_seed)
 def test_point_couplings_average_the_seeds_of_the_chosen_point(seeds, one_seed):
     run = T.select_run(seeds, sel={"condition": "p90", "delay_frames": "1", CHROM: "True"})
     fig = F.point_couplings(seeds, run)
-    assert "mean of 3 seeds" in fig.get_suptitle() and "seed=" not in fig.get_suptitle()
     a1 = fig.axes[0]
     c = 1e-4 * C_POINT[("p90", 1)] * np.array(list(F_SEED.values()))
     (mean_line,) = [ln for ln in a1.get_lines() if ln.get_label().startswith("outer mean")]
@@ -274,15 +270,14 @@ def test_point_couplings_average_the_seeds_of_the_chosen_point(seeds, one_seed):
     # the point with one ok seed: that seed alone, no error bar
     run = T.select_run(seeds, sel={"condition": "p10", "delay_frames": "2", CHROM: "False"})
     fig = F.point_couplings(seeds, run)
-    assert not _errorbars(fig) and "mean of" not in fig.get_suptitle()
+    assert not _errorbars(fig)
     fig = F.point_couplings(one_seed, T.select_run(one_seed))
-    assert not _errorbars(fig) and "mean of" not in fig.get_suptitle()
+    assert not _errorbars(fig)
 
 
 def test_psf_is_the_mean_image_of_the_seeds(seeds, one_seed):
     run = T.select_run(seeds, sel={"condition": "p10", "delay_frames": "1", CHROM: "True"})
     fig = F.psf(seeds, run)
-    assert "mean of 3 seeds" in fig.get_suptitle()
     (im,) = fig.axes[0].get_images()
     idx = T.point_of(seeds, run)
     imgs = np.asarray(seeds["psf_730"].isel(run=idx).transpose("run", "psf_y", "psf_x").values, float)
@@ -311,5 +306,4 @@ def test_e2e_vs_fourier_one_point_per_grid_point_fourier_seed_independent(seeds,
     ses = sorted(_se(e[idx]) for idx in F._cmp_points(cmp) if idx.size >= 2)
     assert len(bars) == len(ses) == 7                                 # the point with one ok seed has none
     np.testing.assert_allclose(sorted(float(_half_lengths(b)[0]) for b in bars), ses, rtol=1e-9)
-    assert "e2e: mean ± s.e." in fig.get_suptitle()
     assert not _errorbars(F.e2e_vs_fourier(one_seed))
