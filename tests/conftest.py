@@ -1,7 +1,7 @@
-"""Fixtures shared by the test modules (moved here from the modules that each had a copy).
+"""Fixtures shared by the test modules.
 
 * ``pupil32``: the VLT pupil on 32 px (WFS and KL-mode tests);
-* ``smoke_plan``: the smoke grid expanded once per session (Hydra composition ~0.5-1.5 s);
+* ``smoke_plan``: the smoke grid expanded once per session (Hydra composition is slow);
 * ``smoke_store``: a complete smoke store of the fake runner (all ok), written once per session;
 * ``fake_dir``: the marker folder of the fake runners (``RISTRETTO_FAKE_DIR``);
 * ``client``: a 2-worker Dask LocalCluster with a short worker TTL, one per test module.

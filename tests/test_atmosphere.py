@@ -154,8 +154,8 @@ def test_generator_variance_and_structure_function_exact(paper_sampled):
     # The generator's ensemble variance sum(w) vs von Karman 0.0863 (L0/r0)^(5/3)
     # (= D(inf)/2; Conan 2000) and its structure function at integer fine offsets vs
     # D_vK(r) (hcipy.phase_structure_function_von_karman form) at 2..119 px.  Tolerances:
-    # 1.5 % on the variance (measured 0.991: the subharmonics are an approximation of the
-    # power below the fundamental of the 28.8 x 38.4 m box), 1 % on D from 2 px up.
+    # 1.5 % on the variance (the subharmonics are an approximation of the power below the
+    # fundamental of the 28.8 x 38.4 m box), 1 % on D from 2 px up.
     ens, _ = paper_sampled
     assert ens.variance == pytest.approx(A.von_karman_variance(1.0, L0), rel=0.015)
     assert A.von_karman_variance(1.0, L0) == pytest.approx(0.0863 * L0 ** (5 / 3), rel=2e-3)
@@ -183,8 +183,8 @@ def test_von_karman_theory_limits():
 @pytest.mark.parametrize("frac", [(0.0, 0.5), (0.5, 0.5), (0.125, 0.125), (0.375, 0.125), (0.3, 0.7)])
 def test_subpixel_translation_keeps_structure_function(paper_sampled, frac):
     # Requirement: the translated screens' structure function within 5 %
-    # of theory at 2, 4, 8 px for arbitrary sub-pixel offsets.  x4-oversampled screens with
-    # bilinear weights: worst offset (1/8, 1/8) gives -2.6 / -1.0 / -0.4 %.
+    # of theory at 2, 4, 8 px for arbitrary sub-pixel offsets (x4-oversampled screens with
+    # bilinear weights).
     ens, _ = paper_sampled
     for r_px in (2, 4, 8):
         th = A.von_karman_structure_function(r_px * ens.dpx, 1.0, L0)
@@ -312,8 +312,8 @@ def test_subpixel_monte_carlo_matches_ensemble(mc_screens):
 def test_point_variance_monte_carlo():
     # Point variance of the OPD = von Karman sigma^2 = 0.0863 (L0/r0)^(5/3) (finite thanks to
     # L0).  10 seeds x 50 footprints 60 m apart (3 L0: independent); pupil-pitch screens
-    # (subpixel="bilinear" at integer-pixel times: no interpolation).  Tolerance 15 %: the
-    # relative spread of the 10-seed mean measured over seed sets is ~5 %.
+    # (subpixel="bilinear" at integer-pixel times: no interpolation).  Tolerance 15 %: about
+    # three times the relative spread of the 10-seed mean over seed sets.
     pup = make_pupil(16)
     r0 = 0.5
     vals = []

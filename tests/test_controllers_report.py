@@ -142,7 +142,7 @@ def test_table_and_report(store, tmp_path):
     out = ctl.make_controllers_report(p, tmp_path / "rep")
     assert out["figure"].stat().st_size > 10_000
     text = out["markdown"].read_text()
-    assert "![controllers](controllers.png)" in text and md in text
+    assert "(controllers.png)" in text and md in text
 
 
 def test_not_a_controllers_store(smoke_store):

@@ -28,8 +28,8 @@ def _nearest(dm, x, y):
 
 def test_dead_actuator_raises_the_fitting_error_locally(pupil64):
     """Fit of von Karman maps (r0 = 0.15 m at 500 nm, L0 = 20 m; 8 maps) by a 21 x 21 HODM, actuator
-    at (1.6, 1.2) m dead: the residual within one pitch of it grows (measured 2.3x), the residual more
-    than 3 pitches away does not change (measured 1.00005x); the dead actuator's command is 0."""
+    at (1.6, 1.2) m dead: the residual within one pitch of it grows, the residual more
+    than 3 pitches away does not change; the dead actuator's command is 0."""
     p = pupil64
     h0 = HODM(p, n_across=21)
     k, dev = _nearest(h0, 1.6, 1.2)

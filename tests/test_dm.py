@@ -219,7 +219,7 @@ def test_fitting_error_coefficient():
     res -= ((res * w).sum(1) / N)[:, None]
     var = (res ** 2 * w).sum(1) / N
     a = (var.mean() + _missing_variance(pupil.pixel_m, r0)) / (dm.pitch_m / r0) ** (5 / 3)
-    assert 0.2 < a < 0.35, a          # measured 0.240 (0.217 fitted + 0.023 beyond Nyquist)
+    assert 0.2 < a < 0.35, a          # fitted + beyond-Nyquist variance
 
 
 def test_fit_recovers_dm_shapes(hodm17):

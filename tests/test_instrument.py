@@ -41,4 +41,4 @@ def test_int16_reconstructor_changes_a_run_by_less_than_its_quantisation():
     a = simulate(compose(over))
     b = simulate(compose(over + ["fidelity.reconstructor_dtype=float32"]))
     assert str(a.status.values) == str(b.status.values) == "ok"
-    assert float(a.wfe_nm) == pytest.approx(float(b.wfe_nm), rel=1e-4)   # measured 6e-7
+    assert float(a.wfe_nm) == pytest.approx(float(b.wfe_nm), rel=1e-4)

@@ -35,7 +35,7 @@ def test_static_aberration_converges_to_zero(lodm, tol_nm):
 
     HODM alone: the residual goes to numerical zero (< 0.1 % of the aberration). With the LODM
     offload the LODM's fit of the offloaded modes leaves a small component outside the controlled
-    modes (measured 1.4 nm, 3 %): the bound is 5 % of the aberration.
+    modes: the bound is 5 % of the aberration.
     """
     cfg = _cfg("atmosphere.enabled=false", "noise.enabled=false", "duration_s=0.06",
                "xao.bwfs.enabled=false", "xao.optical_gain=none", "piaan.enabled=false",
@@ -151,8 +151,7 @@ def test_loss_of_lock_reacquires_from_a_flat_mirror(max_relocks, modulated_fract
 
     The unmodulated pyramid cannot close on it (optical gain ~0): one loss of lock, then a
     re-acquisition on the modulated sensor from a flat HODM with the B-WFS paused, and the residual
-    goes to ~0 (< 1 % of the step). Measured: 0.0 nm; keeping the HODM state left 87-113 nm,
-    keeping the Zernike B-WFS on modes 1-100 diverged. With max_relocks=1 that re-acquisition is
+    goes to ~0 (< 1 % of the step). With max_relocks=1 that re-acquisition is
     final: modulated from the loss of lock (frame 208: the step at frame 200 + the 2 ms detection)
     to the end, fraction (120 + 192) / 400 = 0.78 instead of (120 + 120) / 400 = 0.6.
     """

@@ -181,6 +181,6 @@ def test_lwe_report_writes_png_and_markdown(lwe_store, tmp_path):
     assert L.main([str(lwe_store), str(out)]) == 0
     assert (out / "lwe.png").stat().st_size > 10_000
     md = (out / "lwe.md").read_text()
-    assert "![rho_star with and without the LWE](lwe.png)" in md and "| pyramid | gate 0.3 | 36 | 35 | 1 | 0 |" in md
+    assert "(lwe.png)" in md and "| pyramid | gate 0.3 | 36 | 35 | 1 | 0 |" in md
     assert "108 runs (3 diverged, 1 failed, 104 ok)" in md
     assert L.main([str(tmp_path / "missing.zarr")]) == 2

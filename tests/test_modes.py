@@ -59,7 +59,7 @@ def test_kl_orthonormal_piston_free_decreasing(pupil32, hodm13, kl64):
     rec = 2.0 * (hodm13.influence.astype(np.float64) @ kl64.m2c).T
     assert np.max(np.abs(rec - kl64.modes)) < 1e-10 * np.max(np.abs(kl64.modes))
     # tip and tilt first: a nearly degenerate pair (the 101 deg spiders break the x/y
-    # symmetry of the VLT pupil: measured 0.3 % apart at 32 px)
+    # symmetry of the VLT pupil: within 1 %)
     assert kl64.variances[0] == pytest.approx(kl64.variances[1], rel=1e-2)
     assert kl64.variances[1] > 2 * kl64.variances[2]
 
@@ -69,7 +69,7 @@ def test_kl_float32_storage(pupil32, hodm13):
     assert kl.modes.dtype == np.float32 and kl.modes.shape == (100, 32 * 32)
     assert kl.m2c.shape == (hodm13.n_act, 100)
     w = pupil32.transmission
-    # float32 storage: orthonormal to 1e-6 (float32 rounding of unit-RMS maps, measured ~3e-8)
+    # float32 storage: orthonormal to 1e-6 (float32 rounding of unit-RMS maps)
     assert np.max(np.abs(_gram(kl.modes, w) - np.eye(100))) < 1e-6
     # the float32 DM application reproduces the modes to float32 rounding
     rec = hodm13.opd_m(kl.m2c.T)
@@ -138,7 +138,7 @@ def test_kl_with_petal(pupil32):
     assert np.max(np.abs(_gram(kl.modes, w) - np.eye(153))) < 1e-6
     assert np.max(np.abs(kl.modes @ w / w.sum())) < 1e-10
     # the DM-fitted petal modes span (nearly) the pure petal modes: overlap singular values.
-    # Measured 0.98-0.99 with a 0.5 m pitch; the 4 cm spider step is below the DM resolution.
+    # Not 1: the 4 cm spider step is below the DM resolution (0.5 m pitch).
     ov = np.linalg.svd(_gram(np.r_[kl.modes[kl.petal_slice], M.petal_modes(pupil)], w)[:3, 3:])[1]
     assert np.all(ov > 0.95)
 

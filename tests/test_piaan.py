@@ -1,8 +1,8 @@
 """Tests of the PIAA-Nuller IFU (ristretto_grid.piaan), SPEC section 6 and 9.
 
 Tolerances are stated next to each check with where the number comes from. Pupils of
-64-96 px keep the file fast; the leak is converged to ~2e-6 absolute at 64 px (measured
-against 192 px), the couplings of order 0.5 to ~1e-4 relative.
+64-96 px keep the file fast; the leak is converged to ~2e-6 absolute at 64 px (against
+192 px), the couplings of order 0.5 to ~1e-4 relative.
 """
 import dataclasses
 
@@ -196,7 +196,7 @@ def test_fast_path_matches_output_plane_path(ifu64, vlt64):
     phase = _low_order_phase(vlt64, LAMBDAS, rms_nm=60.0)
     s_in, p_in = ifu64.couple(phase)
     s_out, p_out = ifu64.couple_field(ifu64.output_field(phase), energy_m2=ifu64.output_flux_m2)
-    # two discretisations of the same integral at 64 px (measured): couplings ~0.5 agree to
+    # two discretisations of the same integral at 64 px: couplings ~0.5 agree to
     # 5e-3, leaks (here 4e-5..4e-3) to 3 % plus the ~2e-6 absolute discretisation floor
     np.testing.assert_allclose(s_out[0], s_in[0], rtol=5e-3)
     np.testing.assert_allclose(p_out[1:], p_in[1:], rtol=5e-3)
@@ -298,8 +298,7 @@ def test_long_exposure_structure_function_equals_quadrature_of_frames(ifu64, vlt
 
 def test_per_frame_kernel_matches_complex128_overlaps(ifu64):
     """The per-frame compact kernel (row 0 real, opposite fibers conjugate, float64 sums) gives
-    the couplings of the full 13-row float32 weights summed in complex128: measured 6e-7
-    relative at 120 px (the complex64 gemv it replaced: 7e-5), here bounded at 1e-5 on every
+    the couplings of the full 13-row float32 weights summed in complex128, here bounded at 1e-5 on every
     star (1e-6 .. 0.55) and planet coupling."""
     rng = np.random.default_rng(11)
     phase = (0.3 * rng.standard_normal((len(LAMBDAS), 64 * 64))).astype(np.float32)

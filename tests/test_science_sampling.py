@@ -62,7 +62,7 @@ def test_sampled_science_leaves_the_loop_identical_and_samples_the_couplings():
         np.testing.assert_array_equal(sampled[key], every[key], err_msg=key)
     np.testing.assert_allclose(sampled["rho_star"], ref_dec["rho_star"], rtol=1e-6)
     np.testing.assert_allclose(sampled["rho_planet"][1:], ref_dec["rho_planet"][1:], rtol=1e-6)
-    np.testing.assert_allclose(sampled["psf_730"], every["psf_730"], rtol=1e-6)   # PSF: every 2.5 ms as before
+    np.testing.assert_allclose(sampled["psf_730"], every["psf_730"], rtol=1e-6)   # PSF: every 2.5 ms in both
     # the Strehl of one frame in three: the same average to a few per cent over 0.025 s
     np.testing.assert_allclose(sampled["strehl"], every["strehl"], rtol=0.03)
     assert not np.array_equal(sampled["strehl"], every["strehl"])

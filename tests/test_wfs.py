@@ -76,7 +76,7 @@ def test_flat_wavefront_gives_zero_signal(sensors, name):
 def test_small_phase_response_is_linear_and_push_pull_symmetric(sensors, name):
     # s(a) = a L + a^2 Q + a^3 C: the push-pull slope (s(a) - s(-a)) / 2a = L + a^2 C deviates
     # from L by O(a^2) and the even part |s(a) + s(-a)| / |s(a) - s(-a)| = a |Q|/|L| grows
-    # as a. Measured |C|/|L| <~ 2 and |Q|/|L| <~ 1 for these modes: tolerances 2 % on the
+    # as a. With |C|/|L| <~ 2 and |Q|/|L| <~ 1 for these modes: tolerances 2 % on the
     # slope at 0.05 rad (8 a^2) and 0.1 on the even part (2 a), plus the scaling itself.
     wfs, lam = sensors[name]
     for mode_name, mode in _modes(wfs.pupil).items():
@@ -139,8 +139,7 @@ def test_pyramid_pupil_images_are_separate_and_conserve_flux(sides):
     s = wfs.n_subap
     per = np.array([ref[oy:oy + s, ox:ox + s].sum() for oy, ox in wfs.pupil_origins])
     # Unmodulated, the pyramid edges diffract much light outside the geometric pupils (the
-    # Hilbert-transform tails of the knife edges): measured 0.71 (3 faces) / 0.68 (4 faces)
-    # of the light in the windows. Per pupil: equal by symmetry for 4 faces; for 3 faces
+    # Hilbert-transform tails of the knife edges): 60-80 % of the light is in the windows. Per pupil: equal by symmetry for 4 faces; for 3 faces
     # the square focal sampling breaks the 3-fold symmetry by ~4 % (module docstring).
     assert 0.6 < per.sum() < 0.8
     assert (per.max() - per.min()) / per.mean() < (0.06 if sides == 3 else 0.01)
@@ -169,7 +168,7 @@ def test_pyramid_geometry_rules():
 def test_unmodulated_pyramid_is_more_sensitive_at_low_order(pupil32):
     # The modulated pyramid's tilt gain falls as ~1 / (pi r_mod / 2) once r_mod >> 1 lambda/D
     # (geometric regime), while the unmodulated one keeps the diffraction-limited gain:
-    # expect a factor of several at 3 lambda/D (measured 12 with 4 faces).
+    # expect a factor of several at 3 lambda/D.
     tilt = _modes(pupil32)["tilt"]
     a = 0.01
     gains = {}
@@ -210,7 +209,7 @@ def test_zernike_small_phase_response_matches_theory(k):
     # dI/dphi = 2 P b0 sin(theta) for a phase whose spectrum misses the dot (zernike.py
     # docstring), b0 from the analytic Hankel transform of the Airy amplitude (independent
     # of the MFT). k cycles/D puts the phase at k lambda/D from the dot; what still leaks
-    # into it (Airy wings) is the residual: measured 0.9 % (k=6) and 0.6 % (k=8) RMS.
+    # into it (Airy wings) is the residual.
     n = 48
     pup = make_circular_pupil(n)
     X, Y = _coords(n)
@@ -426,7 +425,7 @@ def test_pyramid_windowed_image_gives_the_full_frame_signal(pupil32, sides):
                                      polychromatic_wavelengths_m=[1500e-9, 1600e-9, 1700e-9])])
 def test_pyramid_linear_response_is_the_push_pull_limit(pupil32, kw):
     # push-pull at +-0.01 rad differs from the exact derivative by O(0.01^2) x |cubic / linear|:
-    # measured 2e-5 - 6e-4 per mode (float32 rounding included); bound 2e-3
+    # bound 2e-3 per mode (float32 rounding included)
     from ristretto_grid.control.calibration import interaction_matrix, push_pull_amplitude_m
     wfs = PyramidWFS(pupil32, LAM_R, n_subap=16, **kw)
     m = _modes(wfs.pupil)

@@ -14,11 +14,8 @@ reconstructor_dtype: int16   # loop matvec storage: int16 (row-scaled, control/r
 # couplings and Strehl sampled at most every 1 ms, not every frame: every 3 frames at 4 kHz and
 # every frame at 2 kHz (control/loop.py science_stride: the stride is coprime with the 500 Hz
 # LODM offload cycle, 8 frames at 4 kHz, 4 at 2 kHz). The science rows feed nothing back (the
-# loop is the same frame by frame). Why coprime: the star coupling follows the offload cycle
-# (its 8 phases span -13 % .. +14 % of the mean at p50 / 4 kHz / delay 2, measured with
-# pipelines/science_sampling.py); 1 frame in 4 saw only 2 of them and biased rho_star by -3 to
-# -9 % (delay 2) and +1 % (delay 1) over 30 paper runs, against every frame. 1 in 3: the 3
-# sampling phases agree to 0.5-0.6 % RMS over 0.88 s (p50, delay 1 and 2), noise-like; ~0.25 %
-# for a 5 s run, against >= 1.2 % for the standard error of the run's own time average.
+# loop is the same frame by frame). Why coprime: the star coupling follows the offload cycle,
+# so a stride that divides it samples only some of its phases and biases rho_star; a coprime
+# stride visits every phase (pipelines/science_sampling.py measures it).
 # 0 = every frame.
 science_sample_s: 1.0e-3

@@ -1,7 +1,7 @@
 # Reduced sampling for demos, tests and the quick 60-run grid; same code path as paper.
 # The HODM keeps its 41x41 actuators (the real device); the pupil is sampled at 96 px
 # (2 px per subaperture of 48) and 1000 KL modes are controlled; runs last 0.5 s.
-# Measured: a coarser pupil (48-80 px) leaves a pixel-scale fitting residual that pushes the
+# Why 96 px: a coarser pupil (48-80 px) leaves a pixel-scale fitting residual that pushes the
 # unmodulated pyramid out of its linear range at p90 / airmass 2, and the loop loses lock.
 defaults:
   - fidelity_schema

@@ -7,6 +7,6 @@ delay_frames: 1
 gain: 1.0
 # R-WFS hand-over gate (control/loop.py): 0 = always hand over to the unmodulated pyramid after
 # the modulated bootstrap (p90 / airmass 2 then re-acquires 2-4 times in 0.5 s at quick);
-# 0.68 keeps p90 / airmass 2 on the modulated sensor (~150 nm, no loss of lock, ~2.5x the wall
-# time at quick); measured OG 0.736-0.91 at p10-p75 / X1, p75 / X2, p90 / X1 and X1.25 (unchanged).
+# 0.68 keeps p90 / airmass 2 on the modulated sensor (no loss of lock, at a higher wall time) and
+# leaves the other conditions' hand-over unchanged.
 rwfs_min_optical_gain: 0.0

@@ -13,9 +13,9 @@
 
     from ristretto_grid.grid import open_store
     from ristretto_grid.analysis import make_figures, compare_stores
-    ds = open_store("results/nightly-2026-12-12.zarr")
+    ds = open_store("results/nightly.zarr")
     make_figures(ds, "figures/")
-    print(compare_stores("results/nightly-2026-12-12.zarr", "results/baselines/nightly.zarr").summary())
+    print(compare_stores("results/nightly.zarr", "results/baselines/nightly.zarr").summary())
 """
 from __future__ import annotations
 

@@ -159,7 +159,7 @@ def point_budgets(ds: Any) -> List[PointBudget]:
 
 
 def add_fourier(points: Sequence[PointBudget], log: Callable[[str], None] = lambda s: None) -> None:
-    """The Fourier model's terms of every point's full configuration (about 0.2 s a point)."""
+    """The Fourier model's terms of every point's full configuration."""
     from .budget import fourier_terms
 
     for k, p in enumerate(points):

@@ -26,7 +26,7 @@ def write_store(path: Any, overrides: Sequence[str] = ("grid=smoke",),
     ``runner(config) -> record`` defaults to :func:`ristretto_grid.grid.testing.fake_simulate`;
     ``modify(point, record) -> record`` is applied to each record before it is stored
     (``point.run_id``, ``point.label``, ``point.config`` tell which run it is).  ``plan``: an
-    already expanded ``expand(overrides)`` (saves its ~0.5-1.5 s of Hydra composition).
+    already expanded ``expand(overrides)`` (skips composing the grid again).
     """
     from ..grid.expand import expand
     from ..grid.provenance import provenance
