@@ -34,14 +34,18 @@ import platform
 import time
 from typing import Any, Dict, List, Optional, Tuple
 
+import numpy as np
+import scipy.fft as sfft
+
+from . import record
+from .config import as_structured, compose, duration_s
+from .control.loop import FrameTimer, Loop
+from .control.sequence import averaging_start_s
+from .instrument import Instrument
+from .simulate import _threads_one
+
 
 def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dict[str, Any]:
-    from .config import as_structured, compose
-    from .control.loop import FrameTimer, Loop
-    from .control.sequence import averaging_start_s
-    from .instrument import Instrument
-    from .simulate import _threads_one
-
     cfg = as_structured(compose(list(overrides or [])))
     rate = float(cfg.xao.rate_hz)
     # steady state: averaging on (after the B-WFS switch); long enough that the averaging
@@ -158,9 +162,6 @@ def machine_floor_ms(inst: Any, coupling_every: int = 1) -> Dict[str, float]:
     """The frame's irreducible operations on this machine, one thread [ms] (module docstring);
     the PIAAN coupling counts ``1 / coupling_every`` of a product per frame (the loop couples
     every ``LoopSettings.coupling_every`` frames)."""
-    import numpy as np
-    import scipy.fft as sfft
-
     sensor = inst.rwfs.sensor
     n = int(getattr(sensor, "n_fft", 3 * inst.pupil.n_px))
     field = (np.random.default_rng(0).standard_normal((n, n)) + 0j).astype(np.complex64)
@@ -178,11 +179,6 @@ def machine_floor_ms(inst: Any, coupling_every: int = 1) -> Dict[str, float]:
 
 def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
     """Time a whole ``simulate`` of ``overrides`` (its default duration) and split its wall time."""
-    from .config import as_structured, compose, duration_s
-    from .control.loop import FrameTimer, Loop
-    from .instrument import Instrument
-    from .simulate import _threads_one
-
     cfg_dc = compose(list(overrides or []))
     cfg = as_structured(cfg_dc)
     dur = duration_s(cfg_dc)
@@ -195,7 +191,6 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
         t2 = time.perf_counter()
         out = loop.run()
         t3 = time.perf_counter()
-        from . import record
 
         rec_t0 = time.perf_counter()         # what simulate adds after the loop: the record
         vals = {k: v for k, v in out.items() if not k.startswith("_")}

@@ -22,8 +22,16 @@ import json
 import sys
 from pathlib import Path
 from typing import Callable, List, Optional
+import os
+import threading
+import time
+from importlib import metadata
 
-from .config import ConfigError
+import yaml
+
+from .config import ConfigError, compose, instrument_id, run_id, to_plain
+from .analysis.commands import add_parsers as _analysis_parsers
+from .grid.provenance import code_version
 
 #: Suffixes ``simulate --out`` can write.
 RECORD_SUFFIXES = (".zarr", ".nc", ".netcdf")
@@ -31,10 +39,6 @@ RECORD_SUFFIXES = (".zarr", ".nc", ".netcdf")
 
 def version_text() -> str:
     """``ristretto-grid VERSION (code CODE_VERSION)``."""
-    from importlib import metadata
-
-    from .grid.provenance import code_version
-
     try:
         pkg = metadata.version("ristretto-grid")
     except metadata.PackageNotFoundError:   # running from a checkout that is not installed
@@ -45,10 +49,6 @@ def version_text() -> str:
 
 def config_text(cfg) -> str:
     """The resolved config (YAML) and its identities: what ``--cfg`` prints."""
-    import yaml
-
-    from .config import instrument_id, run_id, to_plain
-
     plain = to_plain(cfg)
     return (yaml.safe_dump(plain, sort_keys=False).rstrip() +
             f"\n# run_id {run_id(plain)}  instrument_id {instrument_id(plain)}")
@@ -64,7 +64,6 @@ def check_out_path(out: Optional[str]) -> None:
     parent = p.resolve().parent
     if not parent.is_dir():
         raise ConfigError(f"--out {out}: the folder {parent} does not exist")
-    import os
 
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"--out {out}: cannot write in {parent}")
@@ -76,9 +75,6 @@ class BatchProgress:
     the frames done and the ETA. A callable ``(done, total)`` for :func:`simulate`."""
 
     def __init__(self, every_s: float = 30.0, write: Optional[Callable[[str], None]] = None) -> None:
-        import threading
-        import time
-
         self._time = time.monotonic
         self.every_s = every_s
         self.write = write or (lambda s: print(s, file=sys.stderr, flush=True))
@@ -114,8 +110,7 @@ class BatchProgress:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .config import compose
-    from .simulate import simulate, summary_text
+    from .simulate import simulate, summary_text  # local: keeps the CLI start fast
 
     check_out_path(args.out)
     cfg = compose(args.overrides)
@@ -130,13 +125,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         with BatchProgress() as bp:
             ds = simulate(cfg, progress=bp)
     if args.json:
-        from .simulate import summary_dict
+        from .simulate import summary_dict  # local: keeps the CLI start fast
 
         print(json.dumps(summary_dict(ds), indent=2))
     else:
         print(summary_text(ds))
     if args.out:
-        from .simulate import save_record
+        from .simulate import save_record  # local: keeps the CLI start fast
 
         path = save_record(ds, args.out)
         print(f"saved {path}")
@@ -144,13 +139,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    # local: keeps the CLI start fast
     from .bench import format_bench, format_run_bench, run_bench, run_simulate_bench
 
     if args.frames < 1:
         raise ConfigError(f"--frames {args.frames}: must be >= 1")
     if args.cfg:
-        from .config import compose
-
         print(config_text(compose(args.overrides)))
         return 0
     if args.run:
@@ -164,7 +158,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _grid_command(name: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
-        from .grid import commands
+        from .grid import commands  # local: keeps the CLI start fast
 
         return getattr(commands, name)(args)
 
@@ -172,11 +166,9 @@ def _grid_command(name: str) -> Callable[[argparse.Namespace], int]:
 
 
 def _cmd_fourier(args: argparse.Namespace) -> int:
-    from .fourier import commands
+    from .fourier import commands  # local: keeps the CLI start fast
 
     if args.cfg:
-        from .config import compose
-
         print(config_text(compose(args.overrides)))
         return 0
     return commands.fourier_main(args)
@@ -238,8 +230,6 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--cfg", action="store_true", help=CFG_HELP)
     f.set_defaults(func=_cmd_fourier)
 
-    from .analysis.commands import add_parsers as _analysis_parsers   # plot, compare, bless
-
     _analysis_parsers(sub)
     return p
 
@@ -268,8 +258,6 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 def _silence_stdout() -> None:
     """After a broken pipe: point stdout at /dev/null so that the exit flush does not fail."""
-    import os
-
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

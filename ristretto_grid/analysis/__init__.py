@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 from typing import Any
+import importlib
 
 __all__ = ["make_figures", "compare_stores", "Tolerances", "bless", "runs_frame", "points_frame",
            "select_run"]
@@ -31,7 +32,5 @@ _WHERE = {"make_figures": "figures", "compare_stores": "compare", "Tolerances": 
 
 def __getattr__(name: str) -> Any:   # lazy: importing the package does not import matplotlib
     if name in _WHERE:
-        import importlib
-
         return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
     raise AttributeError(name)

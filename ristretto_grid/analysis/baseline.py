@@ -28,7 +28,13 @@ import subprocess
 from pathlib import Path
 from typing import Any, Dict, Optional
 
+import numpy as np
+import xarray as xr
+
 from .. import record as rrec
+from ..grid.lock import describe, is_stale, read_lock
+from ..grid.provenance import code_version, now_iso
+from ..grid.store import Store, _quiet, consolidate, open_store
 
 BASELINES_DIR = Path("results") / "baselines"
 #: The committed baseline must stay small (the repository carries it).
@@ -85,10 +91,6 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
     variable (a tenth of the files to commit; read exactly like the original, which is
     checked), else copy the store's files as they are.
     """
-    from ..grid.lock import describe, is_stale, read_lock
-    from ..grid.provenance import code_version, now_iso
-    from ..grid.store import Store, consolidate
-
     src = Path(store).resolve()
     st = Store.open(src, mode="r")
     info = read_lock(src)
@@ -159,10 +161,6 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
 def _compact_copy(src: Path, dst: Path) -> None:
     """Rewrite the store ``src`` at ``dst`` with one chunk per variable (same arrays, same
     attributes; the raw Zarr variables, before :func:`open_store` reshapes coordinates)."""
-    import xarray as xr
-
-    from ..grid.store import _quiet
-
     with _quiet():
         raw = xr.open_zarr(str(src), consolidated=False, chunks=None, decode_cf=False).load()
         enc = {k: ({"chunks": v.shape} if v.ndim else {}) for k, v in raw.variables.items()}
@@ -171,10 +169,6 @@ def _compact_copy(src: Path, dst: Path) -> None:
 
 def _check_same(a: Path, b: Path) -> None:
     """Raise BlessError unless the two stores read back identically (variables, dims, values)."""
-    import numpy as np
-
-    from ..grid.store import open_store
-
     da, db = open_store(a), open_store(b)
     if set(da.variables) != set(db.variables):
         raise BlessError(f"the baseline copy lost variables {sorted(set(da.variables) ^ set(db.variables))}")

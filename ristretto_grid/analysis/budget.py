@@ -22,8 +22,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence
+import copy
 
 import numpy as np
+
+from ..config import flatten, to_plain
+from ..fourier.modal import e2e_in_mode_bins, mode_bin_edges, model_in_mode_bins
+from ..grid.expand import coord_name
+from ..simulate import simulate
 
 #: The switches of the ablation set and the value of each in every variant (conf/grid/budget.yaml).
 KEYS = ("noise.rwfs", "noise.bwfs", "atmosphere.chromatic_shift", "atmosphere.index_chromatism",
@@ -65,8 +71,6 @@ def _truth(v: Any) -> Optional[bool]:
 
 def variant_names(ds: Any) -> List[Optional[str]]:
     """The budget variant of every run of ``ds`` (None: not one of VARIANTS)."""
-    from ..grid.expand import coord_name
-
     n = ds.sizes["run"]
     cols = {}
     for k in KEYS:
@@ -81,8 +85,6 @@ def variant_names(ds: Any) -> List[Optional[str]]:
 
 def variant_names_of_config(config: Dict[str, Any]) -> Optional[str]:
     """The budget variant of a plain run config (None: not one of VARIANTS)."""
-    from ..config import flatten
-
     flat = flatten(config)
     got = {k: bool(flat[k]) for k in KEYS}
     return next((name for name, v in VARIANTS.items() if v == got), None)
@@ -132,8 +134,6 @@ MODAL_FOURIER_TERMS = ("aliasing", "servo_lag", "noise")
 
 
 def mode_bins(n_modes: int) -> List[tuple]:
-    from ..fourier.modal import mode_bin_edges
-
     return mode_bin_edges(int(n_modes), MODE_BIN_EDGES)
 
 
@@ -150,8 +150,6 @@ def _per_run(ds: Any, i: int) -> Dict[str, np.ndarray]:
            "wfe_nm": np.array(wfe730),
            "wfe_low_order_nm": np.array(float(ds["wfe_low_order_nm"].isel(run=i)))}
     if "mode_residual_var" in ds:
-        from ..fourier.modal import e2e_in_mode_bins
-
         mv = np.asarray(ds["mode_residual_var"].isel(run=i).values, dtype=float)   # nm^2, R-WFS row
         mv = mv[np.isfinite(mv)]
         out["mode_bins_nm2"] = e2e_in_mode_bins(mv, mode_bins(mv.size)) if mv.size else np.full(1, np.nan)
@@ -207,9 +205,8 @@ def fourier_terms(config: Any, n_modes: int = 0) -> Dict[str, Any]:
     """The Fourier model's terms of ``config``: ``wfe_term_nm`` {term: per-wavelength nm} and
     its rho_star per wavelength (outer fibers); with ``n_modes`` also ``mode_bins_nm2``, its terms
     in the KL-mode bins of :func:`mode_bins` (term -> (n_bins,) nm^2)."""
-    from ..config import to_plain
+    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
     from ..fourier.model import TERMS as FOURIER_TERMS
-    from ..simulate import simulate
 
     plain = to_plain(config)
     plain["model"] = "fourier"
@@ -234,8 +231,7 @@ def fourier_removal(config: Dict[str, Any]) -> Dict[str, np.ndarray]:
     wavelength ``sign(d) sqrt(|total^2 - total_without^2|)`` [nm] with the switch of
     :data:`FOURIER_REMOVAL` off. For ``dar`` that is DAR + the lag x DAR cross-term; for
     ``chromatism`` the controlled-domain term + the fitting error's (r^2 - 1) part."""
-    import copy
-
+    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
     from ..fourier.model import FourierModel
 
     def total2(cfg: Dict[str, Any]) -> np.ndarray:
@@ -258,7 +254,7 @@ def fourier_mode_bins(config: Dict[str, Any], bins: Sequence[tuple]) -> Dict[str
     term -> (n_bins,), at the first science row (the terms inside the controlled modes are
     achromatic OPD; DAR and chromatism are not, and the e2e ``mode_residual_var`` at the R-WFS row
     has neither)."""
-    from ..fourier.modal import model_in_mode_bins
+    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
     from ..fourier.model import FourierModel
 
     model = FourierModel(config)
@@ -332,10 +328,10 @@ def budget_text(b: Budget) -> str:
 def budget_figure(b: Budget):
     """Bars of each term's rho_star contribution per science wavelength (error bars: standard
     error over the seeds), and the WFE terms beside the Fourier model's."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     terms = [t for t, _, _ in TERMS if t in b.terms]

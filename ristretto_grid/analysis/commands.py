@@ -9,8 +9,13 @@ import argparse
 import sys
 from pathlib import Path
 from typing import Any
+import json
+import shlex
 
 import numpy as np
+
+from ..config import ConfigError
+from ..grid.paths import check_readable
 
 
 def _err(msg: str) -> int:
@@ -70,11 +75,9 @@ def add_parsers(sub: Any) -> None:
 
 
 def plot_main(args: argparse.Namespace) -> int:
-    from ..config import ConfigError
-    from ..grid.paths import check_readable
-    from ..grid.store import open_store
-    from .figures import make_figures
-    from .tables import parse_sel
+    from ..grid.store import open_store  # local: keeps the CLI start fast
+    from .figures import make_figures  # local: keeps the CLI start fast
+    from .tables import parse_sel  # local: keeps the CLI start fast
 
     store = Path(args.store)
     if args.dpi < 10:
@@ -95,11 +98,8 @@ def plot_main(args: argparse.Namespace) -> int:
 
 
 def compare_main(args: argparse.Namespace) -> int:
-    from ..config import ConfigError
-    from .baseline import resolve_baseline
-    from .compare import Tolerances, compare_stores, write_report
-
-    from ..grid.paths import check_readable
+    from .baseline import resolve_baseline  # local: keeps the CLI start fast
+    from .compare import Tolerances, compare_stores, write_report  # local: keeps the CLI start fast
 
     base = resolve_baseline(args.baseline)
     try:
@@ -120,9 +120,7 @@ def compare_main(args: argparse.Namespace) -> int:
 
 
 def bless_main(args: argparse.Namespace) -> int:
-    from ..config import ConfigError
-    from ..grid.paths import check_readable
-    from .baseline import BASELINES_DIR, SIZE_LIMIT_BYTES, BlessError, bless
+    from .baseline import BASELINES_DIR, SIZE_LIMIT_BYTES, BlessError, bless  # local: keeps the CLI start fast
 
     try:
         check_readable(args.store)
@@ -145,12 +143,9 @@ def bless_main(args: argparse.Namespace) -> int:
 def budget_main(args: argparse.Namespace) -> int:
     """``ristretto-grid budget [overrides]``: run the ablation set of one configuration
     (conf/grid/budget.yaml) on the cluster, then print and plot its error budget."""
-    import json
-    from pathlib import Path
-
-    from ..grid.sweeper import Sweep
-    from ..grid.store import open_store
-    from . import budget as B
+    from ..grid.sweeper import Sweep  # local: keeps the CLI start fast
+    from ..grid.store import open_store  # local: keeps the CLI start fast
+    from . import budget as B  # local: keeps the CLI start fast
 
     overrides = [o for o in (args.overrides or []) if not o.startswith("grid=")]
     sw = Sweep(["grid=budget", *overrides], extend=True)        # every point composed and validated
@@ -182,11 +177,8 @@ def study_main(args: argparse.Namespace) -> int:
     """``ristretto-grid study [overrides]``: sweep the study grid (conf/grid/study.yaml) on the
     cluster, then write its figures and report.md (:mod:`ristretto_grid.analysis.study`).
     Exit 0; 1 when a run failed (it is in the report's failures); 2 bad input."""
-    import shlex
-
-    from ..grid.paths import check_readable
-    from ..grid.store import open_store
-    from . import study as S
+    from ..grid.store import open_store  # local: keeps the CLI start fast
+    from . import study as S  # local: keeps the CLI start fast
 
     log = lambda s: print(s, file=sys.stderr, flush=True)   # noqa: E731
     command = "ristretto-grid study " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["study"] else ""
@@ -197,7 +189,7 @@ def study_main(args: argparse.Namespace) -> int:
         ds = open_store(path)
         failed = 0
     else:
-        from ..grid.sweeper import Sweep
+        from ..grid.sweeper import Sweep  # local: keeps the CLI start fast
 
         ov = list(args.overrides or [])
         if not any(o.startswith("grid=") for o in ov):

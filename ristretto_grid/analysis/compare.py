@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from typing import Any, Dict, Optional, Tuple
+import warnings
 
 import numpy as np
 import xarray as xr
@@ -46,6 +47,7 @@ from .report import figure, markdown, write_report
 from .results import (Comparison, Deviation, EnsembleChange, RunRef, StatusChange, VarChange, _fmt, _pct,
                       _rel)
 from .tolerances import Tolerance, Tolerances, default_tolerances_path
+from .tables import outer_fibers
 
 __all__ = ["MATCHES", "Comparison", "Deviation", "EnsembleChange", "RunRef", "StatusChange", "Tolerance",
            "Tolerances", "VarChange", "compare_stores", "default_tolerances_path", "figure", "markdown",
@@ -198,10 +200,6 @@ def _compare_ensembles(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, ens
 def _run_scalar(ds: xr.Dataset, name: str, values: np.ndarray) -> float:
     """One number of a run's variable: itself (a scalar), the mean over the outer fibers and
     the wavelengths (per-fiber variables) or over every element (the others)."""
-    import warnings
-
-    from .tables import outer_fibers
-
     v = np.asarray(values, dtype=float)
     dims = ds[name].dims[1:]
     if "fiber" in dims:

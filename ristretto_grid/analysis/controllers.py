@@ -28,13 +28,19 @@ import math
 import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
+import argparse
 
 import numpy as np
 import xarray as xr
+import pandas as pd
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-from .tables import mean_se  # noqa: F401 - (mean, SE, n) of the ok seeds, also used by the tests
+from .tables import mean_se, runs_frame  # noqa: F401 - (mean, SE, n) of the ok seeds, also used by the tests
 
 from .. import record as rrec
+from ..grid.store import open_store
 
 LOOP_KEYS = ("rate_hz", "delay_frames", "gain")           # the 4 loop settings (x axis)
 LAW_KEYS = ("xao_gain_mode", "xao_controller")            # the control law (markers)
@@ -47,7 +53,6 @@ _MARKERS = {"integrator": "o", "predictive": "s"}
 def _open(store: Any) -> xr.Dataset:
     if isinstance(store, xr.Dataset):
         return store
-    from ..grid.store import open_store
 
     return open_store(store)
 
@@ -57,10 +62,6 @@ def controllers_summary(ds: xr.Dataset):
     ``statuses`` (e.g. ``"ok 2, diverged 1"``), ``rho_star_mean`` / ``rho_star_se``,
     ``t_rel_mean`` / ``t_rel_se`` (over the ok seeds; module docstring). Raises ``KeyError``
     naming the missing coordinates when the store is not a controllers grid."""
-    import pandas as pd
-
-    from .tables import runs_frame
-
     frame = runs_frame(ds)
     need = ("condition",) + LOOP_KEYS + LAW_KEYS
     missing = [k for k in need if k not in frame.columns]
@@ -117,9 +118,6 @@ def controllers_figure(ds: xr.Dataset, summary: Any = None) -> Any:
     t_rel = 1 line) against the 4 loop settings, one column per condition, one marker per
     (gain_mode, controller) with its standard-error bar (module docstring). Returns a
     :class:`matplotlib.figure.Figure` (no pyplot)."""
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-
     s = controllers_summary(ds) if summary is None else summary
     panels, panel_keys = _panels(s)
     settings = sorted({tuple(r) for r in s[list(LOOP_KEYS)].itertuples(index=False)},
@@ -127,7 +125,6 @@ def controllers_figure(ds: xr.Dataset, summary: Any = None) -> Any:
     xpos = {t: i for i, t in enumerate(settings)}
     laws = [law for law in LAWS if ((s["xao_gain_mode"] == law[0]) & (s["xao_controller"] == law[1])).any()]
     laws += sorted({(str(a), str(b)) for a, b in zip(s["xao_gain_mode"], s["xao_controller"])} - set(laws))
-    from matplotlib import colormaps
 
     colors = {law: colormaps["tab10"](i) for i, law in enumerate(laws)}
     width = 0.8 / max(len(laws), 1)
@@ -244,8 +241,6 @@ def make_controllers_report(store: Any, out_dir: Any) -> Dict[str, Path]:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m ristretto_grid.analysis.controllers",
                                 description="controllers.png + controllers.md of a controllers-grid store")
     p.add_argument("store", help="results store (conf/grid/controllers.yaml)")

@@ -24,13 +24,23 @@ import math
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+import textwrap
 
 import numpy as np
 import xarray as xr
+import pandas as pd
+from matplotlib import colormaps
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from .. import record as rrec
 from .tables import (LAMBDA_PSF_M, describe_key, line_keys, mean_se, outer_fibers, outer_mean, point_indices,
-                     point_of, runs_frame, select_run, str_values)
+                     point_of, run_coord_names, runs_frame, select_run, str_values)
+from ..grid.store import load_config_yaml
+from .compare import _mean_se
 
 X_SEEING = "seeing_arcsec"
 PANEL = "airmass"
@@ -42,8 +52,6 @@ class FigureSkipped(Exception):
 
 # --------------------------------------------------------------------------- helpers
 def _figure(n_panels: int, width: float = 4.6, height: float = 3.8, ncols: Optional[int] = None):
-    from matplotlib.figure import Figure
-
     ncols = ncols or n_panels
     nrows = int(math.ceil(n_panels / ncols))
     fig = Figure(figsize=(max(5.0, width * ncols), height * nrows + 0.6), layout="constrained")
@@ -69,8 +77,6 @@ def _log_ticks(ax: Any, axis: str = "y") -> None:
     """Readable ticks on a log axis: labels at 1, 2, 5 x 10^k when the axis spans less than
     three decades, at the decades otherwise; no labels on the other minor ticks (matplotlib
     labels them on a short log axis, and they overlapped)."""
-    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
-
     a = ax.yaxis if axis == "y" else ax.xaxis
     lo, hi = (ax.get_ylim() if axis == "y" else ax.get_xlim())
     span = math.log10(hi / lo) if lo > 0 and hi > lo else 3.0
@@ -92,8 +98,6 @@ def _log_label(v: float, _pos: Any = None) -> str:
 
 def _nanmean_se(v: np.ndarray) -> Tuple[float, float]:
     """Mean and standard error of the finite values (error bar 0 for a single value)."""
-    from .compare import _mean_se
-
     m, se = _mean_se(v)
     return m, (0.0 if math.isinf(se) else se)
 
@@ -144,8 +148,6 @@ def _run_label(ds: xr.Dataset, run: str, seeds: str = "") -> str:
 
 def _run_title(prefix: str, ds: xr.Dataset, run: str, seeds: str = "") -> str:
     """Title of a per-run figure, wrapped at 110 characters; ``seeds`` on a line of its own."""
-    import textwrap
-
     text = "\n".join(textwrap.wrap(f"{prefix}: {_run_label(ds, run, seeds)}", 110))
     return text + (f"\n({seeds})" if seeds else "")
 
@@ -295,8 +297,6 @@ def _share_y(axes: Sequence[Any]) -> None:
 
 
 def _colors(n: int) -> List[Any]:
-    from matplotlib import colormaps
-
     if n <= 10:
         return [colormaps["tab10"](i) for i in range(max(n, 1))]
     cmap = colormaps["tab20"]
@@ -305,8 +305,6 @@ def _colors(n: int) -> List[Any]:
 
 def _legend(fig: Any, ax: Any, failed: bool = False) -> None:
     """Legend of ``ax``: inside it when short, else outside on the right of the figure."""
-    from matplotlib.lines import Line2D
-
     handles, labels = ax.get_legend_handles_labels()
     if failed:
         handles.append(Line2D([], [], color="0.3", marker="x", linestyle="none", mew=2))
@@ -321,8 +319,6 @@ def _legend(fig: Any, ax: Any, failed: bool = False) -> None:
 
 def _sci(ax: Any, axis: str = "y") -> None:
     """Scientific tick labels on a linear axis of small numbers (couplings)."""
-    from matplotlib.ticker import FuncFormatter
-
     if (ax.get_yscale() if axis == "y" else ax.get_xscale()) == "linear":
         fmt = FuncFormatter(lambda v, _: "0" if v == 0 else f"{v:.3g}" if 1e-2 <= abs(v) < 1e3 else f"{v:.1e}")
         (ax.yaxis if axis == "y" else ax.xaxis).set_major_formatter(fmt)
@@ -353,7 +349,6 @@ def planet_vs_strehl(ds: xr.Dataset, frame: Any = None) -> Any:
         sx[p], ex[p], _ = _seed_mean(st[idx])
         sy[p], ey[p], _ = _seed_mean(rp[idx])
     several = _has_se(ex) or _has_se(ey)
-    from matplotlib import colormaps
 
     cmap = colormaps["plasma"]
     for k, w in enumerate(wl):
@@ -438,7 +433,6 @@ def point_couplings(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None
     _auto_log(a1, np.append(rs[outer], rrec.RHO_STAR_REQUIREMENT))
     _sci(a1)
     a1.legend(fontsize=7, ncol=2)
-    from matplotlib import colormaps
 
     cmap = colormaps["plasma"]
     for k, w in enumerate(wl_nm):
@@ -456,8 +450,6 @@ def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
     loop setting along y, one panel per airmass; cells without an ok run say why.  A cell is
     the mean over its grid point's ok seeds, written ``mean±se`` (standard error) when it has
     several."""
-    from matplotlib.colors import LogNorm
-
     frame = runs_frame(ds) if frame is None else frame
     panels = sorted(frame[PANEL].unique()) if PANEL in frame else [None]
     keys = line_keys(frame, X_SEEING, PANEL)
@@ -488,7 +480,6 @@ def integration_time_map(ds: xr.Dataset, frame: Any = None) -> Any:
     m = max(abs(math.log10(fin.min())), abs(math.log10(fin.max())), 0.3) if fin.size else 1.0
     norm = LogNorm(10 ** -m, 10 ** m)
     fig, axes = _figure(len(panels), width=max(3.0, 0.9 * len(xs) + 2.0), height=max(2.4, 0.55 * len(rows) + 1.6))
-    from matplotlib import colormaps
 
     cmap = colormaps["RdYlGn_r"].with_extremes(bad="0.75")
     mesh = None
@@ -581,7 +572,6 @@ def psf(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
     cb = fig.colorbar(im, ax=a1, shrink=0.85)
     cb.set_label("log10 PSF / unaberrated peak")
     sep = _fiber_separation_lod(ds, run)
-    from matplotlib.patches import Circle
 
     a1.add_patch(Circle((0, 0), sep, fill=False, ec="c", ls="--", lw=1))
     a1.text(0, -sep, "outer fibers", color="c", fontsize=7, ha="center", va="top")
@@ -612,8 +602,6 @@ def psf(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
 
 def _fiber_separation_lod(ds: xr.Dataset, run: str) -> float:
     try:
-        from ..grid.store import load_config_yaml
-
         i = str_values(ds["run"].values).index(run)
         cfg = load_config_yaml(str_values(ds["config_yaml"].values)[i])
         return float(cfg["piaan"]["fiber_separation_lod"])
@@ -624,9 +612,6 @@ def _fiber_separation_lod(ds: xr.Dataset, run: str) -> float:
 def _point_styles(cmp: xr.Dataset) -> Tuple[List[Tuple[str, Any, str, float]], Dict[str, Any]]:
     """Per run of ``cmp``: (legend group, colour, marker, marker size); colour = condition,
     marker = loop setting (rate, delay, gain ...), size = airmass. And the legend entries."""
-    import pandas as pd
-    from matplotlib.lines import Line2D
-
     n = cmp.sizes["run"]
     col = lambda name: (str_values(cmp[name].values) if name in cmp.coords else [""] * n)
     frame = pd.DataFrame({k: (np.asarray(cmp[k].values) if k in cmp.coords else np.full(n, np.nan))
@@ -662,10 +647,6 @@ def _point_styles(cmp: xr.Dataset) -> Tuple[List[Tuple[str, Any, str, float]], D
 def _cmp_points(cmp: xr.Dataset) -> List[np.ndarray]:
     """Grid points of a Fourier comparison: its runs grouped by every run coordinate but
     the seed (:func:`tables.point_indices`)."""
-    import pandas as pd
-
-    from .tables import run_coord_names
-
     n = cmp.sizes["run"]
     frame = pd.DataFrame({c: np.asarray(cmp[c].values) for c in run_coord_names(cmp)}, index=range(n))
     return point_indices(cmp, frame)
@@ -753,6 +734,7 @@ def fourier_comparison(ds: xr.Dataset) -> xr.Dataset:
     if not mask.any():
         raise FigureSkipped("no ok end-to-end run")
     try:
+        # local: the Fourier model (~1 s to import) loads only when its terms are asked for
         from ..fourier.compare import compare_with_fourier
     except ImportError as exc:   # pragma: no cover - the Fourier package is part of the project
         raise FigureSkipped(f"the Fourier model is not available ({exc})") from exc

@@ -30,10 +30,18 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
+import argparse
+import sys
 
 import numpy as np
+from matplotlib.lines import Line2D
+from matplotlib.transforms import blended_transform_factory
 
 from .. import record as rrec
+from ..grid.expand import coord_name
+from ..grid.store import load_config_yaml, open_store
+from .figures import _colors
+from .tables import mean_se, run_coord_names, runs_frame, statuses, str_values
 
 #: LWE modes in display order (conf/lwe/*.yaml); others follow alphabetically.
 LWE_ORDER = ("disabled", "petal", "smooth", "cooling")
@@ -99,10 +107,6 @@ def gate_label(gate: float) -> str:
 
 def run_values(ds: Any) -> Dict[str, List[Any]]:
     """Per run, the values of :data:`_KEYS` (coordinate, else stored config, else default)."""
-    from ..grid.expand import coord_name
-    from ..grid.store import load_config_yaml
-    from .tables import str_values
-
     n = ds.sizes["run"]
     texts = str_values(ds["config_yaml"].values) if "config_yaml" in ds else [""] * n
     parsed: Dict[str, Any] = {}
@@ -156,17 +160,12 @@ def _lwe_sort(names: Sequence[str]) -> List[str]:
 
 
 def _cell(values: Sequence[float], statuses: Sequence[str], seeds: Sequence[int]) -> Cell:
-    from .tables import mean_se
-
     mean, se, n = mean_se([v for v, s in zip(values, statuses) if s == rrec.STATUS_OK])
     return Cell(mean, se, n, len(statuses), sum(s == rrec.STATUS_DIVERGED for s in statuses), sorted(seeds))
 
 
 def lwe_points(ds: Any) -> List[LwePoint]:
     """The grid points of a store with their cells per LWE mode, in store order."""
-    from ..grid.expand import coord_name
-    from .tables import run_coord_names, runs_frame
-
     frame = runs_frame(ds)
     v = run_values(ds)
     n = ds.sizes["run"]
@@ -206,8 +205,6 @@ def lwe_points(ds: Any) -> List[LwePoint]:
 def divergence_counts(ds: Any) -> Dict[Tuple[str, float], Dict[str, int]]:
     """Per (B-WFS type, gate) in sorted order: ``runs``, ``ok``, ``diverged``, ``failed`` (runs not
     done count in ``runs`` only)."""
-    from .tables import statuses
-
     v = run_values(ds)
     status = [str(s) for s in statuses(ds)]
     out: Dict[Tuple[str, float], Dict[str, int]] = {}
@@ -272,14 +269,10 @@ _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">", "h", "*", "p")
 
 def lwe_figure(ds: Any):
     """rho_star with and without the LWE (module docstring); a matplotlib Figure."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.lines import Line2D
-    from matplotlib.transforms import blended_transform_factory
-
-    from .figures import _colors
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     points = lwe_points(ds)
     panels = _panels(points) or ["(no run)"]
@@ -342,12 +335,10 @@ def lwe_figure(ds: Any):
 
 def lwe_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> Path:
     """Write ``lwe.png`` (:func:`lwe_figure`) and ``lwe.md`` (:func:`lwe_table`) into ``out_dir``."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .tables import statuses
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -370,11 +361,6 @@ def lwe_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> P
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``python -m ristretto_grid.analysis.lwe STORE [OUT]`` (``pipelines/lwe_report``): 0 done, 2 bad input."""
-    import argparse
-    import sys
-
-    from ..grid.store import open_store
-
     ap = argparse.ArgumentParser(prog="lwe_report", description="rho_star with and without the low-wind "
                                  "effect of a results store: OUT/lwe.png and OUT/lwe.md")
     ap.add_argument("store")

@@ -10,9 +10,10 @@ import numpy as np
 import xarray as xr
 
 from .. import record as rrec
-from ..config import ConfigError, flatten
+from ..config import ConfigError, flatten, physics_dict
 from .results import Comparison, RunRef
 from .tables import seedless_identity, statuses, str_values
+from ..grid.store import load_config_yaml, open_store
 
 MATCHES = ("run_id", "label")
 
@@ -31,8 +32,6 @@ class _Side:
 
     @classmethod
     def open(cls, path: Any) -> "_Side":
-        from ..grid.store import open_store
-
         ds = open_store(path)
         n = ds.sizes["run"]
         ids = str_values(ds["run"].values)
@@ -46,8 +45,6 @@ class _Side:
 
     def configs(self) -> List[Dict[str, Any]]:
         if self._configs is None:
-            from ..grid.store import load_config_yaml
-
             self._configs = [load_config_yaml(s) for s in str_values(self.ds["config_yaml"].values)]
         return self._configs
 
@@ -148,8 +145,6 @@ def _ensemble_label(label: str) -> str:
 
 def _pair_renamed(cmp: Comparison, N: _Side, B: _Side) -> None:
     """Missing and new runs at the same grid point: the config changed under the same label."""
-    from ..config import physics_dict
-
     by_label_new = {}
     for r in cmp.added:
         by_label_new.setdefault(N.key(N.ids.index(r.run_id), "label"), r)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, List, Mapping, Optional, Sequence
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from .results import Comparison, _fmt, _nse, _pct, _rel
 
@@ -14,8 +15,6 @@ from .results import Comparison, _fmt, _nse, _pct, _rel
 def figure(cmp: Comparison):
     """Figure of the changes: per matched run, the worst deviation of every compared variable
     in units of its tolerance (log scale; 1 = the tolerance), status changes marked."""
-    from matplotlib.figure import Figure
-
     runs = [rn for rn, _ in cmp.matched]
     fig = Figure(figsize=(max(6.0, 0.35 * len(runs) + 3), 4.2), layout="constrained")
     ax = fig.subplots()

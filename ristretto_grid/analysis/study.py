@@ -34,7 +34,14 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .. import record as rrec
-from .budget import _per_run, _pm, _stat, _truth, removal
+from .budget import (KEYS as BUDGET_KEYS, _FULL as BUDGET_FULL, _per_run, _pm, _stat, _truth, fourier_terms,
+                     removal)
+from . import figures as F
+from . import lwe as L
+from ..grid.expand import coord_name
+from ..grid.store import load_config_yaml
+from .figures import _colors
+from .tables import describe_key, run_coord_names, str_values
 
 #: The ablation switches of the study and their value in each variant (conf/grid/study.yaml).
 KEYS = ("atmosphere.chromatic_shift", "noise.rwfs", "noise.bwfs")
@@ -54,8 +61,6 @@ _METRICS = ("rho_star_mean", "wfe_nm", "wfe_low_order_nm")
 
 
 def _coord(key: str) -> str:
-    from ..grid.expand import coord_name
-
     return coord_name(key)
 
 
@@ -64,8 +69,6 @@ def study_variants(ds: Any) -> List[Optional[str]]:
     an ablation coordinate has that switch at its full value; a run with any other switch of the
     error budget (:data:`ristretto_grid.analysis.budget.KEYS`, e.g. an ideal sensor) away from its
     full value is none of them, so a ``ristretto-grid budget`` store reports as a study too."""
-    from .budget import _FULL as BUDGET_FULL
-
     n = ds.sizes["run"]
     cols = {}
     for k in set(KEYS) | set(BUDGET_FULL):
@@ -85,10 +88,6 @@ def study_variants(ds: Any) -> List[Optional[str]]:
 
 def point_columns(ds: Any) -> List[str]:
     """Run coordinates that name a grid point of the study: all but the seed and the switches."""
-    from .tables import run_coord_names
-
-    from .budget import KEYS as BUDGET_KEYS
-
     skip = {"seed", *(_coord(k) for k in KEYS), *(_coord(k) for k in BUDGET_KEYS)}
     return [c for c in run_coord_names(ds) if c not in skip]
 
@@ -108,17 +107,12 @@ class PointBudget:
     fourier: Optional[Dict[str, Any]] = None
 
     def label(self, keys: Sequence[str]) -> str:
-        from .tables import describe_key
-
         return describe_key(list(keys), [self.coords[k] for k in keys])
 
 
 def point_budgets(ds: Any) -> List[PointBudget]:
     """Per grid point of a study store: full, noise and dar (mean and SE, paired by seed), in
     store order."""
-    from ..grid.store import load_config_yaml
-    from .tables import str_values
-
     names = study_variants(ds)
     cols = point_columns(ds)
     n = ds.sizes["run"]
@@ -160,8 +154,6 @@ def point_budgets(ds: Any) -> List[PointBudget]:
 
 def add_fourier(points: Sequence[PointBudget], log: Callable[[str], None] = lambda s: None) -> None:
     """The Fourier model's terms of every point's full configuration."""
-    from .budget import fourier_terms
-
     for k, p in enumerate(points):
         if p.config is None:
             continue
@@ -231,8 +223,6 @@ def budget_table(points: Sequence[PointBudget]) -> str:
 
 def failures_table(ds: Any) -> str:
     """Every run that is not ok: variant, seed, point, status and reason (Markdown)."""
-    from .tables import str_values
-
     names = study_variants(ds)
     status = str_values(ds["status"].values)
     reason = str_values(ds["reason"].values) if "reason" in ds else [""] * len(status)
@@ -257,13 +247,10 @@ def failures_table(ds: Any) -> str:
 def budget_figure(points: Sequence[PointBudget]):
     """Rows: rho_star of the full model, then the noise and the dar terms (by removal, error bars:
     SE over seeds); columns: airmass; x: seeing; one colour per loop setting."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .figures import _colors
-    from .tables import describe_key
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     air = sorted({float(p.coords.get("airmass", math.nan)) for p in points})
     loop_keys = [k for k in ("rate_hz", "delay_frames", "gain") if len({p.coords.get(k) for p in points}) > 1]
@@ -307,10 +294,10 @@ def budget_figure(points: Sequence[PointBudget]):
 def fourier_terms_figure(points: Sequence[PointBudget]):
     """e2e term (WFE at 730 nm, quadrature by removal, SE error bars) against the Fourier model's
     term at the same configuration: noise, dar, rest, and the total."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     panels = ("noise", "dar", "rest", "total")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.0 * len(panels), 3.8), squeeze=False)
@@ -353,13 +340,10 @@ def fourier_terms_figure(points: Sequence[PointBudget]):
 def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True, dpi: int = 110,
                  log: Callable[[str], None] = lambda s: None, store_path: str = "") -> Path:
     """Write the figure set and ``report.md`` of a study store ``ds`` into ``out_dir``."""
-    import matplotlib
+    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from . import figures as F
-    from .tables import str_values
+    import matplotlib.pyplot as plt  # local: selects the Agg backend, and only when a figure is drawn
 
     out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -395,7 +379,6 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
     lwe_modes = sorted(set(str_values(sub_full["lwe"].values))) if "lwe" in sub_full.coords else []
     lwe_text = ""
     if len(lwe_modes) > 1:            # `ristretto-grid study lwe=disabled,petal,cooling`: the LWE comparison
-        from . import lwe as L
 
         save("lwe", lambda: L.lwe_figure(sub_full))
         lwe_text = L.lwe_table(sub_full)

@@ -31,8 +31,10 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import xarray as xr
+import pandas as pd
 
 from .. import record as rrec
+from ..config import physics_dict
 
 #: Coordinates that never separate lines of a figure: the seed is averaged (ensemble),
 #: the rest are bookkeeping of the store.
@@ -122,7 +124,6 @@ def runs_frame(ds: xr.Dataset, mean_over_seeds: bool = False):
     seeds with its standard error ``<q>_se``."""
     if mean_over_seeds:
         return points_frame(ds)
-    import pandas as pd
 
     n = ds.sizes["run"]
     cols: Dict[str, Any] = {}
@@ -231,8 +232,6 @@ def points_frame(ds: xr.Dataset, frame: Any = None):
     run ids, store order.  ``frame``: an already computed ``runs_frame(ds)``.
     ``runs_frame(ds, mean_over_seeds=True)`` is the same table.
     """
-    import pandas as pd
-
     frame = runs_frame(ds) if frame is None else frame
     names = point_coord_names(ds, frame)
     st = frame["status"].to_numpy()
@@ -355,8 +354,6 @@ def parse_sel(items: Optional[Sequence[str]]) -> Dict[str, str]:
 
 def seedless_identity(config: Mapping[str, Any]) -> str:
     """Identity of a run without its seed: runs that share it form a seed ensemble."""
-    from ..config import physics_dict
-
     phys = physics_dict(dict(config))
     phys.pop("seed", None)
     text = json.dumps(phys, sort_keys=True, separators=(",", ":"), default=float)

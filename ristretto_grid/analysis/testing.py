@@ -15,6 +15,10 @@ from typing import Any, Callable, Optional, Sequence
 import xarray as xr
 
 from .. import record as rrec
+from ..grid.expand import expand
+from ..grid.provenance import provenance
+from ..grid.store import Store
+from ..grid.testing import fake_simulate
 
 
 def write_store(path: Any, overrides: Sequence[str] = ("grid=smoke",),
@@ -28,11 +32,6 @@ def write_store(path: Any, overrides: Sequence[str] = ("grid=smoke",),
     (``point.run_id``, ``point.label``, ``point.config`` tell which run it is).  ``plan``: an
     already expanded ``expand(overrides)`` (skips composing the grid again).
     """
-    from ..grid.expand import expand
-    from ..grid.provenance import provenance
-    from ..grid.store import Store
-    from ..grid.testing import fake_simulate
-
     runner = runner or fake_simulate
     plan = plan if plan is not None else expand(list(overrides))
     prov = dict(provenance())
@@ -52,8 +51,6 @@ def write_store(path: Any, overrides: Sequence[str] = ("grid=smoke",),
 
 def diverged(point: Any, rec: xr.Dataset) -> xr.Dataset:
     """A ``modify`` that makes the run diverge (its record replaced by a failed one)."""
-    import warnings
-
     wl = [float(w) for w in point.config["piaan"]["wavelengths_m"]]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

@@ -13,12 +13,10 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 import yaml
 
-from ..config import ConfigError
+from ..config import ConfigError, conf_dir
 
 
 def default_tolerances_path() -> Path:
-    from ..config import conf_dir
-
     return conf_dir() / "compare.yaml"
 
 

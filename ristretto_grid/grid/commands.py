@@ -6,10 +6,18 @@ import math
 import signal
 import sys
 from typing import Any, Dict, List, Sequence
+import logging
+import warnings
 
 import numpy as np
+from tqdm import tqdm
 
 from .lock import StoreLocked, describe, is_stale, read_lock
+from .executor import ClusterStartError
+from .expand import coord_name
+from .paths import check_readable
+from .store import DONE_STATUSES, Store, _str_list, open_store
+from .sweeper import StoreWriteError, Sweep
 
 
 # --------------------------------------------------------------------------- tables
@@ -22,8 +30,6 @@ def _num(v: Any, fmt: str) -> str:
 
 
 def _axis_columns(ds: Any) -> List[str]:
-    from .expand import coord_name
-
     cols: List[str] = []
     for g in ds.attrs.get("grids") or [ds.attrs.get("grid") or {}]:
         for ax in (g or {}).get("axes", []):
@@ -82,8 +88,6 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
     A point with >= 2 ok seeds prints each mean with its standard error (``mean ± s.e.``,
     sample standard deviation / sqrt(n), to the mean's last digit), and a footnote says so;
     a store of one seed per point prints the means alone, without footnote."""
-    from .store import _str_list
-
     n = ds.sizes["run"]
     cols = _axis_columns(ds)
     group_cols = [c for c in cols if c != "seed"]
@@ -144,8 +148,6 @@ def _format(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 def verify_text(path: Any) -> tuple:
     """(text, number of damaged runs) of :meth:`Store.verify` on the store at ``path``."""
-    from .store import Store
-
     st = Store.open(path, mode="r")
     check = st.verify()
     ids = st.run_ids
@@ -161,8 +163,6 @@ def verify_text(path: Any) -> tuple:
 
 
 def status_text(path: Any) -> str:
-    from .store import _str_list, open_store
-
     ds = open_store(path)
     status = _str_list(ds["status"].values)
     n = len(status)
@@ -221,8 +221,6 @@ def plan_text(sw: Any) -> str:
 
 def _interrupted_text(path: Any, ids: set) -> str:
     """One line after Ctrl-C: what the store holds of this sweep and how to resume."""
-    from .store import DONE_STATUSES, Store
-
     try:
         st = Store.open(path, mode="r")
         done = [s for r, s in zip(st.run_ids, st.statuses()) if r in ids and s in DONE_STATUSES]
@@ -234,9 +232,6 @@ def _interrupted_text(path: Any, ids: set) -> str:
 
 
 def sweep_main(args: argparse.Namespace) -> int:
-    from .executor import ClusterStartError
-    from .sweeper import Sweep
-
     progress = not getattr(args, "no_progress", False) and sys.stderr.isatty()
     sw = Sweep(list(args.overrides or []), extend=bool(getattr(args, "extend", False)),
                retry_failed=bool(getattr(args, "retry_failed", False)))
@@ -246,8 +241,6 @@ def sweep_main(args: argparse.Namespace) -> int:
     n = len(sw.plan.points)
     print(f"sweep {sw.plan.grid_name}: {n} runs -> {sw.store_path}", flush=True)
     if progress:
-        from tqdm import tqdm
-
         log = lambda s: tqdm.write(s, file=sys.stderr)
     else:
         log = lambda s: print(s, file=sys.stderr, flush=True)
@@ -256,7 +249,6 @@ def sweep_main(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
     ids = {p.run_id for p in sw.plan.points}
-    from .sweeper import StoreWriteError
 
     old = signal.signal(signal.SIGTERM, _term)
     try:
@@ -273,7 +265,6 @@ def sweep_main(args: argparse.Namespace) -> int:
         return 4
     finally:
         signal.signal(signal.SIGTERM, old)
-    from .store import _str_list, open_store
 
     ds = open_store(res.store)
     print(results_table(ds))
@@ -291,16 +282,12 @@ def sweep_main(args: argparse.Namespace) -> int:
 
 def _quiet_shutdown() -> None:
     """After Ctrl-C: no log noise from Dask's own shutdown (tornado, distributed)."""
-    import logging
-
     for name in ("distributed", "tornado", "asyncio"):
         logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def status_main(args: argparse.Namespace) -> int:
     """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs."""
-    from .paths import check_readable
-
     try:
         text = status_text(check_readable(args.store))
     except Exception as exc:   # an unreadable chunk of the bookkeeping itself
@@ -317,6 +304,7 @@ def status_main(args: argparse.Namespace) -> int:
 
 def _fourier_compare():
     try:
+        # local: the Fourier model (~1 s to import) loads only when its terms are asked for
         from ..fourier.compare import compare_with_fourier
     except ImportError:
         return None
@@ -324,9 +312,6 @@ def _fourier_compare():
 
 
 def show_main(args: argparse.Namespace) -> int:
-    from .paths import check_readable
-    from .store import open_store
-
     ds = open_store(check_readable(args.store))
     try:
         table = results_table(ds)
@@ -341,13 +326,11 @@ def show_main(args: argparse.Namespace) -> int:
         if compare is None:
             print("--vs-fourier: the Fourier model is not available yet")
             return 0
-        import warnings
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             cmp = compare(ds)
         cols = _axis_columns(ds)
-        from .store import _str_list
 
         header = cols + ["rho_star e2e/fourier", "strehl e2e/fourier", "wfe e2e/fourier"]
         rows = []

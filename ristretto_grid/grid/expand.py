@@ -33,7 +33,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .. import config as rconfig
@@ -124,6 +124,7 @@ class Plan:
 
 # --------------------------------------------------------------------------- parsing
 def _parser():
+    # local: Hydra's override parser loads only when overrides are parsed (the CLI imports this package at start)
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     return OverridesParser.create()
@@ -131,7 +132,7 @@ def _parser():
 
 def parse_overrides(overrides: Sequence[str]) -> list:
     """Hydra ``Override`` objects of command-line strings (ConfigError on a syntax error)."""
-    from hydra.errors import HydraException
+    from hydra.errors import HydraException  # local: Hydra, as above
 
     try:
         return _parser().parse_overrides(overrides=list(overrides))
@@ -145,7 +146,7 @@ def _value_str(value: Any) -> str:
     The one use of a private Hydra function (``Override._get_value_element_as_str``, the
     inverse of Hydra's own override parser); ``tests/test_grid.py::test_value_str_round_trips``
     pins what it returns and that Hydra parses it back to the same value."""
-    from hydra.core.override_parser.types import Override
+    from hydra.core.override_parser.types import Override  # local: Hydra, as above
 
     return Override._get_value_element_as_str(value)
 
@@ -164,7 +165,7 @@ def _group_options(group: str) -> List[str]:
 
 
 def _sweep_values(ov) -> List[str]:
-    from hydra.core.override_parser.types import ValueType
+    from hydra.core.override_parser.types import ValueType  # local: Hydra, as above
 
     if ov.value_type == ValueType.GLOB_CHOICE_SWEEP:
         group = ov.key_or_group
@@ -273,8 +274,6 @@ _SLOW = object()
 
 
 def _has_interpolation(cfg: Any) -> bool:
-    from omegaconf import DictConfig, ListConfig
-
     if isinstance(cfg, DictConfig):
         keys: list = list(cfg.keys())
     elif isinstance(cfg, ListConfig):
@@ -293,8 +292,6 @@ def _has_interpolation(cfg: Any) -> bool:
 def _typed_value(scratch: Any, ov: Any) -> Any:
     """The plain value ``OmegaConf.update(cfg, key, value, merge=True)`` sets at an existing
     scalar leaf (raising as it does for a bad value), or _SLOW for anything else."""
-    from omegaconf import DictConfig, ListConfig
-
     key = ov.key_or_group
     parent_path, _, last = key.rpartition(".")
     parent = OmegaConf.select(scratch, parent_path) if parent_path else scratch

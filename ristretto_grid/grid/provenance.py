@@ -20,6 +20,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Dict, List, Tuple
 
+import numpy  # noqa: F401  - the BLAS the runs use is loaded before threadpools() asks
+
 PACKAGES = ("numpy", "scipy", "hcipy", "numba", "dask", "distributed", "dask-jobqueue",
             "xarray", "zarr", "numcodecs", "hydra-core", "omegaconf", "threadpoolctl", "ristretto-grid")
 #: Environment variables that set thread counts (recorded with the thread pools).
@@ -69,13 +71,13 @@ def threadpools() -> List[Dict[str, Any]]:
     thread count (``threadpoolctl.threadpool_info()``), plus the thread environment variables
     (one entry ``{"user_api": "env", ...}``). ``[{"user_api": "unknown", "error": ...}]``
     when threadpoolctl is not installed."""
-    import numpy  # noqa: F401  - load the BLAS the runs use before asking
     try:
+        # local: loads scipy's BLAS before asking, only when provenance is recorded
         import scipy.linalg  # noqa: F401
     except ImportError:   # pragma: no cover - scipy is a dependency
         pass
     try:
-        from threadpoolctl import threadpool_info
+        from threadpoolctl import threadpool_info  # local: a missing threadpoolctl is reported, not fatal
     except ImportError as exc:   # pragma: no cover
         return [{"user_api": "unknown", "error": f"threadpoolctl not installed ({exc})"}]
     pools = [{k: (str(v) if v is not None and not isinstance(v, (int, float, str, bool)) else v)

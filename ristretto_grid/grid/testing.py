@@ -23,12 +23,16 @@ import time
 import uuid
 from pathlib import Path
 from typing import Any, Dict, Optional
+import multiprocessing as mp
+import resource
+from multiprocessing import forkserver
 
 import numpy as np
 import xarray as xr
 
 from .. import record as rrec
 from ..config import ARCSEC_RAD, duration_s, instrument_id, run_id
+from .executor import _allow_children, _release_fork_server
 
 
 def _marker(prefix: str, ident: str) -> None:
@@ -187,10 +191,6 @@ def markers(directory: Any, prefix: str = "run") -> Dict[str, int]:
 def probe_fork_server_release(conn: Any) -> None:
     """In a forkserver child: send (fd before, _release_fork_server(), fd after) of the
     fork server's "alive" pipe (tests pin the multiprocessing internals the executor uses)."""
-    from multiprocessing import forkserver
-
-    from .executor import _release_fork_server
-
     fs = forkserver._forkserver
     before = getattr(fs, "_forkserver_alive_fd", "absent")
     released = _release_fork_server()
@@ -204,10 +204,6 @@ def _child_ok() -> None:
 
 def probe_daemon_children(conn: Any) -> None:
     """In a daemonic process: send (refused before _allow_children, exit code of a child after)."""
-    import multiprocessing as mp
-
-    from .executor import _allow_children
-
     ctx = mp.get_context("spawn")
     try:
         ctx.Process(target=_child_ok).start()
@@ -228,8 +224,6 @@ def allocation_page_faults(config: Dict[str, Any], progress: Optional[Any] = Non
     ``MALLOC_TRIM_THRESHOLD_`` (None: unset). glibc's defaults reuse the freed memory (a few
     faults per allocation after the first); with the Dask nanny's ``MALLOC_TRIM_THRESHOLD_=65536``
     every allocation is a new mapping: 256 faults per MiB."""
-    import resource
-
     a = np.ones(2**17)            # the first allocation raises glibc's dynamic mmap threshold
     del a
     n = 200
