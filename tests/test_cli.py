@@ -38,7 +38,7 @@ def _no_work(monkeypatch):
     monkeypatch.setattr(executor.Executor, "__enter__", boom)
 
 
-# --------------------------------------------------------------------------- 1. config errors
+# --------------------------------------------------------------------------- config errors
 def test_a_missing_group_option_lists_every_option_and_suggests_one():
     with pytest.raises(ConfigError) as e:
         compose(["condition=p99"])
@@ -64,7 +64,7 @@ def test_a_bad_value_keeps_its_cause_and_a_misspelled_key_gets_the_closest_one()
     assert "did you mean xao.rwfs.sides?" in str(e.value)
 
 
-# --------------------------------------------------------------------------- 2. paths and output
+# --------------------------------------------------------------------------- paths and output
 @pytest.mark.parametrize("command", ["show", "status", "plot", "bless"])
 def test_a_missing_store_is_one_line_and_exit_2(command, capsys, tmp_path):
     rc, out, err = _run([command, str(tmp_path / "nonexistent.zarr")], capsys)
@@ -110,7 +110,7 @@ def test_fourier_text_output_works_for_configurations_validate_accepts(overrides
         assert "B-WFS -;" in out          # no B-WFS: a dash, not a TypeError
 
 
-# --------------------------------------------------------------------------- 3. sweep hint, --version, --cfg, help
+# --------------------------------------------------------------------------- sweep hint, --version, --cfg, help
 def test_a_comma_value_in_simulate_points_to_sweep(capsys, monkeypatch):
     _no_work(monkeypatch)
     rc, _, err = _run(["simulate", "seed=1,2"], capsys)
@@ -145,7 +145,7 @@ def test_every_option_of_every_command_has_a_help_text():
     assert missing == []
 
 
-# --------------------------------------------------------------------------- 15. validation before work
+# --------------------------------------------------------------------------- validation before work
 def test_a_negative_seed_fails_before_any_work(capsys, monkeypatch, tmp_path):
     _no_work(monkeypatch)
     for argv in (["simulate", "seed=-1"], ["sweep", "grid=smoke", "seed=-1", f"store={tmp_path / 's.zarr'}"]):
@@ -182,7 +182,7 @@ def test_a_read_only_file_system_is_reported_before_work(monkeypatch, tmp_path):
         paths.check_writable(tmp_path / "new.zarr")
 
 
-# --------------------------------------------------------------------------- 16. compare's numbers
+# --------------------------------------------------------------------------- compare's numbers
 def test_extreme_relative_changes_are_formatted_sanely():
     from ristretto_grid.analysis.results import _nse, _pct
 
@@ -191,7 +191,7 @@ def test_extreme_relative_changes_are_formatted_sanely():
     assert len(_pct(1e300)) < 16 and _nse(3.21) == "3.2" and _nse(1e230) == "1.00e+230"
 
 
-# --------------------------------------------------------------------------- 4. progress in a batch log
+# --------------------------------------------------------------------------- progress in a batch log
 def test_simulate_progress_lines_for_a_log():
     import time
 
