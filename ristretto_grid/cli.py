@@ -110,7 +110,7 @@ class BatchProgress:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .simulate import simulate, summary_text  # local: keeps the CLI start fast
+    from .simulate import save_record, simulate, summary_dict, summary_text  # local: keeps the CLI start fast
 
     check_out_path(args.out)
     cfg = compose(args.overrides)
@@ -125,14 +125,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         with BatchProgress() as bp:
             ds = simulate(cfg, progress=bp)
     if args.json:
-        from .simulate import summary_dict  # local: keeps the CLI start fast
-
         print(json.dumps(summary_dict(ds), indent=2))
     else:
         print(summary_text(ds))
     if args.out:
-        from .simulate import save_record  # local: keeps the CLI start fast
-
         path = save_record(ds, args.out)
         print(f"saved {path}")
     return 0 if str(ds["status"].values) == "ok" else 1
