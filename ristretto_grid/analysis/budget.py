@@ -205,7 +205,7 @@ def fourier_terms(config: Any, n_modes: int = 0) -> Dict[str, Any]:
     """The Fourier model's terms of ``config``: ``wfe_term_nm`` {term: per-wavelength nm} and
     its rho_star per wavelength (outer fibers); with ``n_modes`` also ``mode_bins_nm2``, its terms
     in the KL-mode bins of :func:`mode_bins` (term -> (n_bins,) nm^2)."""
-    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
+    # local: the Fourier model, a heavy import, loads only when its terms are asked for
     from ..fourier.model import TERMS as FOURIER_TERMS
 
     plain = to_plain(config)
@@ -231,7 +231,7 @@ def fourier_removal(config: Dict[str, Any]) -> Dict[str, np.ndarray]:
     wavelength ``sign(d) sqrt(|total^2 - total_without^2|)`` [nm] with the switch of
     :data:`FOURIER_REMOVAL` off. For ``dar`` that is DAR + the lag x DAR cross-term; for
     ``chromatism`` the controlled-domain term + the fitting error's (r^2 - 1) part."""
-    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
+    # local: the Fourier model, a heavy import, loads only when its terms are asked for
     from ..fourier.model import FourierModel
 
     def total2(cfg: Dict[str, Any]) -> np.ndarray:
@@ -254,7 +254,7 @@ def fourier_mode_bins(config: Dict[str, Any], bins: Sequence[tuple]) -> Dict[str
     term -> (n_bins,), at the first science row (the terms inside the controlled modes are
     achromatic OPD; DAR and chromatism are not, and the e2e ``mode_residual_var`` at the R-WFS row
     has neither)."""
-    # local: the Fourier model (~1 s to import) loads only when its terms are asked for
+    # local: the Fourier model, a heavy import, loads only when its terms are asked for
     from ..fourier.model import FourierModel
 
     model = FourierModel(config)

@@ -734,7 +734,7 @@ def fourier_comparison(ds: xr.Dataset) -> xr.Dataset:
     if not mask.any():
         raise FigureSkipped("no ok end-to-end run")
     try:
-        # local: the Fourier model (~1 s to import) loads only when its terms are asked for
+        # local: the Fourier model, a heavy import, loads only when its terms are asked for
         from ..fourier.compare import compare_with_fourier
     except ImportError as exc:   # pragma: no cover - the Fourier package is part of the project
         raise FigureSkipped(f"the Fourier model is not available ({exc})") from exc

@@ -304,7 +304,7 @@ def status_main(args: argparse.Namespace) -> int:
 
 def _fourier_compare():
     try:
-        # local: the Fourier model (~1 s to import) loads only when its terms are asked for
+        # local: the Fourier model, a heavy import, loads only when its terms are asked for
         from ..fourier.compare import compare_with_fourier
     except ImportError:
         return None
