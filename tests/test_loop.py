@@ -1,4 +1,4 @@
-"""Closed-loop behaviour (issue 3, item 10) at fidelity=quick.
+"""Closed-loop behaviour at fidelity=quick.
 
 Tolerances: "converges to ~0" means the residual falls below 1 % of the static aberration;
 stability means status ok with a residual well below the open-loop WFE; the Strehl and
@@ -35,7 +35,7 @@ def test_static_aberration_converges_to_zero(lodm, tol_nm):
 
     HODM alone: the residual goes to numerical zero (< 0.1 % of the aberration). With the LODM
     offload the LODM's fit of the offloaded modes leaves a small component outside the controlled
-    modes (measured 1.4 nm, 3 %): the bound is 5 % of the aberration.
+    modes: the bound is 5 % of the aberration.
     """
     cfg = _cfg("atmosphere.enabled=false", "noise.enabled=false", "duration_s=0.06",
                "xao.bwfs.enabled=false", "xao.optical_gain=none", "piaan.enabled=false",
@@ -74,7 +74,7 @@ def test_goal_loop_median_seeing_performance():
     assert str(ds.status.values) == "ok", str(ds.reason.values)
     ol, cl = float(ds.wfe_open_loop_nm), float(ds.wfe_nm)
     assert ol / cl > 10, (ol, cl)
-    # Strehl at 1600 nm from the residual WFE (Marechal), issue 3: > 0.8
+    # Strehl at 1600 nm from the residual WFE (Marechal): > 0.8
     s1600 = np.exp(-(2 * np.pi * cl * 1e-9 / 1600e-9) ** 2)
     assert s1600 > 0.8, (cl, s1600)
 
@@ -99,7 +99,7 @@ def test_same_seed_same_result_other_seed_other():
 
 
 def test_optical_gain_compensation_brings_modal_response_to_set_gain():
-    """Closed-loop modal response (optical gain x compensation) within 20 % of 1 (issue 3, item 5).
+    """Closed-loop modal response (optical gain x compensation) within 20 % of 1.
 
     Measured with push-pull probes around the final closed-loop residual on modes that are
     not among the tracker's probe modes, so the check is not the estimate compared with itself.
@@ -151,8 +151,7 @@ def test_loss_of_lock_reacquires_from_a_flat_mirror(max_relocks, modulated_fract
 
     The unmodulated pyramid cannot close on it (optical gain ~0): one loss of lock, then a
     re-acquisition on the modulated sensor from a flat HODM with the B-WFS paused, and the residual
-    goes to ~0 (< 1 % of the step). Measured: 0.0 nm; keeping the HODM state left 87-113 nm,
-    keeping the Zernike B-WFS on modes 1-100 diverged. With max_relocks=1 that re-acquisition is
+    goes to ~0 (< 1 % of the step). With max_relocks=1 that re-acquisition is
     final: modulated from the loss of lock (frame 208: the step at frame 200 + the 2 ms detection)
     to the end, fraction (120 + 192) / 400 = 0.78 instead of (120 + 120) / 400 = 0.6.
     """

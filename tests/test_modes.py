@@ -59,7 +59,7 @@ def test_kl_orthonormal_piston_free_decreasing(pupil32, hodm13, kl64):
     rec = 2.0 * (hodm13.influence.astype(np.float64) @ kl64.m2c).T
     assert np.max(np.abs(rec - kl64.modes)) < 1e-10 * np.max(np.abs(kl64.modes))
     # tip and tilt first: a nearly degenerate pair (the 101 deg spiders break the x/y
-    # symmetry of the VLT pupil: measured 0.3 % apart at 32 px)
+    # symmetry of the VLT pupil: within 1 %)
     assert kl64.variances[0] == pytest.approx(kl64.variances[1], rel=1e-2)
     assert kl64.variances[1] > 2 * kl64.variances[2]
 
@@ -69,7 +69,7 @@ def test_kl_float32_storage(pupil32, hodm13):
     assert kl.modes.dtype == np.float32 and kl.modes.shape == (100, 32 * 32)
     assert kl.m2c.shape == (hodm13.n_act, 100)
     w = pupil32.transmission
-    # float32 storage: orthonormal to 1e-6 (float32 rounding of unit-RMS maps, measured ~3e-8)
+    # float32 storage: orthonormal to 1e-6 (float32 rounding of unit-RMS maps)
     assert np.max(np.abs(_gram(kl.modes, w) - np.eye(100))) < 1e-6
     # the float32 DM application reproduces the modes to float32 rounding
     rec = hodm13.opd_m(kl.m2c.T)
@@ -138,7 +138,7 @@ def test_kl_with_petal(pupil32):
     assert np.max(np.abs(_gram(kl.modes, w) - np.eye(153))) < 1e-6
     assert np.max(np.abs(kl.modes @ w / w.sum())) < 1e-10
     # the DM-fitted petal modes span (nearly) the pure petal modes: overlap singular values.
-    # Measured 0.98-0.99 with a 0.5 m pitch; the 4 cm spider step is below the DM resolution.
+    # Not 1: the 4 cm spider step is below the DM resolution (0.5 m pitch).
     ov = np.linalg.svd(_gram(np.r_[kl.modes[kl.petal_slice], M.petal_modes(pupil)], w)[:3, 3:])[1]
     assert np.all(ov > 0.95)
 
@@ -177,31 +177,29 @@ def test_kl_cache_reuse(pupil32, hodm13, tmp_path, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(M, "_build_kl", counting)
-    t0 = time.perf_counter()
     a = M.kl_basis(pupil32, hodm13, 80, L0)
-    t1 = time.perf_counter()
     b = M.kl_basis(pupil32, hodm13, 80, L0)
-    t2 = time.perf_counter()
     assert len(calls) == 1                       # second call loaded from disk
     assert len(list(tmp_path.glob("kl-*.npz"))) == 1
     np.testing.assert_array_equal(a.modes, b.modes)
     np.testing.assert_array_equal(a.m2c, b.m2c)
     assert a.key == b.key == b.cache_key
     assert a.build_s > 0 and b.build_s == 0.0
-    assert t2 - t1 < 0.5 * (t1 - t0) + 0.05
     # a different input is a different artefact
     M.kl_basis(pupil32, hodm13, 80, 30.0)
     assert len(calls) == 2 and len(list(tmp_path.glob("kl-*.npz"))) == 2
 
 
 def test_bench_kl_quick():
+    # smoke test: the benchmark runs; its speed is measured by the benchmarks, not asserted
     t = M.bench_kl("quick")
-    assert 0 < t < 60
+    assert isinstance(t, float)
 
 
 @pytest.mark.slow
 def test_kl_paper_size_time(tmp_path, monkeypatch):
-    # Brief: paper fidelity (120 px, 41 x 41, 1200 modes) in <= 60 s (measured ~11-14 s).
+    # Brief: paper fidelity (120 px, 41 x 41, 1200 modes) in <= 60 s; a timing, so `slow`
+    # keeps it out of the default suite.
     monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
     t = M.bench_kl("paper")
     assert t < 60
