@@ -46,7 +46,7 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
     rate = float(cfg.xao.rate_hz)
     # steady state: averaging on (after the B-WFS switch); long enough that the averaging
     # start is not capped at half the run (control/sequence.py)
-    t_steady = averaging_start_s(cfg, float("inf"))
+    t_steady = averaging_start_s(cfg.xao, float("inf"))
     t_clock, span = adaptive_steady_state(cfg, t_steady, n_frames / rate)
     duration = max(2.0 * t_steady, t_clock + span)
     with _threads_one():

@@ -8,20 +8,31 @@ a message naming the key.  Physical values are SI unless the name says otherwise
 Public API
 ----------
 ``compose(overrides)``     -> validated :class:`omegaconf.DictConfig` (structured)
-``to_plain(cfg)``          -> plain ``dict`` (what workers receive)
+``resolve(config)``        -> :class:`RunSpec`: the run config validated and normalised once (a
+                              frozen :class:`RunConfig` with its ids and duration); what a run reads
+``to_plain(cfg)``          -> plain ``dict`` (what is hashed, stored and sent to workers)
+``as_structured(cfg)``     -> :class:`RunConfig`
 ``validate(cfg)``          -> raises :class:`ConfigError` on unphysical values
 ``run_id(cfg)``            -> hash of the physics of a run (seed included)
 ``instrument_id(cfg)``     -> hash of the parts that define the calibration
+
+Every function here takes any form of a run config (DictConfig, plain dict, RunConfig or
+RunSpec); on a RunSpec they return what it holds, without converting anything.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
+import difflib
 import functools
 import hashlib
 import json
+import os
+import re
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, ClassVar, Dict, List, Mapping, Optional, Union
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -36,16 +47,34 @@ class ConfigError(ValueError):
     """A configuration value is out of its physical or allowed range."""
 
 
+class _Schema:
+    """Base of the schema dataclasses: an instance is read-only once :func:`freeze` has walked
+    it (the config of a resolved run), so no part of a run can change what another part reads."""
+
+    _frozen: ClassVar[bool] = False
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if self._frozen:
+            raise AttributeError(f"{type(self).__name__}.{name}: the config of a resolved run is read-only "
+                                 "(derive a variant with dataclasses.replace)")
+        object.__setattr__(self, name, value)
+
+    def __delattr__(self, name: str) -> None:
+        if self._frozen:
+            raise AttributeError(f"{type(self).__name__}.{name}: the config of a resolved run is read-only")
+        object.__delattr__(self, name)
+
+
 # --------------------------------------------------------------------------- schema
 @dataclass
-class ConditionConfig:
+class ConditionConfig(_Schema):
     name: str = "p50"
     seeing_arcsec: float = 0.76   # zenith seeing at 500 nm
     wind_mps: float = 9.5         # 5/3-moment effective wind of the profile
 
 
 @dataclass
-class WindProfileConfig:
+class WindProfileConfig(_Schema):
     """A reference profile whose winds are interpolated at each height of a profile that has none."""
     heights_m: List[float] = MISSING
     fractions: List[float] = MISSING
@@ -54,7 +83,7 @@ class WindProfileConfig:
 
 
 @dataclass
-class AtmosphereConfig:
+class AtmosphereConfig(_Schema):
     # The profile itself (heights, fractions, winds) comes from conf/atmosphere/*.yaml only.
     name: str = MISSING
     enabled: bool = True
@@ -80,7 +109,7 @@ class AtmosphereConfig:
 
 
 @dataclass
-class FidelityConfig:
+class FidelityConfig(_Schema):
     name: str = "quick"
     pupil_px: int = 96            # pixels across the 8 m pupil
     n_subap: int = 48             # WFS subapertures across
@@ -101,18 +130,18 @@ class FidelityConfig:
 
 
 @dataclass
-class DetectorConfig:
+class DetectorConfig(_Schema):
     flux_photons_per_ms: float = 4.1e5
     excess_noise_factor: float = 1.3
     duty_cycle: float = 0.8
     read_noise_e: float = 0.3
-    # excess noise (variance x F): scaled_poisson = F x Poisson(N / F) (0.3 ms cheaper per frame
-    # at paper sampling), gamma = gamma-distributed gain per photo-electron
+    # excess noise (variance x F): scaled_poisson = F x Poisson(N / F) (the cheaper one), gamma =
+    # gamma-distributed gain per photo-electron
     excess_model: str = "scaled_poisson"
 
 
 @dataclass
-class WFSConfig:
+class WFSConfig(_Schema):
     """Optics of a wavefront sensor; every type reads its own fields (SPEC section 3).
 
     pyramid: ``sides``, ``modulation_lod``, ``modulation_steps``, ``polychromatic``,
@@ -158,7 +187,7 @@ class BWFSConfig(WFSConfig):
 
 
 @dataclass
-class XaoConfig:
+class XaoConfig(_Schema):
     name: str = "goal"
     rate_hz: float = 4000.0
     delay_frames: int = 1
@@ -175,9 +204,8 @@ class XaoConfig:
     # the same pyramid modulated at bootstrap_modulation_lod (first bootstrap_modes modes), then hands
     # over to the unmodulated sensor with its optical gains measured. 0 disables it.
     bootstrap_modulation_lod: float = 5.0
-    # capped at fidelity.n_modes, so the default is all controlled modes at quick (1000) and paper
-    # (1200): with 300, the hand-over came at 230 nm (p90 / airmass 2) with under-estimated
-    # optical gains, and each re-acquisition restarted the other modes from zero (control/loop.py)
+    # capped at fidelity.n_modes: the default is every controlled mode at quick and paper (why all:
+    # docs/findings/loop-config.md)
     bootstrap_modes: int = 1200
     bootstrap_s: float = 0.03
     # Loss of lock of the unmodulated pyramid: residual above relock_rad_1600 for relock_time_s
@@ -185,9 +213,8 @@ class XaoConfig:
     # re-acquisition is final (modulated to the end of the run); 0: no re-acquisition.
     # R-WFS hand-over gate: the loop leaves the modulated bootstrap sensor for the unmodulated one
     # only once the latter's mean optical gain on the residual is >= this (re-checked every
-    # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s). Measured at
-    # quick (goal) after the acquisition: 0.63 at p90 / airmass 2, 0.736-0.91 at p10-p75 / X1,
-    # p75 / X2, p90 / X1 and X1.25; 0.68 keeps p90 / X2 modulated (no loss of lock, ~2.5x slower).
+    # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s; measured values:
+    # docs/findings/loop-config.md)
     rwfs_min_optical_gain: float = 0.0
     relock_rad_1600: float = 0.8
     relock_time_s: float = 0.002
@@ -204,7 +231,7 @@ class XaoConfig:
     divergence_time_s: float = 0.01      # ... for longer than this
     rwfs: RWFSConfig = field(default_factory=RWFSConfig)
     bwfs: BWFSConfig = field(default_factory=BWFSConfig)
-    # ---- control laws (issue 12; control/modal_gains.py, control/predictor.py, fourier/control.py)
+    # ---- control laws (control/laws.py, control/modal_gains.py, control/predictor.py, fourier/control.py)
     gain_mode: str = "fixed"             # fixed | optimized (per-mode gains from POL telemetry, Gendron & Lena 1994)
     gain_update_s: float = 0.1           # optimized gains: re-optimised every this [s] ...
     gain_window_s: float = 0.1           # ... on the latest this [s] of steady-state POL telemetry
@@ -220,7 +247,7 @@ class XaoConfig:
 
 
 @dataclass
-class DMConfig:
+class DMConfig(_Schema):
     hodm_coupling: float = 0.15          # influence of an actuator at its neighbour
     hodm_stroke_m: float = 3.5e-6        # surface stroke (commands clipped to +-stroke/2)
     hodm_min_illumination: float = 0.3   # actuators kept: >= this fraction of the IF volume on the pupil
@@ -240,7 +267,7 @@ class DMConfig:
 
 
 @dataclass
-class PiaanConfig:
+class PiaanConfig(_Schema):
     enabled: bool = True
     n_nulls: int = 3
     null_positions_lod: List[float] = field(default_factory=lambda: [1.8, 2.05, 2.35])
@@ -257,7 +284,7 @@ class PiaanConfig:
 
 
 @dataclass
-class NoiseConfig:
+class NoiseConfig(_Schema):
     """Photon, excess and read noise of the WFS detectors (SPEC section 3)."""
     enabled: bool = True     # all sensors (false: none, whatever the per-sensor switches say)
     rwfs: bool = True        # the R-WFS (and its modulated bootstrap sensor)
@@ -265,7 +292,7 @@ class NoiseConfig:
 
 
 @dataclass
-class AblationConfig:
+class AblationConfig(_Schema):
     """Error-budget switches of the end-to-end model (README "Ablations"; each removes one term).
 
     ``ideal_sensor``: every sensor's measurement is the modal projection of the residual OPD at
@@ -281,7 +308,7 @@ class AblationConfig:
 
 
 @dataclass
-class LweModeConfig:
+class LweModeConfig(_Schema):
     """One low-wind-effect mode (SPEC section 5; model and units in optics/lwe.py).
 
     ``kind``: petal (piston / tip / tilt of the selected quadrants), smooth (the HODM's
@@ -303,7 +330,7 @@ class LweModeConfig:
 
 
 @dataclass
-class LweConfig:
+class LweConfig(_Schema):
     """Low-wind effect (SPEC section 5): up to 3 modes at once (optics/lwe.py)."""
     name: str = "disabled"
     enabled: bool = False
@@ -312,7 +339,7 @@ class LweConfig:
 
 
 @dataclass
-class VibrationPeakConfig:
+class VibrationPeakConfig(_Schema):
     """A resonance of the vibration PSD (optics/vibration.py): damped oscillator, Lorentzian near f0."""
     frequency_hz: float = 20.0           # f0 [Hz]
     damping: float = 0.05                # zeta (FWHM ~ 2 zeta f0)
@@ -321,7 +348,7 @@ class VibrationPeakConfig:
 
 
 @dataclass
-class VibrationConfig:
+class VibrationConfig(_Schema):
     """Vibrations (SPEC section 5): modal time series drawn from a PSD (optics/vibration.py)."""
     enabled: bool = False
     peaks: List[VibrationPeakConfig] = field(default_factory=list)
@@ -333,7 +360,7 @@ class VibrationConfig:
 
 
 @dataclass
-class GridConfig:
+class GridConfig(_Schema):
     """A sweep definition (execution setting, not physics; see ristretto_grid.grid.expand).
 
     ``axes`` is a list; each entry maps one or more config keys to equally long lists of
@@ -346,7 +373,7 @@ class GridConfig:
 
 
 @dataclass
-class SlurmConfig:
+class SlurmConfig(_Schema):
     """dask-jobqueue SLURMCluster settings: one single-threaded worker per job."""
     queue: Optional[str] = None
     account: Optional[str] = None
@@ -363,7 +390,7 @@ class SlurmConfig:
 
 
 @dataclass
-class ClusterConfig:
+class ClusterConfig(_Schema):
     """Where and how the runs of a sweep execute (execution setting, not physics)."""
     kind: str = "local"                  # local | address | slurm
     n_workers: Optional[int] = None      # local: null = one per core; slurm: number of jobs
@@ -382,7 +409,7 @@ class ClusterConfig:
 
 
 @dataclass
-class RunConfig:
+class RunConfig(_Schema):
     condition: ConditionConfig = field(default_factory=ConditionConfig)
     atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
     fidelity: FidelityConfig = field(default_factory=FidelityConfig)
@@ -421,7 +448,7 @@ def register_configs() -> None:
     global _registered
     if _registered:
         return
-    from hydra.core.config_store import ConfigStore
+    from hydra.core.config_store import ConfigStore   # local: Hydra is needed to compose only (workers get plain dicts)
 
     cs = ConfigStore.instance()
     cs.store(name="run_schema", node=RunConfig)
@@ -434,8 +461,6 @@ def register_configs() -> None:
 
 def conf_dir() -> Path:
     """The Hydra config tree (``conf/`` at the top of the project)."""
-    import os
-
     env = os.environ.get("RISTRETTO_CONF")
     if env:
         return Path(env).resolve()
@@ -455,7 +480,7 @@ def compose(overrides: Optional[List[str]] = None, config_name: str = "config") 
     included: the schema is closed), wrong types or unphysical values; the message lists
     every option of a config group and suggests the closest key of a misspelled one.
     """
-    from hydra import compose as hcompose, initialize_config_dir
+    from hydra import compose as hcompose, initialize_config_dir   # local: Hydra is needed to compose only
     from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
 
@@ -486,9 +511,6 @@ def schema_keys() -> List[str]:
 def _dataclass_leaves(cls: Any, prefix: str = "") -> List[str]:
     """Dotted leaf keys of a schema dataclass, descending into (Optional) dataclass fields
     whose default is None (``atmosphere.wind_reference.heights_m``)."""
-    import dataclasses
-    import typing
-
     out: List[str] = []
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -514,8 +536,6 @@ def _schema_keys() -> tuple:
 
 def _did_you_mean(word: str, candidates: List[str]) -> str:
     """`` (did you mean X?)`` with the closest candidate (same section first), or ""."""
-    import difflib
-
     parent = word.rsplit(".", 1)[0] + "." if "." in word else ""
     near = [c for c in candidates if c.startswith(parent) and c.count(".") == word.count(".")] or list(candidates)
     best = difflib.get_close_matches(word, near, n=1, cutoff=0.6)
@@ -541,8 +561,6 @@ def _short(exc: BaseException) -> str:
     (without the internal ``*_schema`` entries), the cause of a failed override (what could
     not be converted to what, with the key), a "did you mean" for a misspelled key, and for
     a comma-separated value the command that sweeps it."""
-    import re
-
     text = str(exc).strip()
     m = re.search(r"Could not find '([^']+)/([^']+)'", text)
     if m and "Available options in" in text:
@@ -576,8 +594,64 @@ def _short(exc: BaseException) -> str:
     return " | ".join(lines)
 
 
-def to_plain(cfg: Any) -> dict:
-    """Resolved plain-dict copy of a config (what is hashed and sent to workers)."""
+# --------------------------------------------------------------------------- the resolved run
+@dataclass(frozen=True)
+class RunSpec:
+    """A run config normalised once (:func:`resolve`): the read-only structured
+    :class:`RunConfig` and the identities every part of a run reads, computed once.
+
+    ``run_id`` / ``instrument_id`` hash the plain form of the config as given (so the store and
+    the calibration cache keep their keys); ``duration_s`` is the simulated time (the
+    fidelity's default when ``config.duration_s`` is null).
+    """
+
+    config: RunConfig
+    run_id: str
+    instrument_id: str
+    duration_s: float
+    _plain: dict = field(repr=False, compare=False)   # the plain form the ids hash (to_plain copies it)
+
+
+#: Every form a run config comes in; :func:`resolve` turns each into a :class:`RunSpec`.
+ConfigLike = Union[RunSpec, RunConfig, DictConfig, Mapping[str, Any]]
+
+
+def resolve(config: ConfigLike) -> RunSpec:
+    """Validate ``config`` once and return it normalised (idempotent on a :class:`RunSpec`).
+
+    One conversion to plain (what the ids hash and :func:`validate` checks) and one to the
+    structured :class:`RunConfig`, which is then frozen (:func:`freeze`)."""
+    if isinstance(config, RunSpec):
+        return config
+    plain = to_plain(config)
+    _validate_plain(plain)
+    run = freeze(_structure(plain))
+    return RunSpec(config=run, run_id=_hash(physics_dict(plain)), instrument_id=_hash(instrument_dict(plain)),
+                   duration_s=_duration(run), _plain=plain)
+
+
+def freeze(obj: _Schema) -> _Schema:
+    """Make a schema instance read-only, in place and all the way down: nested blocks are
+    frozen, lists become tuples. Returns ``obj``. :func:`dataclasses.replace` still derives
+    a (mutable) variant."""
+    for f in dataclasses.fields(obj):
+        object.__setattr__(obj, f.name, _frozen_value(getattr(obj, f.name)))
+    object.__setattr__(obj, "_frozen", True)
+    return obj
+
+
+def _frozen_value(v: Any) -> Any:
+    if isinstance(v, _Schema):
+        return freeze(v)
+    if isinstance(v, (list, tuple)):
+        return tuple(_frozen_value(x) for x in v)
+    return v
+
+
+def to_plain(cfg: ConfigLike) -> dict:
+    """Resolved plain-dict copy of a config (what is hashed, stored and sent to workers)."""
+    if isinstance(cfg, RunSpec):
+        return _copy_plain(cfg._plain)
     if isinstance(cfg, DictConfig):
         return OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
     if isinstance(cfg, dict):
@@ -586,8 +660,8 @@ def to_plain(cfg: Any) -> dict:
 
 
 def _copy_plain(obj: Any) -> Any:
-    """Deep copy of plain containers (dict/list/tuple of scalars): ~10x faster than
-    copy.deepcopy, which a 10,000-point sweep calls ~5 times per point."""
+    """Deep copy of plain containers (dict/list of scalars): much cheaper than copy.deepcopy,
+    and a sweep copies every point's config several times."""
     if isinstance(obj, dict):
         return {k: _copy_plain(v) for k, v in obj.items()}
     if isinstance(obj, list):
@@ -597,40 +671,108 @@ def _copy_plain(obj: Any) -> Any:
     return copy.deepcopy(obj)
 
 
-def as_structured(cfg: Any) -> RunConfig:
-    """A :class:`RunConfig` object from a DictConfig or a plain dict."""
+def as_structured(cfg: ConfigLike) -> RunConfig:
+    """The :class:`RunConfig` of any form (the same object for a RunConfig or a RunSpec's)."""
+    if isinstance(cfg, RunSpec):
+        return cfg.config
     if isinstance(cfg, RunConfig):
         return cfg
-    base = OmegaConf.structured(RunConfig)
-    plain = to_plain(cfg)
+    return _structure(to_plain(cfg))
+
+
+def _structure(plain: dict) -> RunConfig:
+    """Plain dict -> RunConfig through the schema (types checked, defaults filled)."""
     try:
-        merged = OmegaConf.merge(base, plain)
+        merged = OmegaConf.merge(OmegaConf.structured(RunConfig), plain)
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad configuration: {_short(exc)}") from exc
     return OmegaConf.to_object(merged)
 
 
+def _duration(run: RunConfig) -> float:
+    return float(run.duration_s if run.duration_s is not None else run.fidelity.duration_s)
+
+
+# --------------------------------------------------------------------------- validation
 def _get(cfg: Any, dotted: str) -> Any:
     node = cfg
     for part in dotted.split("."):
-        node = node[part] if isinstance(node, dict) else getattr(node, part)
+        node = node[part]
     return node
 
 
-def validate(cfg: Any) -> None:
-    """Raise :class:`ConfigError` for unphysical or unsupported values."""
-    c = to_plain(cfg)
+@functools.lru_cache(maxsize=None)
+def _schema_fields(cls: type) -> tuple:
+    """(name, schema class of a block or of list items or None, default factory) per field."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        args = [a for a in typing.get_args(t) if a is not type(None)] if typing.get_origin(t) is Union else [t]
+        if typing.get_origin(args[0]) in (list, List):
+            args = list(typing.get_args(args[0]))
+        sub = next((a for a in args if dataclasses.is_dataclass(a)), None)
+        default = f.default_factory if f.default_factory is not dataclasses.MISSING else (lambda v=f.default: v)
+        out.append((f.name, sub, default))
+    return tuple(out)
+
+
+def _completed(d: dict, cls: type = None) -> dict:
+    """``d`` with the schema default of every missing key (a new dict; ``d`` is not modified):
+    the checks read a partial plain config (an older store's) with the schema's defaults."""
+    cls = cls or RunConfig
+    out = dict(d)
+    for name, sub, default in _schema_fields(cls):
+        if name not in out:
+            v = default()
+            out[name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else copy.deepcopy(v)
+        elif sub is not None and isinstance(out[name], dict):
+            out[name] = _completed(out[name], sub)
+        elif sub is not None and isinstance(out[name], list):
+            out[name] = [_completed(v, sub) if isinstance(v, dict) else v for v in out[name]]
+    return out
+
+
+def validate(cfg: ConfigLike) -> None:
+    """Raise :class:`ConfigError` for unphysical or unsupported values (every error at once)."""
+    if not isinstance(cfg, RunSpec):      # a RunSpec was validated when it was resolved
+        _validate_plain(to_plain(cfg))
+
+
+def _validate_plain(plain: dict) -> None:
+    c = _completed(plain)
     errs: List[str] = []
 
     def check(key: str, ok: bool, why: str) -> None:
         if not ok:
             errs.append(f"{key}={_get(c, key)!r}: {why}")
 
-    check("condition.seeing_arcsec", c["condition"]["seeing_arcsec"] > 0, "seeing must be > 0 arcsec")
-    check("condition.wind_mps", c["condition"]["wind_mps"] >= 0, "wind must be >= 0 m/s")
+    _check_condition(c, check)
+    _check_atmosphere(c["atmosphere"], check)
+    _check_fidelity(c["fidelity"], check)
+    _check_xao(c["xao"], c["fidelity"]["n_modes"], check)
+    _check_piaan(c["piaan"], check)
+    _check_model(c, check)
+    _check_ablation(c["ablation"], check)
+    validate_disturbances(c, check)
+    check("seed", isinstance(c["seed"], int) and c["seed"] >= 0, "must be an integer >= 0 (numpy SeedSequence entropy)")
+    if errs:
+        raise ConfigError("bad configuration: " + "; ".join(errs))
+
+
+Check = Callable[[str, bool, str], None]
+
+
+def _check_condition(c: dict, check: Check) -> None:
+    """The observing condition: seeing, wind and airmass."""
+    cond = c["condition"]
+    check("condition.seeing_arcsec", cond["seeing_arcsec"] > 0, "seeing must be > 0 arcsec")
+    check("condition.wind_mps", cond["wind_mps"] >= 0, "wind must be >= 0 m/s")
     check("airmass", c["airmass"] >= 1.0, "airmass must be >= 1")
     check("airmass", c["airmass"] < 5.0, "airmass above 5 (z > 78 deg) is not supported")
-    a = c["atmosphere"]
+
+
+def _check_atmosphere(a: dict, check: Check) -> None:
     check("atmosphere.outer_scale_m", a["outer_scale_m"] > 0, "outer scale must be > 0 m")
     n = len(a["heights_m"])
     check("atmosphere.fractions", len(a["fractions"]) == n, f"needs {n} values (one per height)")
@@ -643,7 +785,9 @@ def validate(cfg: Any) -> None:
             check(f"atmosphere.{k}", a["wind_reference"] is not None,
                   "null needs atmosphere.wind_reference (the profile whose winds are interpolated)")
     check("atmosphere.subpixel", a["subpixel"] in ("oversampled", "bilinear"), "one of oversampled, bilinear")
-    f = c["fidelity"]
+
+
+def _check_fidelity(f: dict, check: Check) -> None:
     check("fidelity.pupil_px", f["pupil_px"] >= 16, "at least 16 px across the pupil")
     check("fidelity.n_subap", f["n_subap"] >= 4 and f["pupil_px"] % f["n_subap"] == 0,
           "subapertures must divide pupil_px")
@@ -651,28 +795,41 @@ def validate(cfg: Any) -> None:
     check("fidelity.n_modes", f["n_modes"] >= 2, "at least 2 modes")
     check("fidelity.duration_s", f["duration_s"] > 0, "must be > 0 s")
     check("fidelity.reconstructor_dtype", f["reconstructor_dtype"] in ("int16", "float32"), "one of int16, float32")
-    check("fidelity.science_sample_s", 0 <= f.get("science_sample_s", 0.0) <= 0.1,
-          "between 0 (every frame) and 0.1 s")
-    x = c["xao"]
+    check("fidelity.science_sample_s", 0 <= f["science_sample_s"] <= 0.1, "between 0 (every frame) and 0.1 s")
+
+
+def _check_sensor(key: str, wc: dict, check: Check) -> None:
+    """The optics of one WFS (``key``: xao.rwfs or xao.bwfs): the fields its type reads."""
+    check(f"{key}.type", wc["type"] in ("pyramid", "zernike"), "unknown WFS type (pyramid | zernike)")
+    if wc["type"] == "pyramid":
+        check(f"{key}.sides", wc["sides"] in (3, 4), "a pyramid has 3 or 4 sides")
+        check(f"{key}.modulation_lod", wc["modulation_lod"] >= 0, "must be >= 0 lambda/D")
+        check(f"{key}.modulation_steps", wc["modulation_steps"] >= 1, "must be >= 1")
+        if wc["polychromatic"]:
+            check(f"{key}.n_wavelengths", wc["n_wavelengths"] >= 1, "must be >= 1")
+            check(f"{key}.band_m", len(wc["band_m"]) == 2 and 0 < wc["band_m"][0] <= wc["band_m"][1],
+                  "[lo, hi] in metres")
+    else:
+        check(f"{key}.phase_shift_rad", 0 < wc["phase_shift_rad"] < 3.1416, "in (0, pi) rad")
+        check(f"{key}.dot_diameter_lod", wc["dot_diameter_lod"] > 0, "must be > 0 lambda/D")
+    check(f"{key}.valid_threshold", 0 <= wc["valid_threshold"] <= 1, "a fraction in [0, 1]")
+
+
+def _check_detector(key: str, d: dict, check: Check) -> None:
+    check(key + ".flux_photons_per_ms", d["flux_photons_per_ms"] > 0, "must be > 0")
+    check(key + ".duty_cycle", 0 < d["duty_cycle"] <= 1, "must be in (0, 1]")
+    check(key + ".excess_noise_factor", d["excess_noise_factor"] >= 1, "must be >= 1")
+    check(key + ".read_noise_e", d["read_noise_e"] >= 0, "must be >= 0")
+    check(key + ".excess_model", d["excess_model"] in ("gamma", "scaled_poisson"), "one of gamma, scaled_poisson")
+
+
+def _check_xao(x: dict, n_modes: int, check: Check) -> None:
+    """The loop, its sensors (optics, B-WFS modes, wavelengths) and their detectors."""
     check("xao.rate_hz", x["rate_hz"] > 0, "loop rate must be > 0 Hz")
     check("xao.delay_frames", x["delay_frames"] >= 1, "delay must be >= 1 frame")
     check("xao.gain", x["gain"] >= 0, "gain must be >= 0")
     for w in ("rwfs", "bwfs"):
-        wc = x[w]
-        key = f"xao.{w}"
-        check(f"{key}.type", wc["type"] in ("pyramid", "zernike"), "unknown WFS type (pyramid | zernike)")
-        if wc["type"] == "pyramid":
-            check(f"{key}.sides", wc["sides"] in (3, 4), "a pyramid has 3 or 4 sides")
-            check(f"{key}.modulation_lod", wc["modulation_lod"] >= 0, "must be >= 0 lambda/D")
-            check(f"{key}.modulation_steps", wc["modulation_steps"] >= 1, "must be >= 1")
-            if wc["polychromatic"]:
-                check(f"{key}.n_wavelengths", wc["n_wavelengths"] >= 1, "must be >= 1")
-                check(f"{key}.band_m", len(wc["band_m"]) == 2 and 0 < wc["band_m"][0] <= wc["band_m"][1],
-                      "[lo, hi] in metres")
-        else:
-            check(f"{key}.phase_shift_rad", 0 < wc["phase_shift_rad"] < 3.1416, "in (0, pi) rad")
-            check(f"{key}.dot_diameter_lod", wc["dot_diameter_lod"] > 0, "must be > 0 lambda/D")
-        check(f"{key}.valid_threshold", 0 <= wc["valid_threshold"] <= 1, "a fraction in [0, 1]")
+        _check_sensor(f"xao.{w}", x[w], check)
     check("xao.bootstrap_modulation_lod", x["bootstrap_modulation_lod"] >= 0, "must be >= 0 lambda/D")
     check("xao.offload_modes", x["offload_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_modes", x["bootstrap_modes"] >= 1, "must be >= 1")
@@ -700,36 +857,40 @@ def validate(cfg: Any) -> None:
     check("xao.predictor_guard_ratio", x["predictor_guard_ratio"] > 0, "must be > 0")
     check("xao.predictor_guard_tau_s", x["predictor_guard_tau_s"] > 0, "must be > 0 s")
     b = x["bwfs"]
-    check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= f["n_modes"],
+    check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= n_modes,
           "B-WFS modes must lie within 1..fidelity.n_modes")
-    for wk, w in (("xao.rwfs.wavelength_m", x["rwfs"]["wavelength_m"]), ("xao.bwfs.wavelength_m", b["wavelength_m"])):
-        check(wk, 300e-9 < w < 5e-6, "wavelength in metres, between 300 nm and 5 um")
-    for det in ("xao.rwfs.detector", "xao.bwfs.detector"):
-        d = _get(c, det)
-        check(det + ".flux_photons_per_ms", d["flux_photons_per_ms"] > 0, "must be > 0")
-        check(det + ".duty_cycle", 0 < d["duty_cycle"] <= 1, "must be in (0, 1]")
-        check(det + ".excess_noise_factor", d["excess_noise_factor"] >= 1, "must be >= 1")
-        check(det + ".read_noise_e", d["read_noise_e"] >= 0, "must be >= 0")
-        check(det + ".excess_model", d["excess_model"] in ("gamma", "scaled_poisson"), "one of gamma, scaled_poisson")
-    p = c["piaan"]
+    for w in ("rwfs", "bwfs"):
+        check(f"xao.{w}.wavelength_m", 300e-9 < x[w]["wavelength_m"] < 5e-6,
+              "wavelength in metres, between 300 nm and 5 um")
+    for w in ("rwfs", "bwfs"):
+        _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
+
+
+def _check_piaan(p: dict, check: Check) -> None:
     check("piaan.wavelengths_m", all(300e-9 < w < 5e-6 for w in p["wavelengths_m"]) and len(p["wavelengths_m"]) > 0,
           "science wavelengths in metres")
     check("piaan.decimation", p["decimation"] >= 1, "must be >= 1")
-    if c.get("duration_s") is not None:
+
+
+def _check_model(c: dict, check: Check) -> None:
+    """Top-level run settings: the duration and the model."""
+    if c["duration_s"] is not None:
         check("duration_s", c["duration_s"] > 0, "must be > 0 s")
     check("model", c["model"] in ("e2e", "fourier"), "one of e2e, fourier")
-    ab = c["ablation"]
+
+
+def _check_ablation(ab: dict, check: Check) -> None:
     check("ablation.ideal_sensor_noise", ab["ideal_sensor"] or not ab["ideal_sensor_noise"],
           "needs ablation.ideal_sensor=true (the noise of the ideal sensor)")
-    validate_disturbances(c, check)
-    check("seed", isinstance(c["seed"], int) and c["seed"] >= 0, "must be an integer >= 0 (numpy SeedSequence entropy)")
-    if errs:
-        raise ConfigError("bad configuration: " + "; ".join(errs))
 
 
 # --------------------------------------------------------------------------- identity
 def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=float)
+
+
+def _hash(d: dict) -> str:
+    return hashlib.sha256(_canonical(d).encode()).hexdigest()[:16]
 
 
 def flatten(d: Any, prefix: str = "") -> Dict[str, Any]:
@@ -743,22 +904,23 @@ def flatten(d: Any, prefix: str = "") -> Dict[str, Any]:
     return out
 
 
-def physics_dict(cfg: Any) -> dict:
+def physics_dict(cfg: ConfigLike) -> dict:
     """The physics of a run: the resolved config without execution settings."""
     c = _identity_compat(to_plain(cfg))
     for k in EXECUTION_KEYS:
         c.pop(k, None)
-    if c.get("duration_s") is None:
+    if "duration_s" not in c or c["duration_s"] is None:
         c["duration_s"] = c["fidelity"]["duration_s"]
     return c
 
 
-def run_id(cfg: Any) -> str:
+def run_id(cfg: ConfigLike) -> str:
     """Identity of a run: hash of its resolved physics config (seed included)."""
-    return hashlib.sha256(_canonical(physics_dict(cfg)).encode()).hexdigest()[:16]
+    return cfg.run_id if isinstance(cfg, RunSpec) else _hash(physics_dict(cfg))
 
 
-def instrument_dict(cfg: Any) -> dict:
+def instrument_dict(cfg: ConfigLike) -> dict:
+    """The instrument part of a config (what :func:`instrument_id` hashes)."""
     c = _identity_compat(to_plain(cfg))
     d = {k: c[k] for k in INSTRUMENT_KEYS}
     d["fidelity"] = {k: v for k, v in c["fidelity"].items() if k not in LOOP_FIDELITY_KEYS}
@@ -767,38 +929,45 @@ def instrument_dict(cfg: Any) -> dict:
     return d
 
 
-def instrument_id(cfg: Any) -> str:
+def instrument_id(cfg: ConfigLike) -> str:
     """Identity of the instrument part of a config (pupil, DMs, KL, WFS, PIAAN)."""
-    return hashlib.sha256(_canonical(instrument_dict(cfg)).encode()).hexdigest()[:16]
+    return cfg.instrument_id if isinstance(cfg, RunSpec) else _hash(instrument_dict(cfg))
 
 
-def duration_s(cfg: Any) -> float:
-    c = to_plain(cfg)
-    return float(c["duration_s"] if c.get("duration_s") is not None else c["fidelity"]["duration_s"])
+def duration_s(cfg: ConfigLike) -> float:
+    """Simulated time of a run [s] (the fidelity's default when ``duration_s`` is null)."""
+    return cfg.duration_s if isinstance(cfg, RunSpec) else _duration(as_structured(cfg))
 
 
-# --------------------------------------------------------------------------- disturbances (SPEC section 5)
 #: Blocks that enter the run identity only when enabled (a disabled one changes no run id).
 OPTIONAL_BLOCKS = ("lwe", "vibration")
 
+#: Keys added after stores existed: at their schema default they are left out of the hash, so
+#: the runs that do not use them keep their run ids (and the nightly baseline its matches).
+IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"),)
+
+
+@functools.lru_cache(maxsize=1)
+def _identity_defaults() -> Dict[tuple, Any]:
+    blocks = {name: default() for name, _, default in _schema_fields(RunConfig)}
+    return {(g, k): getattr(blocks[g], k) for g, k in IDENTITY_DEFAULT_KEYS}
+
+
 def _identity_compat(c: dict) -> dict:
     """The plain config ``c`` as hashed: disabled optional blocks and the keys of
-    :data:`IDENTITY_DEFAULTS` at their default dropped (modifies and returns ``c``), so a
-    disturbance that is off, or a later key left at its default, changes no run id."""
+    :data:`IDENTITY_DEFAULT_KEYS` at their default (or absent) dropped (modifies and returns
+    ``c``), so a disturbance that is off, or a later key left at its default, changes no run id."""
     for k in OPTIONAL_BLOCKS:
-        if isinstance(c.get(k), dict) and not c[k].get("enabled", False):
+        if k in c and isinstance(c[k], dict) and not ("enabled" in c[k] and c[k]["enabled"]):
             del c[k]
-    for (group, key), default in IDENTITY_DEFAULTS.items():
-        if isinstance(c.get(group), dict) and c[group].get(key, default) == default:
-            c[group].pop(key, None)
+    for (group, key), default in _identity_defaults().items():
+        block = c[group] if group in c else None
+        if isinstance(block, dict) and key in block and block[key] == default:
+            del block[key]
     return c
 
 
-#: Keys added after stores existed: at their default value they are left out of the hash, so
-#: the runs that do not use them keep their run ids (and the nightly baseline its matches).
-IDENTITY_DEFAULTS = {("fidelity", "science_sample_s"): 0.0}
-
-
+# --------------------------------------------------------------------------- disturbances (SPEC section 5)
 LWE_KINDS = ("petal", "smooth", "cooling")
 LWE_TERMS = ("piston", "tip", "tilt")
 LWE_MAX_MODES = 3
@@ -811,48 +980,53 @@ def _n_lwe_coefficients(m: dict) -> int:
     return len(m["quadrants"]) * len(m["terms"])
 
 
-def validate_disturbances(c: dict, check: Any) -> None:
-    """Checks of the ``lwe``, ``vibration`` and dead-actuator keys (``check(key, ok, why)`` of validate)."""
-    lw = c.get("lwe")
-    if isinstance(lw, dict):
-        modes = lw.get("modes") or []
-        check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
-        check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
-        w = lw["cooling_width_m"]
-        check("lwe.cooling_width_m", w > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
-        for i, m in enumerate(modes):
-            where = f"modes[{i}]"
-            check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")
-            check("lwe.modes", 0 <= m["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
-                  f"{where}.amplitude_m={m['amplitude_m']!r}: OPD in metres, 0 to 1e-6 (SPEC: up to 1 um)")
-            check("lwe.modes", m["correlation_hz"] > 0, f"{where}.correlation_hz={m['correlation_hz']!r}: must be > 0 Hz")
-            for key, allowed in (("quadrants", range(4)), ("spiders", range(4)), ("terms", LWE_TERMS)):
-                v = list(m[key])
-                check("lwe.modes", len(v) >= 1 and len(set(v)) == len(v) and all(x in allowed for x in v),
-                      f"{where}.{key}={v!r}: distinct values among {list(allowed)}, at least one")
-            if m.get("weights") is not None:
-                n = _n_lwe_coefficients(m)
-                check("lwe.modes", len(m["weights"]) == n,
-                      f"{where}.weights: {n} values needed (one per coefficient), got {len(m['weights'])}")
-    v = c.get("vibration")
-    if isinstance(v, dict):
-        check("vibration.peaks", not v["enabled"] or len(v["peaks"]) > 0 or v.get("psd_file"),
-              "vibration.enabled needs peaks or a psd_file")
-        for i, p in enumerate(v["peaks"]):
-            where = f"peaks[{i}]"
-            check("vibration.peaks", p["frequency_hz"] > 0, f"{where}.frequency_hz: must be > 0 Hz")
-            check("vibration.peaks", 0 < p["damping"] < 1, f"{where}.damping: zeta in (0, 1)")
-            check("vibration.peaks", p["rms_m"] >= 0, f"{where}.rms_m: must be >= 0 m")
-            check("vibration.peaks", len(p["modes"]) >= 1 and all(j >= 2 for j in p["modes"]),
-                  f"{where}.modes: Noll indices >= 2 (2 tip, 3 tilt; no piston)")
-        check("vibration.psd_file_modes", all(j >= 2 for j in v["psd_file_modes"]), "Noll indices >= 2")
-        if v["enabled"] and v.get("psd_file"):
-            check("vibration.psd_file", Path(v["psd_file"]).is_file(), "no such file")
-    d = c.get("dm")
-    if isinstance(d, dict) and "n_dead_random" in d:
-        n_dev = int(c["fidelity"]["hodm_actuators"]) ** 2
-        check("dm.n_dead_random", d["n_dead_random"] >= 0, "must be >= 0")
-        check("dm.dead_actuators", all(0 <= int(a) < n_dev for a in d["dead_actuators"]),
-              f"device indices iy * n_across + ix in [0, {n_dev})")
-        check("dm.dead_value_m", abs(d["dead_value_m"]) <= 0.5 * d["hodm_stroke_m"],
-              "surface stroke [m] within +-dm.hodm_stroke_m / 2")
+def validate_disturbances(c: dict, check: Check) -> None:
+    """Checks of the ``lwe``, ``vibration`` and dead-actuator keys of a complete plain config
+    (``check(key, ok, why)`` of :func:`validate`)."""
+    _check_lwe(c["lwe"], check)
+    _check_vibration(c["vibration"], check)
+    _check_dead_actuators(c["dm"], int(c["fidelity"]["hodm_actuators"]) ** 2, check)
+
+
+def _check_lwe(lw: dict, check: Check) -> None:
+    modes = lw["modes"] or []
+    check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
+    check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
+    check("lwe.cooling_width_m", lw["cooling_width_m"] > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
+    for i, m in enumerate(modes):
+        where = f"modes[{i}]"
+        check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")
+        check("lwe.modes", 0 <= m["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
+              f"{where}.amplitude_m={m['amplitude_m']!r}: OPD in metres, 0 to 1e-6 (SPEC: up to 1 um)")
+        check("lwe.modes", m["correlation_hz"] > 0, f"{where}.correlation_hz={m['correlation_hz']!r}: must be > 0 Hz")
+        for key, allowed in (("quadrants", range(4)), ("spiders", range(4)), ("terms", LWE_TERMS)):
+            v = list(m[key])
+            check("lwe.modes", len(v) >= 1 and len(set(v)) == len(v) and all(x in allowed for x in v),
+                  f"{where}.{key}={v!r}: distinct values among {list(allowed)}, at least one")
+        if m["weights"] is not None:
+            n = _n_lwe_coefficients(m)
+            check("lwe.modes", len(m["weights"]) == n,
+                  f"{where}.weights: {n} values needed (one per coefficient), got {len(m['weights'])}")
+
+
+def _check_vibration(v: dict, check: Check) -> None:
+    check("vibration.peaks", not v["enabled"] or len(v["peaks"]) > 0 or bool(v["psd_file"]),
+          "vibration.enabled needs peaks or a psd_file")
+    for i, p in enumerate(v["peaks"]):
+        where = f"peaks[{i}]"
+        check("vibration.peaks", p["frequency_hz"] > 0, f"{where}.frequency_hz: must be > 0 Hz")
+        check("vibration.peaks", 0 < p["damping"] < 1, f"{where}.damping: zeta in (0, 1)")
+        check("vibration.peaks", p["rms_m"] >= 0, f"{where}.rms_m: must be >= 0 m")
+        check("vibration.peaks", len(p["modes"]) >= 1 and all(j >= 2 for j in p["modes"]),
+              f"{where}.modes: Noll indices >= 2 (2 tip, 3 tilt; no piston)")
+    check("vibration.psd_file_modes", all(j >= 2 for j in v["psd_file_modes"]), "Noll indices >= 2")
+    if v["enabled"] and v["psd_file"]:
+        check("vibration.psd_file", Path(v["psd_file"]).is_file(), "no such file")
+
+
+def _check_dead_actuators(d: dict, n_dev: int, check: Check) -> None:
+    check("dm.n_dead_random", d["n_dead_random"] >= 0, "must be >= 0")
+    check("dm.dead_actuators", all(0 <= int(a) < n_dev for a in d["dead_actuators"]),
+          f"device indices iy * n_across + ix in [0, {n_dev})")
+    check("dm.dead_value_m", abs(d["dead_value_m"]) <= 0.5 * d["hodm_stroke_m"],
+          "surface stroke [m] within +-dm.hodm_stroke_m / 2")

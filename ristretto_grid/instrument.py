@@ -4,11 +4,11 @@ Pupil, HODM + LODM, KL basis, one :class:`SensorChannel` per wavefront sensor (R
 and the modulated bootstrap sensor of an unmodulated pyramid R-WFS: sensor optics,
 interaction matrix, reconstructor, the loop's copy of it, wavelength, mode range), the PIAAN
 fiber IFU, and the small precomputed operators of the frame loop (pupil weights, low-order
-filter, modal projection, 730 nm PSF transform). ``Instrument.build(config)`` builds it from
-the instrument part of a run config; the expensive artefacts are cached on disk
-(``ristretto_grid.cache``) keyed by their inputs, and the whole object is memoised in the
-process by :func:`ristretto_grid.config.instrument_id` (it is read-only during runs; the
-per-run mutable state - DM positions - lives in a :class:`DMStack` made per run).
+filter, modal projection, 730 nm PSF transform). ``Instrument.build(spec)`` builds it from the
+instrument blocks of a resolved run config (:class:`ristretto_grid.config.RunSpec`); the
+expensive artefacts are cached on disk (``ristretto_grid.cache``) keyed by their inputs, and the
+whole object is memoised in the process by the spec's ``instrument_id`` (it is read-only during
+runs; the per-run mutable state - DM positions - lives in a :class:`DMStack` made per run).
 
 Every per-wavelength array of a run has the rows of :class:`WavelengthRows`
 (``inst.rows``): R-WFS, B-WFS, then the science wavelengths; address them by name
@@ -16,16 +16,24 @@ Every per-wavelength array of a run has the rows of :class:`WavelengthRows`
 """
 from __future__ import annotations
 
-import copy
+import dataclasses
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Any, Dict, Optional, Tuple
 
+import hcipy
 import numpy as np
 
-from .config import as_structured, instrument_dict, instrument_id, to_plain
+from .config import ConfigLike, RunConfig, RunSpec, WFSConfig, instrument_dict, resolve
+from .control.calibration import calibrate_wfs
 from .control.reconstructor import LoopMatrix
+from .optics.dm import HODM, LODM
+from .optics.modes import kl_basis, low_order_filter
+from .optics.pupil import make_pupil
+from .piaan import PiaanIFU
+from .wfs.base import pupil_field
+from .wfs.factory import make_wfs, optics_dict
 
 _MEMO: "OrderedDict[str, Instrument]" = OrderedDict()
 _MEMO_SIZE = 2
@@ -110,8 +118,6 @@ class Psf730:
     unaberrated peak, on a 2x-sampled 8 lambda/D field (``axis_lod``)."""
 
     def __init__(self, pupil: Any, wavelength_m: float):
-        import hcipy
-
         self.pupil = pupil
         lam = float(wavelength_m)
         fg = hcipy.make_focal_grid(q=2, num_airy=8, spatial_resolution=lam / pupil.diameter_m)
@@ -134,8 +140,6 @@ class Psf730:
 
     def image(self, phase_rad: np.ndarray) -> np.ndarray:
         """Reference PSF through hcipy's MatrixFourierTransform."""
-        import hcipy
-
         e = hcipy.Field(self._amp * np.exp(1j * phase_rad), self.pupil.grid)
         img = np.abs(np.asarray(self._mft.forward(e))) ** 2 / self._peak
         return img.reshape(self.shape)
@@ -143,8 +147,6 @@ class Psf730:
     def image_fast(self, phase_rad: np.ndarray) -> np.ndarray:
         """:meth:`image` as two complex64 matrix products (the separable MFT; ~5x cheaper,
         same image to float32 rounding - ``tests/test_instrument.py``)."""
-        from .wfs.base import pupil_field
-
         n = self.pupil.n_px
         e = np.empty((n, n), dtype=np.complex64)
         pupil_field(self._t32, phase_rad, 1.0, e)          # phase [rad]: k = 1
@@ -230,12 +232,14 @@ class Instrument:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def build(cls, config: Any, use_memo: bool = True) -> "Instrument":
-        key = instrument_id(config)
+    def build(cls, spec: ConfigLike, use_memo: bool = True) -> "Instrument":
+        """The instrument of a resolved run config (any other form is resolved first)."""
+        spec = resolve(spec)
+        key = spec.instrument_id
         if use_memo and key in _MEMO:
             _MEMO.move_to_end(key)
             return _MEMO[key]
-        inst = cls._build(config)
+        inst = cls._build(spec)
         inst.cache_key = key
         if use_memo:
             _MEMO[key] = inst
@@ -244,19 +248,14 @@ class Instrument:
         return inst
 
     @classmethod
-    def _build(cls, config: Any) -> "Instrument":
-        from .optics.dm import HODM, LODM
-        from .optics.modes import kl_basis, low_order_filter
-        from .optics.pupil import make_pupil
-        from .piaan import PiaanIFU
-
-        cfg = as_structured(config)
+    def _build(cls, spec: RunSpec) -> "Instrument":
+        cfg = spec.config
         f, x = cfg.fidelity, cfg.xao
         self = cls()
-        self.config = instrument_dict(config)
+        self.config = instrument_dict(spec)
         self.pupil = pupil = make_pupil(int(f.pupil_px))
-        self.hodm = HODM.from_config(cfg, pupil)
-        self.lodm = LODM.from_config(cfg, pupil) if cfg.dm.lodm_enabled else None
+        self.hodm = HODM.from_config(cfg.dm, f, pupil, x.rate_hz)
+        self.lodm = LODM.from_config(cfg.dm, f, pupil) if cfg.dm.lodm_enabled else None
 
         kl = kl_basis(pupil, self.hodm, int(f.n_modes), outer_scale_m=float(cfg.atmosphere.outer_scale_m))
         self.kl = kl
@@ -275,22 +274,19 @@ class Instrument:
                                                    cfg.piaan.wavelengths_m)
         self.calibration_parts_s = {"kl": float(getattr(kl, "build_s", 0.0))}
         self._build_channels(cfg)
-        self.ifu = PiaanIFU.from_config(cfg, pupil) if cfg.piaan.enabled else None
+        self.ifu = PiaanIFU.from_config(cfg.piaan, pupil) if cfg.piaan.enabled else None
         self.psf = Psf730(pupil, self.rows.wavelengths_m[self.rows.psf])
         self.projection = ModalProjection(self.modes, self.pupil_weights, str(f.reconstructor_dtype))
         return self
 
-    def _build_channels(self, cfg: Any) -> None:
+    def _build_channels(self, cfg: RunConfig) -> None:
         """The R-WFS, B-WFS and bootstrap :class:`SensorChannel` (calibrated, cached on disk)."""
-        from .control.calibration import calibrate_wfs
-        from .wfs.factory import make_wfs, optics_dict as optics
-
         f, x = cfg.fidelity, cfg.xao
         rdt = str(f.reconstructor_dtype)
         rcond = float(x.reconstructor_rcond)
         n_sub, pad = int(f.n_subap), int(f.pyramid_padding)
 
-        def channel(name: str, cache_name: str, wc: Any, modes: slice, row: int, inputs: Dict[str, Any],
+        def channel(name: str, cache_name: str, wc: WFSConfig, modes: slice, row: int, inputs: Dict[str, Any],
                     method: str = "push-pull") -> SensorChannel:
             sensor = make_wfs(wc, self.pupil, n_sub, pad)
             lam = float(wc.wavelength_m)
@@ -301,21 +297,20 @@ class Instrument:
                                  row=row, calibration_s=float(cal["calibration_s"]))
 
         # calibration depends on the modes (KL key: pupil, DM, L0), the sensor optics and sampling only
-        fid = {k: to_plain(f)[k] for k in ("pupil_px", "n_subap", "pyramid_padding")}
-        base = {"kl": self.kl.cache_key, "fidelity": fid, "rwfs": optics(x.rwfs)}
+        fid = {k: getattr(f, k) for k in ("pupil_px", "n_subap", "pyramid_padding")}
+        base = {"kl": self.kl.cache_key, "fidelity": fid, "rwfs": optics_dict(x.rwfs)}
         self.rwfs = channel("rwfs", "rwfs", x.rwfs, slice(0, self.n_modes), self.rows.rwfs, base)
         self.bwfs = None
         if x.bwfs.enabled:
             lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
             self.bwfs = channel("bwfs", f"bwfs-{lo}-{hi}", x.bwfs, slice(lo, hi), self.rows.bwfs,
-                                {**base, "bwfs": optics(x.bwfs), "rwfs": None})
+                                {**base, "bwfs": optics_dict(x.bwfs), "rwfs": None})
         # modulated bootstrap sensor of an unmodulated pyramid (see control/sequence.py)
         self.bootstrap = None
         r_boot = float(x.bootstrap_modulation_lod)
         if x.rwfs.type == "pyramid" and float(x.rwfs.modulation_lod) == 0.0 and r_boot > 0:
-            wc = copy.deepcopy(x.rwfs)
-            wc.modulation_lod = r_boot
-            wc.modulation_steps = int(math.ceil(2 * math.pi * r_boot))
+            wc = dataclasses.replace(x.rwfs, modulation_lod=r_boot,
+                                     modulation_steps=int(math.ceil(2 * math.pi * r_boot)))
             n_boot = min(int(x.bootstrap_modes), self.n_modes)
             self.bootstrap = channel("bootstrap", f"rwfs-boot-{r_boot:g}", wc, slice(0, n_boot), self.rows.rwfs,
                                      base, method="linear")

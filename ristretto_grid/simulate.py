@@ -1,8 +1,10 @@
 """One run: ``simulate(config) -> xarray.Dataset`` (the record of :mod:`ristretto_grid.record`).
 
 A run is a pure function of its resolved config: it reads no Hydra globals, no store and no
-working directory. The expensive instrument (KL basis, interaction matrices, PIAAN design) is
-built once per instrument config and cached on disk and in the process.
+working directory. ``simulate`` normalises the config once (:func:`ristretto_grid.config.resolve`)
+and hands the resolved :class:`~ristretto_grid.config.RunSpec` down; the builders take its
+blocks. The expensive instrument (KL basis, interaction matrices, PIAAN design) is built once
+per instrument config and cached on disk and in the process.
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import math
 import os
 import socket
 import time
+import traceback
 from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, Dict
@@ -18,73 +21,68 @@ import numpy as np
 import xarray as xr
 
 from . import record
-from .config import as_structured, duration_s as _duration, run_id, instrument_id, validate
+from .config import ConfigLike, RunSpec, resolve
+from .control.loop import Divergence, FrameTimer, Loop
+from .instrument import Instrument
 
 
 def _threads_one():
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits   # local: optional dependency
 
         return threadpool_limits(limits=1)
     except Exception:  # pragma: no cover
         return nullcontext()
 
 
-def prepare_instrument(config: Any):
+def prepare_instrument(config: ConfigLike) -> Instrument:
     """Build (or load from the cache) the instrument of ``config``; returns it."""
-    from .instrument import Instrument
-
     with _threads_one():
-        return Instrument.build(config)
+        return Instrument.build(resolve(config))
 
 
-def simulate(config: Any, *, progress: Any = None) -> xr.Dataset:
+def simulate(config: ConfigLike, *, progress: Any = None) -> xr.Dataset:
     """Run one configuration end to end and return its record.
 
-    ``config``: a composed DictConfig, a plain dict or a :class:`RunConfig`. ``progress``:
-    True for a tqdm bar, a callable ``(done, total)``, or None. A run that diverges returns a
-    record with ``status='diverged'`` and NaN numbers; an exception inside the simulator
-    (instrument build or loop) is returned as ``status='failed'`` with the exception's type and
-    message in ``reason`` (configuration errors still raise :class:`ConfigError`, before any work).
+    ``config``: a composed DictConfig, a plain dict, a :class:`RunConfig` or a resolved
+    :class:`RunSpec`. ``progress``: True for a tqdm bar, a callable ``(done, total)``, or None.
+    A run that diverges returns a record with ``status='diverged'`` and NaN numbers; an
+    exception inside the simulator (instrument build or loop) is returned as ``status='failed'``
+    with the exception's type and message in ``reason`` (configuration errors still raise
+    :class:`ConfigError`, before any work).
     """
-    validate(config)
-    cfg = as_structured(config)
+    spec = resolve(config)
+    cfg = spec.config
     if cfg.model == "fourier":
-        from .fourier.model import simulate_fourier
+        from .fourier.model import simulate_fourier   # local: the Fourier model is a separate, heavier import
 
-        return simulate_fourier(config, progress=progress)
-    dur = _duration(config)
+        return simulate_fourier(spec, progress=progress)
     wl_sci = list(cfg.piaan.wavelengths_m)
-    attrs = {"run_id": run_id(config), "instrument_id": instrument_id(config),
+    attrs = {"run_id": spec.run_id, "instrument_id": spec.instrument_id,
              "seed": int(cfg.seed), "host": socket.gethostname(), "pid": os.getpid(),
-             "duration_s": dur}
+             "duration_s": spec.duration_s}
     t_start = time.time()
     try:
-        return _simulate_e2e(config, cfg, dur, wl_sci, attrs, t_start, progress)
+        return _simulate_e2e(spec, wl_sci, attrs, t_start, progress)
     except Exception as exc:  # a run's own error becomes its record (documented above)
-        import traceback
-
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
         return record.failed_record(record.STATUS_FAILED, f"{type(exc).__name__}: {exc}{where}", wl_sci,
                                     attrs={**attrs, "start_time": t_start, "end_time": time.time()})
 
 
-def _simulate_e2e(config: Any, cfg: Any, dur: float, wl_sci: list, attrs: Dict[str, Any], t_start: float,
+def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: float,
                   progress: Any) -> xr.Dataset:
-    from .control.loop import Divergence, FrameTimer, Loop
-    from .instrument import Instrument
-
     with _threads_one():
         tc = time.perf_counter()
-        inst = Instrument.build(config)
+        inst = Instrument.build(spec)
         calib_s = time.perf_counter() - tc
         timer = FrameTimer()
-        loop = Loop.from_config(inst, cfg, dur, timer=timer)
+        loop = Loop.from_config(inst, spec, timer=timer)
         bar = None
         cb = progress if callable(progress) else None
         if progress is True:
-            from tqdm.auto import tqdm
+            from tqdm.auto import tqdm   # local: optional, only for an interactive progress bar
 
             bar = tqdm(total=loop.n_frames, unit="frame", desc="simulate", leave=False)
             cb = lambda done, total: bar.update(1)  # noqa: E731

@@ -24,8 +24,8 @@ def test_index_chromatism_scales_each_row_by_the_refractivity():
     from ristretto_grid.optics.pupil import make_pupil
 
     pup, wl = make_pupil(16), [1600e-9, 925e-9, 620e-9, 840e-9]
-    on = Atmosphere.from_config(compose(["seed=4"]), pup, wl, duration_s=0.01)
-    off = Atmosphere.from_config(compose(["seed=4", "atmosphere.index_chromatism=false"]), pup, wl, duration_s=0.01)
+    on = Atmosphere.for_run(compose(["seed=4"]), pup, wl, duration_s=0.01)
+    off = Atmosphere.for_run(compose(["seed=4", "atmosphere.index_chromatism=false"]), pup, wl, duration_s=0.01)
     a, b = on.opd_m(0.005), off.opd_m(0.005)
     site = Site(pressure_pa=744e2, temperature_k=283.15, relative_humidity=0.15, co2_ppm=450.0)
     ratio = np.array([(site.index(w) - 1) / (site.index(1600e-9) - 1) for w in wl])

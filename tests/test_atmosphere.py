@@ -497,12 +497,13 @@ def test_disabled_gives_zero():
 
 
 def test_from_config():
-    from ristretto_grid.config import compose
-    from ristretto_grid.config import SCIENCE_WAVELENGTHS_M
+    from ristretto_grid.config import SCIENCE_WAVELENGTHS_M, as_structured, compose, to_plain
     pup = make_pupil(16)
     wl = [1600e-9, 925e-9] + list(SCIENCE_WAVELENGTHS_M)
     cfg = compose(["condition=p75", "atmosphere=paranal9", "airmass=1.25", "seed=3"])
-    atm = A.Atmosphere.from_config(cfg, pup, wl, duration_s=0.05)
+    c = as_structured(cfg)
+    atm = A.Atmosphere.from_config(c.atmosphere, c.condition, pup, wl, 0.05, airmass=c.airmass, seed=c.seed,
+                                   reference_wavelength_m=c.xao.rwfs.wavelength_m)
     assert atm.r0_m == pytest.approx(A.r0_m(0.96, airmass=1.25))
     assert atm.v_eff_mps == pytest.approx(11.7)
     assert atm.n_layers == 9 and atm.n_wavelengths == 7
@@ -511,11 +512,10 @@ def test_from_config():
     # the R-WFS beam is the reference (no shift); bluer wavelengths shift more
     assert np.all(atm.dar_shifts_m[:, 0] == 0) and np.all(np.diff(atm.dar_shifts_m[-1, 2:]) < 0)
     assert atm.opd_m(0.05).shape == (7, 256)
-    # same config, same screens (plain dict path); atmosphere.enabled=false -> zeros
-    from ristretto_grid.config import to_plain
-    again = A.Atmosphere.from_config(to_plain(cfg), pup, wl, duration_s=0.05)
+    # same config, same screens (a plain dict through for_run); atmosphere.enabled=false -> zeros
+    again = A.Atmosphere.for_run(to_plain(cfg), pup, wl, duration_s=0.05)
     np.testing.assert_array_equal(again.opd_m(0.02), atm.opd_m(0.02))
-    off = A.Atmosphere.from_config(compose(["atmosphere.enabled=false"]), pup, wl)
+    off = A.Atmosphere.for_run(compose(["atmosphere.enabled=false"]), pup, wl)
     assert off.duration_s == 0.5 and not np.any(off.opd_m(0.3))
 
 

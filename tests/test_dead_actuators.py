@@ -121,7 +121,7 @@ def test_dead_actuators_from_config(pupil64):
     cfg.dm.n_dead_random = 2
     cfg.dm.dead_seed = 9
     cfg.dm.dead_value_m = -0.1e-6
-    h = HODM.from_config(cfg, pupil64)
+    h = HODM.from_config(cfg.dm, cfg.fidelity, pupil64, cfg.xao.rate_hz)
     assert h.dead.size == 3 and 288 in h.dead_device and h.dead_value_m == -0.1e-6
     assert h.dead_random == HODM(pupil64, n_across=21, n_dead_random=2, dead_seed=9,
                                  dead_actuators=[288]).dead_random

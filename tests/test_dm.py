@@ -246,11 +246,11 @@ def test_from_config(pupil48):
     cfg.fidelity.hodm_actuators = 25
     cfg.dm.dead_actuators = [300]
     cfg.dm.hodm_dynamics = True
-    h = HODM.from_config(cfg, pupil48)
+    h = HODM.from_config(cfg.dm, cfg.fidelity, pupil48, cfg.xao.rate_hz)
     assert h.n_across == cfg.fidelity.hodm_actuators == 25
     assert h.coupling == 0.15 and h.stroke_m == 3.5e-6 and h.dynamics
     assert h.frame_dt_s == pytest.approx(1 / 4000.0)
     assert h.dead_actuators == (300,)
     assert h.min_illumination == cfg.dm.hodm_min_illumination
-    lo = LODM.from_config(cfg, pupil48)
+    lo = LODM.from_config(cfg.dm, cfg.fidelity, pupil48)
     assert lo.n_act == 97 and lo.rise_time_s == 1e-3 and lo.coupling == 0.3

@@ -257,10 +257,9 @@ def test_planet_separation_and_config():
     pupil = make_pupil(48)
     ref = PiaanIFU(pupil, wavelengths_m=LAMBDAS)
     cfg = RunConfig()
-    a = PiaanIFU.from_config(cfg, pupil)                                    # RunConfig
-    b = PiaanIFU.from_config(cfg.piaan, pupil)                              # the piaan section
+    a = PiaanIFU.from_config(cfg.piaan, pupil)                              # the piaan block
     np.testing.assert_allclose(a.flat_coupling()[1][1:], ref.flat_coupling()[1][1:], rtol=1e-12)
-    np.testing.assert_allclose(b.flat_coupling()[0], a.flat_coupling()[0], rtol=1e-12)
+    np.testing.assert_allclose(a.flat_coupling()[0], ref.flat_coupling()[0], rtol=1e-12)
     np.testing.assert_allclose(a.fiber_angles_deg[1:], 60.0 * np.arange(6))
     # planet at the fiber separation = default; off the fiber it couples less
     c = PiaanIFU(pupil, wavelengths_m=LAMBDAS, planet_separation_lod=2.0)

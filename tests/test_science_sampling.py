@@ -22,7 +22,7 @@ def _run(extra):
 def test_atmosphere_first_rows_are_those_of_the_full_call():
     cfg = as_structured(compose(["condition=p50"]))
     inst = Instrument.build(cfg)
-    atm = Atmosphere.from_config(cfg, inst.pupil, inst.wavelengths_m, 0.01)
+    atm = Atmosphere.for_run(cfg, inst.pupil, inst.wavelengths_m, 0.01)
     full = atm.opd_m(0.004)
     out = np.full_like(full, 7.0)
     atm.opd_m(0.004, out=out, n_rows=2)

@@ -18,6 +18,8 @@ instrument and its runs to 1.
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import mmap
 import os
 import signal
@@ -86,8 +88,6 @@ def _die_with_parent() -> None:
     """Linux: SIGKILL this (forked) process when its parent dies, so no batch outlives a
     killed calibration."""
     try:
-        import ctypes
-
         ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))   # PR_SET_PDEATHSIG
     except Exception:   # pragma: no cover - not Linux
         pass
@@ -95,15 +95,13 @@ def _die_with_parent() -> None:
 
 def _one_blas_thread():
     """One BLAS thread per batch process (``jobs`` processes already fill the CPUs; more
-    threads would only contend). The sensors' matrices do not depend on it (measured: the
-    B-WFS D is bit-identical with 1 and 2 OpenBLAS threads)."""
+    threads would only contend). The sensors' matrices do not depend on it
+    (docs/findings/loop-config.md)."""
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits   # local: optional dependency
 
         return threadpool_limits(limits=1, user_api="blas")
     except Exception:   # pragma: no cover - threadpoolctl missing
-        import contextlib
-
         return contextlib.nullcontext()
 
 
@@ -176,7 +174,7 @@ def cpu_s() -> float:
     """CPU time [s] of this process and of its reaped children (the forked batches)."""
     t = time.process_time()
     try:
-        import resource
+        import resource   # local: Unix only (the except below is the fallback elsewhere)
 
         ru = resource.getrusage(resource.RUSAGE_CHILDREN)
         t += ru.ru_utime + ru.ru_stime
@@ -229,9 +227,8 @@ def reconstructor(D: np.ndarray, rcond: float = 1e-3, regularisation: Optional[f
     ``D^T D = V S^2 V^T``, ``R = V f(S) V^T D^T`` (the singular values of D are ``S``): 3-4x
     cheaper than the SVD for the tall D of the sensors (n_signals >> n_modes). With the cut at
     ``rcond = 1e-3`` the kept ``S^2`` span at most 1e6, so the float64 rounding of the Gram
-    matrix costs at most ~1e-10 relative: measured at paper, R differs from the SVD's by <= 4e-9
-    of its largest element, as much as the SVD's own R between 1 and 2 BLAS threads.
-    ``method="svd"``: ``numpy.linalg.svd`` (the previous method).
+    matrix costs at most ~1e-10 relative (the agreement with the SVD: docs/findings/loop-config.md).
+    ``method="svd"``: ``numpy.linalg.svd`` (the reference).
     """
     D64 = np.asarray(D, dtype=np.float64)
     if method == "svd":

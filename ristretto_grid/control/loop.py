@@ -1,85 +1,32 @@
 """The closed-loop frame loop (SPEC section 4): the frame sequence, calling the parts.
 
 The parts live in their own modules and are passed in (:meth:`Loop.from_config` builds those
-of a run config): the acquisition sequence (control/sequence.py: bootstrap, hand-overs,
-re-lock, divergence; no optics), the controller (control/controllers.py: the modal
-integrator behind one interface), the long-exposure accumulators (control/accumulators.py),
-the optical-gain trackers (control/optical_gain.py), the atmosphere, the detectors and any
-disturbances. ``Loop.run`` is the frame sequence below and nothing else.
+of a resolved run config): the acquisition sequence (control/sequence.py: bootstrap,
+hand-overs, re-lock, divergence; no optics), the controller (control/controllers.py), the
+long-exposure accumulators (control/accumulators.py), the optical-gain trackers
+(control/optical_gain.py), the atmosphere, the detectors and any disturbances. ``Loop.run`` is
+the frame sequence below and nothing else. One time step is one frame at ``xao.rate_hz``; in
+frame k:
 
-One time step is one loop frame at ``xao.rate_hz``. In frame k:
+1. the atmosphere (+ disturbances) gives the turbulent OPD at every wavelength row (R-WFS,
+   B-WFS, science), each on its own DAR-shifted footprint; the science rows only in the frames
+   whose outputs read them (``fidelity.science_sample_s``, :func:`science_stride`; they feed
+   nothing back);
+2. the DMs apply the modal command computed ``delay_frames`` frames earlier: HODM (stroke
+   clipped, dead actuators stuck) + LODM (linear rise);
+3. the sequencer plans the frame (which sensor, ramp, hand-over gates); the R-WFS (the
+   modulated bootstrap sensor during an acquisition) and, after the B-WFS hand-over, the B-WFS
+   measure the residual; the controller updates the modal state
+   c <- (1 - leak) c + G_R R_R s_R + G_B R_B s_B (G: loop gain x ramp x optical-gain
+   compensation per mode; the B-WFS owns modes ``first_mode..last_mode``); every
+   1 / ``offload_rate_hz`` the HODM's first ``offload_modes`` modes are offloaded to the LODM;
+4. the residual RMS at 1600 nm goes to the sequencer (loss of lock -> re-acquisition from a flat
+   HODM; divergence -> :class:`Divergence`);
+5. the accumulators take the frame: residual statistics and Marechal Strehl, the 730 nm
+   long-exposure PSF, the PIAAN couplings (averaged from ``averaging_start_s`` on).
 
-1. the atmosphere gives the turbulent OPD at every wavelength (R-WFS, B-WFS, science),
-   each on its own DAR-shifted footprint;
-2. the DMs apply the modal command computed ``delay_frames`` frames earlier (a measurement of
-   frame k acts from frame k + d): HODM (stroke clipped, dead actuators at 0) + LODM (linear
-   rise);
-3. the R-WFS (and, after ``t_switch_s``, the B-WFS) measure the residual; the modal
-   integrator c <- (1 - leak) c + G_R R_R s_R + G_B R_B s_B updates the modal state, with G
-   holding the loop gain, the bootstrap ramp and the optical-gain compensation per mode;
-   after the switch the B-WFS takes modes ``first_mode..last_mode`` (G_R = 0 there);
-4. the science outputs: residual phase at each science wavelength -> PIAAN couplings, Marechal
-   Strehl, residual WFE, decimated time series, long-exposure PSF at 730 nm. The science
-   rows feed nothing back, so the atmosphere computes them (and the DMs are subtracted from
-   them) only in the frames whose outputs read them: with ``fidelity.science_sample_s`` > 0
-   the couplings and the Strehl are sampled every :func:`science_stride` frames (at most
-   ``round(science_sample_s * rate_hz)``, coprime with the LODM offload period so that every
-   phase of the offload cycle is sampled alike; the PSF every 2.5 ms as always); the sensors,
-   the loop and its R-WFS statistics are the same frame by frame (the science rows of the
-   other frames are stale, ``Frame.science`` False). With observers, or an atmosphere without ``n_rows``, every frame
-   has its science rows.
-
-Every 1/offload_rate_hz the HODM's first ``offload_modes`` KL modes are offloaded to the LODM
-(its least-squares fit of those modes, times ``offload_gain``); the fast loop then releases them.
-
-Bootstrap from open loop: the modal gains ramp linearly from ``gain_ramp_start`` to 1
-over ``gain_ramp_frames`` frames, and optical gains are first measured once the residual has
-come down (after the ramp), so the unmodulated pyramid closes from its non-linear regime on
-low gains. An unmodulated pyramid R-WFS first runs for ``bootstrap_s`` on the same pyramid
-modulated at ``bootstrap_modulation_lod``, on its first ``bootstrap_modes`` modes (default: all
-controlled modes), then hands over with its optical gains measured on the residual. All modes,
-because with the first 300 only (measured, p90 / airmass 2, quick) the hand-over came at 230 nm
-with 140 nm in the uncontrolled modes 300-1000: the optical gains measured there (0.30-0.49)
-were those of a worse residual than the unmodulated loop's (true 0.57-0.67 at 150 nm), so the
-compensated gain stood at 1.35-1.95 (delay-1 limit 2) until the next update, and every
-re-acquisition had to restart modes 300-1000 from zero; with all modes the modulated loop
-reaches the unmodulated one's 150 nm and the measured gains match (0.57-0.65 measured at the
-hand-over, 0.58-0.67 true just after).
-Divergence: after a grace period (ramp + 20 ms), a residual RMS phase at 1600 nm
-above ``divergence_rad_1600`` for longer than ``divergence_time_s`` (or a non-finite value)
-stops the run; it is reported ``diverged`` with the time and no numbers.
-
-B-WFS hand-over gate: at t_switch the B-WFS optical gain is measured on the residual; if its
-mean is below ``xao.bwfs.min_optical_gain`` the hand-over waits (re-checked every
-``optical_gain_update_s``); the time it happened is ``t_bwfs_switch_s``.
-
-R-WFS hand-over gate (optional, ``xao.rwfs_min_optical_gain``, 0 = off): the hand-over from the
-modulated to the unmodulated pyramid waits while the unmodulated sensor's mean optical gain on
-the residual is below it (re-checked every ``optical_gain_update_s``; the B-WFS may take its
-modes meanwhile). Measured at quick, goal, after the modulated acquisition (seeds 0, 1): mean
-OG 0.63 at p90 / airmass 2; 0.736-0.91 at p10, p50, p75 / airmass 1, p75 / airmass 2 and p90 /
-airmass 1 and 1.25. At 0.68 p90 / airmass 2 stays modulated (150 nm over 0.5 s, no loss of lock,
-~2.5x the wall time at quick) and those other points hand over as before.
-
-Loss of lock: if, after the hand-over, the residual exceeds ``relock_rad_1600`` for
-``relock_time_s``, the loop re-acquires from scratch on the modulated sensor (counted in
-``n_relocks`` and ``rwfs_modulated_fraction``): the HODM modal state and the delay line restart
-flat (the LODM keeps its shape), the modulated sensor runs for ``bootstrap_s`` on all its
-``bootstrap_modes`` modes (gains ramped as at the start), the B-WFS gives its modes back until the
-re-acquisition ends and then passes its gate again, and the divergence check pauses for 20 ms (a
-stable modulated loop is back below the divergence threshold by then). The ``max_relocks``-th
-re-acquisition is final: the loop stays on the modulated sensor to the end of the run. A loop
-that is unstable also when modulated still diverges. Why (measured at p90 / airmass 2, quick,
-goal): the loss of lock is a local run-away of rim actuators (outer edge and central
-obstruction), where the unmodulated pyramid's closed-loop actuator gain (1.7 on a flat
-wavefront) falls to ~0 at a local residual of 1.3-1.6 rad at 1600 nm and is negative (-0.37)
-at 4.7 rad; the integrator then drives them to the stroke (3.5 um OPD bumps, local slopes ~17x the 5 lambda/D modulation), out of the
-capture range of both sensors. Keeping that state, or keeping the pi/8 Zernike (far in its
-non-linear regime at the relock residual) on modes 1-100, made the re-acquisition fail and the
-run diverge; restarting flat re-closes in ~5-10 ms, as from open loop.
-
-Averaging rule for long-exposure quantities: from t_conv = t_switch + 20 ms when the B-WFS is
-used (t_conv = 20 ms + ramp otherwise), capped at half the run duration, to the end.
+Why the acquisition, the gates and the re-acquisition are as they are (measurements):
+docs/findings/loop-config.md.
 """
 from __future__ import annotations
 
@@ -91,9 +38,15 @@ from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 
+from ..config import ConfigLike, RunConfig, resolve
+from ..optics.atmosphere import Atmosphere
+from ..wfs.detector import Detector
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
+from .calibration import push_pull_amplitude_m
 from .controllers import Controller, make_controller
+from .optical_gain import OpticalGainTracker
 from .sequence import AcquisitionSequencer, FrameEvent, SequenceTiming, averaging_start_s  # noqa: F401
+from .telemetry import LodmModalShape
 
 RAD_PER_M_1600 = 2 * np.pi / 1600e-9
 
@@ -142,11 +95,9 @@ class Detectors:
     bootstrap: Optional[Any] = None
 
     @classmethod
-    def from_config(cls, cfg: Any, inst: Any, frame_s: float) -> "Detectors":
-        """Detectors of ``cfg`` (``xao.*wfs.detector``, ``noise.enabled``), seeded from
-        ``cfg.seed`` independently of the phase screens."""
-        from ..wfs.detector import Detector
-
+    def from_config(cls, cfg: RunConfig, inst: Any, frame_s: float) -> "Detectors":
+        """Detectors of ``cfg`` (``xao.*wfs.detector``, ``noise``), seeded from ``cfg.seed``
+        independently of the phase screens."""
         ss_r, ss_b, ss_0 = np.random.SeedSequence(int(cfg.seed), spawn_key=(7919,)).spawn(3)
         n, x = cfg.noise, cfg.xao
         noise_r, noise_b = bool(n.enabled and n.rwfs), bool(n.enabled and n.bwfs)
@@ -172,10 +123,7 @@ class OpticalGains:
     bwfs_gate: float = 0.0
 
     @classmethod
-    def from_config(cls, cfg: Any, inst: Any) -> "OpticalGains":
-        from .calibration import push_pull_amplitude_m
-        from .optical_gain import OpticalGainTracker
-
+    def from_config(cls, cfg: RunConfig, inst: Any) -> "OpticalGains":
         x = cfg.xao
         if x.optical_gain == "none" or cfg.ablation.ideal_sensor:   # an ideal sensor has optical gain 1
             return cls()
@@ -212,7 +160,7 @@ class LoopSettings:
         return max(self.piaan_decimation, self.science_every)
 
     @classmethod
-    def from_config(cls, cfg: Any, inst: Any) -> "LoopSettings":
+    def from_config(cls, cfg: RunConfig, inst: Any) -> "LoopSettings":
         x = cfg.xao
         rate = float(x.rate_hz)
         offload = max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0
@@ -227,10 +175,9 @@ def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
     is coprime with the LODM offload period ``offload_every`` [frames] (0: no LODM), at least 1.
 
     The residual follows the offload cycle (the HODM releases the offloaded modes as the LODM
-    rises): at paper, p50, 4 kHz, the star coupling of the 8 phases of the 2 ms cycle spans
-    -6.5 % .. +7.1 % of its mean. A stride sharing a factor with the period samples only some
-    phases and biases the average (1 frame in 4 against 8-frame cycles: rho_star -3 .. -9 %
-    over 30 paper runs with delay 2); a coprime stride visits every phase equally often.
+    rises), so a stride sharing a factor with the period samples only some of its phases and
+    biases the averages; a coprime stride visits every phase equally often (measured bias:
+    docs/findings/loop-config.md).
     """
     s = max(1, int(round(sample_s * rate_hz)))
     while s > 1 and offload_every and math.gcd(s, offload_every) != 1:
@@ -238,7 +185,7 @@ def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
     return s
 
 
-def ideal_sensors(cfg: Any, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
+def ideal_sensors(cfg: RunConfig, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
     """The ideal sensors of ``ablation.ideal_sensor`` by channel name (empty when off)."""
     from ..wfs.ideal import IdealSensor, calibrated_noise_rms_m
 
@@ -289,22 +236,29 @@ class Loop:
             self._atm_rows = False
 
     @classmethod
-    def from_config(cls, inst: Any, cfg: Any, duration_s: float, *, atmosphere: Any = None,
-                    detectors: Optional[Detectors] = None, controller: Optional[Controller] = None,
-                    disturbances: Optional[Sequence[Any]] = None, timer: Optional[FrameTimer] = None) -> "Loop":
-        """The loop of run config ``cfg`` (structured) on ``inst``; any part given replaces the default.
+    def from_config(cls, inst: Any, spec: ConfigLike, duration_s: Optional[float] = None, *,
+                    atmosphere: Any = None, detectors: Optional[Detectors] = None,
+                    controller: Optional[Controller] = None, disturbances: Optional[Sequence[Any]] = None,
+                    timer: Optional[FrameTimer] = None) -> "Loop":
+        """The loop of the resolved run config ``spec`` (another form is resolved first) on
+        ``inst``, over ``duration_s`` (default: the run's); any part given replaces the default.
 
-        Default disturbances: the low-wind effect and vibrations of ``cfg.lwe`` / ``cfg.vibration``
+        Default disturbances: the low-wind effect and vibrations of ``lwe`` / ``vibration``
         (optics/disturbances.py), from their own seeded stream (the turbulence and noise streams
         do not depend on them)."""
-        from ..optics.atmosphere import Atmosphere
         from ..optics.disturbances import build_disturbances
 
-        timing = SequenceTiming.from_config(cfg, duration_s, inst.n_modes, inst.bootstrap is not None,
+        spec = resolve(spec)
+        cfg = spec.config
+        if duration_s is None:
+            duration_s = spec.duration_s
+        timing = SequenceTiming.from_config(cfg.xao, duration_s, inst.n_modes, inst.bootstrap is not None,
                                             inst.bwfs is not None)
         settings = LoopSettings.from_config(cfg, inst)
         if atmosphere is None:
-            atmosphere = Atmosphere.from_config(cfg, inst.pupil, inst.wavelengths_m, duration_s)
+            atmosphere = Atmosphere.from_config(cfg.atmosphere, cfg.condition, inst.pupil, inst.wavelengths_m,
+                                                duration_s, airmass=cfg.airmass, seed=cfg.seed,
+                                                reference_wavelength_m=cfg.xao.rwfs.wavelength_m)
         if detectors is None:
             detectors = Detectors.from_config(cfg, inst, 1.0 / settings.rate_hz)
         if controller is None:
@@ -396,8 +350,6 @@ class Loop:
         # the optimized gains' POL needs the LODM's shape in the modes (control/telemetry.py)
         lodm_shape = None
         if inst.lodm is not None and getattr(ctrl, "pol_includes_lodm", False):
-            from .telemetry import LodmModalShape
-
             lodm_shape = LodmModalShape(inst.lodm, inst.projection.weighted, self.dt)
         t_wall0 = pc()
         for k in range(self.n_frames):

@@ -44,6 +44,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
+from ..config import XaoConfig
+
 Gate = Optional[Callable[[], bool]]
 
 
@@ -71,17 +73,17 @@ class SequenceTiming:
     rate_hz: float
 
     @classmethod
-    def from_config(cls, cfg: Any, duration_s: float, n_modes: int, bootstrap: bool,
+    def from_config(cls, xao: XaoConfig, duration_s: float, n_modes: int, bootstrap: bool,
                     bwfs: bool) -> "SequenceTiming":
-        """Timing of a run config; ``bootstrap``/``bwfs``: the instrument has those sensors."""
-        x = cfg.xao
+        """Timing of the ``xao`` block; ``bootstrap``/``bwfs``: the instrument has those sensors."""
+        x = xao
         rate = float(x.rate_hz)
         n_frames = max(1, int(round(duration_s * rate)))
         use_b = bool(x.bwfs.enabled) and bwfs
         boot = int(round(x.bootstrap_s * rate)) if bootstrap else 0
         frames = lambda s: max(1, int(round(s * rate)))  # noqa: E731
         settle = int(round(0.02 * rate))
-        conv_s = averaging_start_s(cfg, duration_s)
+        conv_s = averaging_start_s(x, duration_s)
         return cls(n_frames=n_frames, n_modes=int(n_modes), bootstrap_frames=boot,
                    ramp_frames=max(1, int(x.gain_ramp_frames)), ramp_factor=float(x.gain_ramp_start),
                    ramp_mode_fraction=float(x.gain_ramp_mode_fraction),
@@ -93,10 +95,10 @@ class SequenceTiming:
                    conv_frame=int(round(conv_s * rate)), conv_s=conv_s, rate_hz=rate)
 
 
-def averaging_start_s(cfg: Any, duration_s: float) -> float:
-    """Start of the averaging window of the long-exposure quantities [s]: t_switch + 20 ms when
-    the B-WFS is used (20 ms + the gain ramp otherwise), capped at half the run duration."""
-    x = cfg.xao
+def averaging_start_s(xao: XaoConfig, duration_s: float) -> float:
+    """Start of the averaging window of the long-exposure quantities [s] (``xao`` block): t_switch
+    + 20 ms when the B-WFS is used (20 ms + the gain ramp otherwise), capped at half the run duration."""
+    x = xao
     ramp_s = x.gain_ramp_frames / x.rate_hz
     t = (x.t_switch_s + 0.02) if (x.bwfs.enabled and x.t_switch_s < duration_s) else (0.02 + ramp_s)
     return min(t, 0.5 * duration_s)

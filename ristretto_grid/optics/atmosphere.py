@@ -54,9 +54,13 @@ from typing import Any, Optional, Sequence
 import numba
 import numpy as np
 import scipy.fft
+from scipy.special import gamma, kv
 
+from ristretto_grid.config import (SCIENCE_WAVELENGTHS_M, AtmosphereConfig, ConditionConfig, ConfigLike,
+                                   WindProfileConfig, as_structured, compose)
+from ristretto_grid.config import duration_s as run_duration_s
 from ristretto_grid.optics import refraction
-from ristretto_grid.optics.pupil import Pupil
+from ristretto_grid.optics.pupil import Pupil, make_pupil
 
 ARCSEC_RAD = np.pi / 180.0 / 3600.0
 #: Wavelength at which seeing and r0 are defined [m].
@@ -93,7 +97,7 @@ class LayerProfile:
         return np.stack([self.speeds_mps * np.cos(a), self.speeds_mps * np.sin(a)], axis=1)
 
 
-def _interp_winds(heights_m, reference: Any):
+def _interp_winds(heights_m, reference: WindProfileConfig):
     """Speed and direction of the reference profile's winds at ``heights_m`` (module doc).
 
     ``reference``: an object with ``heights_m``, ``speeds_mps``, ``directions_deg``
@@ -114,7 +118,7 @@ def _interp_winds(heights_m, reference: Any):
     return speed, direction
 
 
-def layer_profile(atm: Any) -> LayerProfile:
+def layer_profile(atm: AtmosphereConfig) -> LayerProfile:
     """The layers of an :class:`ristretto_grid.config.AtmosphereConfig`.
 
     Fractions are normalised to sum 1.  ``speeds_mps``/``directions_deg`` null: the winds of
@@ -187,7 +191,6 @@ def von_karman_structure_function(r_m, r0: float, outer_scale_m: float):
            [Gamma(5/6) / 2^(1/6) - x^(5/6) K_{5/6}(x)],  x = 2 pi r / L0
     (e.g. Conan 2000; hcipy.phase_structure_function_von_karman).
     """
-    from scipy.special import gamma, kv
     r = np.maximum(np.asarray(r_m, dtype=float), 1e-12)
     x = 2 * np.pi * r / outer_scale_m
     pref = (outer_scale_m / r0) ** (5 / 3) * 2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3) \
@@ -197,7 +200,6 @@ def von_karman_structure_function(r_m, r0: float, outer_scale_m: float):
 
 def von_karman_variance(r0: float, outer_scale_m: float) -> float:
     """Phase variance of von Karman turbulence [rad^2]: 0.0863 (L0/r0)^(5/3) (= D(inf)/2)."""
-    from scipy.special import gamma
     return float(0.5 * (outer_scale_m / r0) ** (5 / 3) * 2 ** (1 / 6) * gamma(11 / 6) / np.pi ** (8 / 3)
                  * (24 / 5 * gamma(6 / 5)) ** (5 / 6) * gamma(5 / 6) / 2 ** (1 / 6))
 
@@ -301,8 +303,7 @@ def _accumulate_layers(data, bases, plane_ny, plane_nx, k, offsets, n, out):  # 
     Screens are stored as k*k polyphase planes P[a, b, m, q] = F[k m + a, k q + b] flattened
     in ``data`` from ``bases[l]``, each plane (plane_ny[l], plane_nx[l]): the four bilinear
     taps of a pupil row are four contiguous rows of planes.  Layers outer, wavelengths inner
-    (a layer's window stays in cache for all wavelengths): measured 4x faster than the
-    opposite order at 120 px x 10 layers x 7 wavelengths.
+    (a layer's window stays in cache for all wavelengths; docs/findings/loop-config.md).
     """
     n_layers = offsets.shape[0]
     n_wl = offsets.shape[1]
@@ -613,27 +614,22 @@ class Atmosphere:
 
     # ------------------------------------------------------------------ from the run config
     @classmethod
-    def from_config(cls, cfg: Any, pupil: Pupil, wavelengths_m: Sequence[float],
-                    duration_s: Optional[float] = None, **overrides) -> "Atmosphere":
-        """Atmosphere of a run config (RunConfig, DictConfig or plain dict).
-
-        Reads ``condition`` (seeing, wind), ``atmosphere`` (profile, L0, site, parallactic
-        angle, chromatic shift, density weighting, subpixel, enabled), ``airmass``, ``seed``,
-        the reference wavelength ``xao.rwfs.wavelength_m`` (default 1600 nm) and the
-        duration (``duration_s`` argument, else the run's).  ``overrides`` go to the constructor.
+    def from_config(cls, atmosphere: AtmosphereConfig, condition: ConditionConfig, pupil: Pupil,
+                    wavelengths_m: Sequence[float], duration_s: float, *, airmass: float, seed: int,
+                    reference_wavelength_m: float, **overrides) -> "Atmosphere":
+        """Atmosphere of the ``atmosphere`` block (profile, L0, site, parallactic angle, chromatic
+        shift, density weighting, subpixel, enabled) under ``condition`` (seeing, wind) at
+        ``airmass``, its screens drawn from ``seed``; the DAR footprints and the index chromatism
+        are relative to ``reference_wavelength_m`` (the R-WFS's). ``overrides`` go to the constructor.
         """
-        from ristretto_grid.config import as_structured, duration_s as cfg_duration
-        c = as_structured(cfg)
-        a, cond = c.atmosphere, c.condition
+        a, cond = atmosphere, condition
         prof = scale_winds(layer_profile(a), float(cond.wind_mps))
         site = refraction.Site(pressure_pa=float(a.pressure_hpa) * 100.0,
                                temperature_k=float(a.temperature_c) + 273.15,
                                relative_humidity=float(a.relative_humidity), co2_ppm=float(a.co2_ppm))
-        if duration_s is None:
-            duration_s = cfg_duration(c)
         kwargs = dict(
-            airmass=float(c.airmass), outer_scale_m=float(a.outer_scale_m),
-            seed=int(c.seed), reference_wavelength_m=float(c.xao.rwfs.wavelength_m),
+            airmass=float(airmass), outer_scale_m=float(a.outer_scale_m),
+            seed=int(seed), reference_wavelength_m=float(reference_wavelength_m),
             parallactic_angle_rad=np.deg2rad(float(a.parallactic_angle_deg)),
             chromatic_shift=bool(a.chromatic_shift), site=site,
             density_weighted=bool(a.density_weighted_height),
@@ -641,14 +637,23 @@ class Atmosphere:
         kwargs.update(overrides)
         return cls(pupil, prof, r0_m(float(cond.seeing_arcsec)), wavelengths_m, float(duration_s), **kwargs)
 
+    @classmethod
+    def for_run(cls, run: ConfigLike, pupil: Pupil, wavelengths_m: Sequence[float],
+                duration_s: Optional[float] = None, **overrides) -> "Atmosphere":
+        """:meth:`from_config` with the blocks of a run config (any form; tests and benchmarks),
+        over ``duration_s`` (default: the run's)."""
+        c = as_structured(run)
+        if duration_s is None:
+            duration_s = run_duration_s(c)
+        return cls.from_config(c.atmosphere, c.condition, pupil, wavelengths_m, duration_s, airmass=c.airmass,
+                               seed=c.seed, reference_wavelength_m=c.xao.rwfs.wavelength_m, **overrides)
+
 
 # --------------------------------------------------------------------------- benchmark
 def bench_atmosphere(n_px: int = 120, n_frames: int = 200, repeats: int = 5, rate_hz: float = 4000.0,
                      airmass: float = 1.27, seed: int = 1) -> float:
     """Milliseconds per frame of :meth:`Atmosphere.opd_m` (minimum over ``repeats``):
     10-layer Paranal profile at p50, 7 wavelengths (1600, 925 and the 5 science ones)."""
-    from ristretto_grid.config import SCIENCE_WAVELENGTHS_M, as_structured, compose
-    from ristretto_grid.optics.pupil import make_pupil
     pupil = make_pupil(n_px)
     prof = scale_winds(layer_profile(as_structured(compose(["atmosphere=paranal10"])).atmosphere), 9.5)
     wl = [1600e-9, 925e-9] + list(SCIENCE_WAVELENGTHS_M)

@@ -19,8 +19,8 @@ Physical conventions
   as a separable product g(x - x_a) g(y - y_a), which lets :meth:`opd_m` evaluate the mirror
   as ``Gy @ C @ Gx.T`` (two small dense products, C the 2-D command grid); the same IFs are
   also kept as a scipy CSR float32 matrix ``influence`` (n_px**2 x n_act, surface per unit
-  command) for calibration and fitting. Both give the same mirror to float32 rounding
-  (measured: 0.03 ms separable vs 0.1-0.3 ms CSR for 41x41 at 120 px, see ``bench_dm``).
+  command) for calibration and fitting. Both give the same mirror to float32 rounding; the
+  separable form is the cheaper one (``bench_dm``; docs/findings/loop-config.md).
 * Active actuators (HODM): those whose IF puts at least ``min_illumination`` of its volume
   on the pupil (weights = pupil transmission); with the default 0.02 the kept actuators are
   those centred up to about one pitch outside the pupil edge (and not hidden behind the
@@ -67,7 +67,8 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from .pupil import Pupil
+from ..config import DMConfig, FidelityConfig
+from .pupil import Pupil, make_pupil
 
 #: Version of the DM model; part of the cache keys of everything built on the IFs.
 DM_MODEL_VERSION = 1
@@ -79,11 +80,9 @@ def _gauss_sigma(pitch_m: float, coupling: float) -> float:
     return pitch_m / np.sqrt(-2.0 * np.log(coupling))
 
 
-from ..config import DMConfig as _DMConfig, FidelityConfig as _FidelityConfig
-
 #: constructor defaults are the schema's (ristretto_grid.config: the one place defaults live)
-_DM_DEFAULTS = _DMConfig()
-_FIDELITY_DEFAULTS = _FidelityConfig()
+_DM_DEFAULTS = DMConfig()
+_FIDELITY_DEFAULTS = FidelityConfig()
 
 class GaussianDM:
     """A continuous-facesheet DM with Gaussian influence functions on a square grid.
@@ -396,15 +395,14 @@ class HODM(GaussianDM):
         self._buf = np.empty(self.n_act)
 
     @classmethod
-    def from_config(cls, cfg: Any, pupil: Pupil) -> "HODM":
-        """HODM of a run config (``fidelity.hodm_actuators``, ``dm.*``, frame = 1/xao.rate_hz)."""
-        from ..config import as_structured
-        c = as_structured(cfg)
-        d = c.dm
-        return cls(pupil, n_across=int(c.fidelity.hodm_actuators), coupling=float(d.hodm_coupling),
+    def from_config(cls, dm: DMConfig, fidelity: FidelityConfig, pupil: Pupil, rate_hz: float) -> "HODM":
+        """HODM of the ``dm`` block (``hodm_*``, dead actuators), ``fidelity.hodm_actuators``
+        across, its dynamics discretised at the loop frame 1 / ``rate_hz`` (``xao.rate_hz``)."""
+        d = dm
+        return cls(pupil, n_across=int(fidelity.hodm_actuators), coupling=float(d.hodm_coupling),
                    stroke_m=float(d.hodm_stroke_m), dynamics=bool(d.hodm_dynamics),
                    resonance_hz=float(d.hodm_resonance_hz), damping=float(d.hodm_damping),
-                   frame_dt_s=1.0 / float(c.xao.rate_hz),
+                   frame_dt_s=1.0 / float(rate_hz),
                    dead_actuators=list(d.dead_actuators), n_dead_random=int(d.n_dead_random),
                    dead_seed=int(d.dead_seed), dead_value_m=float(d.dead_value_m),
                    min_illumination=float(d.hodm_min_illumination))
@@ -491,12 +489,10 @@ class LODM(GaussianDM):
         self._t_since_s = np.inf
 
     @classmethod
-    def from_config(cls, cfg: Any, pupil: Pupil) -> "LODM":
-        """LODM of a run config (``fidelity.lodm_actuators``, ``dm.lodm_*``)."""
-        from ..config import as_structured
-        c = as_structured(cfg)
-        d = c.dm
-        return cls(pupil, n_across=int(c.fidelity.lodm_actuators), coupling=float(d.lodm_coupling),
+    def from_config(cls, dm: DMConfig, fidelity: FidelityConfig, pupil: Pupil) -> "LODM":
+        """LODM of the ``dm`` block (``lodm_*``), ``fidelity.lodm_actuators`` across."""
+        d = dm
+        return cls(pupil, n_across=int(fidelity.lodm_actuators), coupling=float(d.lodm_coupling),
                    stroke_m=float(d.lodm_stroke_m), rise_time_s=float(d.lodm_rise_time_s))
 
     def step(self, commands_m: Optional[np.ndarray], dt_s: float) -> int:
@@ -552,8 +548,6 @@ def bench_dm(n_px: int = 120, n_act: int = 41, repeat: int = 2000, rounds: int =
     Returns ``{"separable_ms": ..., "sparse_ms": ..., "n_act": ...}``: the separable
     ``opd_m`` (used) and the CSR product ``2 * influence @ c`` (for comparison).
     """
-    from .pupil import make_pupil
-
     dm = HODM(make_pupil(n_px), n_across=n_act)
     rng = np.random.default_rng(0)
     c = (rng.standard_normal(dm.n_act) * 1e-7).astype(np.float32)

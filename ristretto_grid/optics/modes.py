@@ -54,7 +54,9 @@ import scipy.linalg
 import scipy.special
 
 from ..cache import cached_arrays, key_of
-from .pupil import Pupil
+from ..config import as_structured, compose
+from .dm import HODM
+from .pupil import Pupil, make_pupil
 
 #: Version of the KL construction (part of the cache key).
 KL_METHOD_VERSION = 1
@@ -361,13 +363,9 @@ def low_order_filter(pupil: Pupil, cycles: float = 3.0) -> LowOrderFilter:
 # --------------------------------------------------------------------------- benchmarks
 def bench_kl(fidelity: str = "paper", cache: bool = False) -> float:
     """Wall time [s] of the KL calibration at a fidelity level (``conf/fidelity/<name>.yaml``)."""
-    from ..config import compose
-    from .dm import HODM
-    from .pupil import make_pupil
-
-    cfg = compose([f"fidelity={fidelity}"])
+    cfg = as_structured(compose([f"fidelity={fidelity}"]))
     t0 = time.perf_counter()
     pupil = make_pupil(int(cfg.fidelity.pupil_px))
-    hodm = HODM.from_config(cfg, pupil)
+    hodm = HODM.from_config(cfg.dm, cfg.fidelity, pupil, cfg.xao.rate_hz)
     kl_basis(pupil, hodm, int(cfg.fidelity.n_modes), float(cfg.atmosphere.outer_scale_m), cache=cache)
     return time.perf_counter() - t0

@@ -32,7 +32,7 @@ is then ``z = exp(i phi)`` on the illuminated pixels and one (13 x n_pix) comple
 matrix-vector product per wavelength. ``||E||**2`` is the input flux (a phase does not change
 it; energy is conserved by the remapping), computed once as the exact aperture area.
 
-Output-plane and long-exposure paths (Fourier use, issue 6)
+Output-plane and long-exposure paths (used by the Fourier model)
 -----------------------------------------------------------
 ``output_field(phase_rad)`` builds the remapped field on the output grid (each output pixel
 is the pixel average of ``sqrt(c) A T exp(i phi(x_in))``, ``exp(i phi)`` bilinearly
@@ -55,8 +55,8 @@ import numba
 import numpy as np
 import scipy.sparse
 
-from ..config import SCIENCE_WAVELENGTHS_M
-from ..optics.pupil import VLT_OBSTRUCTION_M, Pupil
+from ..config import SCIENCE_WAVELENGTHS_M, PiaanConfig
+from ..optics.pupil import VLT_OBSTRUCTION_M, Pupil, make_pupil
 from .design import PiaanDesign, solve_design
 
 N_FIBERS = 7
@@ -186,16 +186,13 @@ class PiaanIFU:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_config(cls, cfg: Any, pupil: Pupil, **kwargs) -> "PiaanIFU":
-        """Build from ``cfg.piaan`` of a run config, or from a
-        :class:`ristretto_grid.config.PiaanConfig` itself.
+    def from_config(cls, piaan: PiaanConfig, pupil: Pupil, **kwargs) -> "PiaanIFU":
+        """Build from the ``piaan`` block of a run config.
 
         ``enabled`` and ``decimation`` are the loop's business and are ignored here; extra
         keyword arguments go to the constructor.
         """
-        from ..config import PiaanConfig, as_structured
-
-        sec = cfg if isinstance(cfg, PiaanConfig) else as_structured(cfg).piaan
+        sec = piaan
         return cls(pupil, wavelengths_m=list(sec.wavelengths_m), n_nulls=int(sec.n_nulls),
                    null_positions_lod=list(sec.null_positions_lod),
                    gaussian_width=float(sec.gaussian_width),
@@ -621,7 +618,6 @@ def _bilinear_matrix(pupil: Pupil, valid_idx, x, y, row_weights=None, n_rows=Non
 
 def bench_piaan(n_px: int = 120, repeats: int = 200, pupil: Optional[Pupil] = None) -> float:
     """Minimum wall time [ms] of one ``PiaanIFU.couple`` call (5 wavelengths, VLT pupil)."""
-    from ..optics.pupil import make_pupil
     pupil = pupil or make_pupil(n_px)
     ifu = PiaanIFU(pupil)
     rng = np.random.default_rng(0)

@@ -124,7 +124,7 @@ def bin_sum(a: np.ndarray, b: int) -> np.ndarray:
 class IntensityWFS:
     """Base of the sensors that measure normalised intensities (pyramid, Zernike).
 
-    Subclasses set ``pupil``, ``wavelength_m``, ``n_subap``, ``n_px``, ``bin``,
+    Subclasses call :meth:`_init_geometry` (pupil sampling and binning), set
     ``detector_shape`` and ``pupil_origins`` (top-left detector pixel of each pupil image),
     implement :meth:`image`, then call :meth:`_init_signals`.
     """
@@ -138,6 +138,22 @@ class IntensityWFS:
     pupil_origins: np.ndarray
 
     # ------------------------------------------------------------------ geometry
+    def _init_geometry(self, pupil, wavelength_m: float, n_subap: int) -> int:
+        """The sampling every sensor shares: ``n_subap`` detector pixels across a pupil image,
+        each ``bin x bin`` pupil pixels; the pupil's amplitude transmission (float64) and the
+        incident flux. Returns ``n_px``."""
+        n = int(pupil.n_px)
+        if n % n_subap:
+            raise ValueError(f"n_subap={n_subap} must divide the pupil sampling n_px={n}")
+        self.pupil = pupil
+        self.n_px = n
+        self.n_subap = int(n_subap)
+        self.bin = n // self.n_subap
+        self.wavelength_m = float(wavelength_m)
+        self._transmission = np.asarray(pupil.transmission, dtype=np.float64)
+        self._flux = float(np.sum(self._transmission ** 2))
+        return n
+
     def _init_signals(self, valid_threshold: float) -> None:
         n_sub, b = self.n_subap, self.bin
         t2 = np.asarray(self.pupil.transmission, dtype=np.float64).reshape(self.n_px, self.n_px) ** 2

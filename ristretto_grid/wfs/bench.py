@@ -6,14 +6,21 @@ thread with ``threadpoolctl`` when it is installed, and the FFTs run with ``work
 from __future__ import annotations
 
 import contextlib
+import sys
 import time
+import warnings
 
 import numpy as np
+
+from ..optics.pupil import make_pupil
+from .detector import Detector
+from .pyramid import PyramidWFS
+from .zernike import ZernikeWFS
 
 
 def _one_thread():
     try:
-        from threadpoolctl import threadpool_limits
+        from threadpoolctl import threadpool_limits   # local: optional dependency
     except ImportError:  # pragma: no cover
         return contextlib.nullcontext()
     return threadpool_limits(1)
@@ -31,13 +38,6 @@ def _tmin(f, repeats):
 def bench_wfs(n_px: int = 120, n_subap: int | None = None, repeats: int = 30) -> dict:
     """Times [ms] of image, image+signal and detector read for the R-WFS pyramid (3 sides,
     unmodulated; and 4 sides modulated 3 lambda/D, 16 steps) and the pi/8 Zernike B-WFS."""
-    import warnings
-
-    from ..optics.pupil import make_pupil
-    from .detector import Detector
-    from .pyramid import PyramidWFS
-    from .zernike import ZernikeWFS
-
     n_subap = n_subap or n_px // 2
     pupil = make_pupil(n_px)
     opd = np.random.default_rng(0).standard_normal(n_px * n_px) * 50e-9
@@ -63,8 +63,6 @@ def bench_wfs(n_px: int = 120, n_subap: int | None = None, repeats: int = 30) ->
 
 
 if __name__ == "__main__":  # pragma: no cover
-    import sys
-
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 120
     for k, v in bench_wfs(n).items():
         print(f"{k:40s} {v:8.3f}")

@@ -181,22 +181,15 @@ class PyramidWFS(IntensityWFS):
                  polychromatic_weights: Optional[Sequence[float]] = None,
                  valid_threshold: float = 0.5, separation_px: Optional[float] = None,
                  field_stop_lod: Optional[float] = None):
-        n = int(pupil.n_px)
-        if n % n_subap:
-            raise ValueError(f"n_subap={n_subap} must divide the pupil sampling n_px={n}")
+        n = self._init_geometry(pupil, wavelength_m, n_subap)
         if int(padding) != padding or padding < 2:
             raise ValueError(f"padding={padding}: an integer >= 2 (samples per lambda/D)")
         if sides < 3:
             raise ValueError(f"sides={sides}: a pyramid has at least 3 faces")
         if modulation_lod < 0:
             raise ValueError(f"modulation_lod={modulation_lod}: must be >= 0")
-        self.pupil = pupil
-        self.n_px = n
-        self.n_subap = int(n_subap)
-        self.bin = n // self.n_subap
         self.sides = int(sides)
         self.padding = int(padding)
-        self.wavelength_m = float(wavelength_m)
         self.modulation_lod = float(modulation_lod)
         self.modulation_steps = int(modulation_steps) if modulation_lod > 0 else 1
         if modulation_lod > 0:
@@ -228,8 +221,7 @@ class PyramidWFS(IntensityWFS):
         self.wavelengths_m = lams
         self.weights = w / w.sum()
 
-        t = np.asarray(pupil.transmission, dtype=np.float64)
-        self._flux = float(np.sum(t ** 2))
+        t = self._transmission
         # sub-sample focal shift: E(m + o) = FFT[e(x) exp(-2 pi i (o_y y + o_x x) / N)] (pupil at offset 0)
         oy, ox = self.focal_offset
         iy, ix = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")

@@ -34,6 +34,7 @@ import math
 from typing import Optional
 
 import numpy as np
+from scipy.special import j0, j1
 
 from .base import IntensityWFS, _accumulate_abs2_binned, pupil_field
 
@@ -70,16 +71,9 @@ class ZernikeWFS(IntensityWFS):
     def __init__(self, pupil, wavelength_m: float = 925e-9, n_subap: int = 60,
                  phase_shift_rad: float = math.pi / 8, dot_diameter_lod: float = 1.06,
                  dot_samples: Optional[int] = None, valid_threshold: float = 0.5):
-        n = int(pupil.n_px)
-        if n % n_subap:
-            raise ValueError(f"n_subap={n_subap} must divide the pupil sampling n_px={n}")
+        n = self._init_geometry(pupil, wavelength_m, n_subap)
         if dot_diameter_lod <= 0:
             raise ValueError(f"dot_diameter_lod={dot_diameter_lod}: must be > 0")
-        self.pupil = pupil
-        self.n_px = n
-        self.n_subap = int(n_subap)
-        self.bin = n // self.n_subap
-        self.wavelength_m = float(wavelength_m)
         self.phase_shift_rad = float(phase_shift_rad)
         self.dot_diameter_lod = float(dot_diameter_lod)
         m = int(dot_samples or 32)
@@ -98,10 +92,8 @@ class ZernikeWFS(IntensityWFS):
         self._B = B.astype(np.complex64)
         self._BT = np.ascontiguousarray(B.T).astype(np.complex64)
         self._W = W.astype(np.complex64)
-        t = np.asarray(pupil.transmission, dtype=np.float64)
-        self._t = t
+        self._t = t = self._transmission
         self._t32 = t.astype(np.float32)      # the field's amplitude (float32: complex64 products)
-        self._flux = float(np.sum(t ** 2))
         self._field = np.zeros((n, n), dtype=np.complex64)
         self._init_signals(valid_threshold)
 
@@ -137,8 +129,6 @@ def clear_pupil_b0(r_over_d: np.ndarray, dot_diameter_lod: float, n_quad: int = 
     amplitude ``(pi/4) 2 J1(pi u)/(pi u)`` over the dot, u in lambda/D); ``b0(0) = 1 - J0(pi d/2)``.
     Gauss-Legendre quadrature, independent of the MFT used by :class:`ZernikeWFS`.
     """
-    from scipy.special import j0, j1
-
     g, w = np.polynomial.legendre.leggauss(n_quad)
     half = dot_diameter_lod / 2
     u = (g + 1) * half / 2
