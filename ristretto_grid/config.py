@@ -481,8 +481,8 @@ def compose(overrides: Optional[List[str]] = None, config_name: str = "config") 
     every option of a config group and suggests the closest key of a misspelled one.
     """
     from hydra import compose as hcompose, initialize_config_dir   # local: Hydra is needed to compose only
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
+    from hydra.core.global_hydra import GlobalHydra   # local: as above
+    from hydra.errors import HydraException   # local: as above
 
     register_configs()
     overrides = list(overrides or [])
@@ -694,8 +694,8 @@ def _duration(run: RunConfig) -> float:
 
 
 # --------------------------------------------------------------------------- validation
-def _get(cfg: Any, dotted: str) -> Any:
-    node = cfg
+def _get(c: dict, dotted: str) -> Any:
+    node = c
     for part in dotted.split("."):
         node = node[part]
     return node

@@ -326,7 +326,7 @@ class Instrument:
 
     @property
     def calibration_s(self) -> float:
-        """KL basis + R-WFS + B-WFS compute time [s] (the issue's calibration figure); the
+        """KL basis + R-WFS + B-WFS compute time [s] (the calibration figure reported); the
         modulated bootstrap sensor's is apart, in ``calibration_parts_s["bootstrap"]``."""
         return sum(v for k, v in self.calibration_parts_s.items() if k != "bootstrap")
 

@@ -1,10 +1,14 @@
 """Config tree and schema (issue 2, item 2; SPEC section 10): names, overrides, clear errors."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
-from ristretto_grid.config import ConfigError, compose, instrument_id, run_id, to_plain
+from ristretto_grid.config import (ConfigError, RunConfig, RunSpec, as_structured, compose, duration_s,
+                                   instrument_id, resolve, run_id, to_plain, validate)
 from ristretto_grid.optics.pupil import make_pupil
 
 
@@ -153,3 +157,59 @@ def test_simulate_returns_exceptions_as_failed_records(monkeypatch):
     assert np.isnan(float(ds.wfe_nm))
     with pytest.raises(ConfigError):              # configuration errors still raise, before any work
         S.simulate({**to_plain(compose([])), "airmass": 0.5})
+
+
+@pytest.mark.parametrize("over", [[], ["lwe=petal", "seed=3"], ["fidelity.science_sample_s=0.001", "duration_s=0.2"]])
+def test_resolve_normalises_once_with_the_same_ids_for_every_form(over):
+    c = compose(over)
+    spec = resolve(c)
+    assert isinstance(spec, RunSpec) and isinstance(spec.config, RunConfig)
+    assert resolve(spec) is spec and as_structured(spec) is spec.config     # idempotent
+    forms = (c, to_plain(c), as_structured(c), spec.config, spec)
+    assert {run_id(f) for f in forms} == {spec.run_id}
+    assert {instrument_id(f) for f in forms} == {spec.instrument_id}
+    assert {duration_s(f) for f in forms} == {spec.duration_s}
+    assert to_plain(spec) == to_plain(c) == to_plain(spec.config)
+    assert resolve(to_plain(c)).run_id == resolve(as_structured(c)).run_id == spec.run_id
+
+
+def test_resolved_config_is_read_only():
+    spec = resolve(compose([]))
+    with pytest.raises(AttributeError, match="read-only"):
+        spec.config.xao.gain = 0.5
+    with pytest.raises(AttributeError, match="read-only"):
+        spec.config.xao.rwfs.detector.read_noise_e = 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.run_id = "x"
+    assert isinstance(spec.config.piaan.wavelengths_m, tuple)      # lists frozen too
+    variant = dataclasses.replace(spec.config.xao, gain=0.5)        # a variant is a new, mutable object
+    variant.leak = 0.01
+    assert spec.config.xao.gain == 1.0
+    assert OmegaConf.to_container(OmegaConf.structured(spec.config))["xao"]["gain"] == 1.0
+    loose = as_structured(compose([]))                               # not resolved: still mutable
+    loose.xao.gain = 0.5
+    assert resolve(loose).config.xao.gain == 0.5
+
+
+def test_validate_reports_every_block_in_order():
+    c = {**to_plain(compose([])), "airmass": 0.5, "seed": -1, "model": "tiptop"}
+    c["fidelity"]["n_modes"] = 1
+    c["xao"]["leak"] = 1.5
+    c["piaan"]["decimation"] = 0
+    with pytest.raises(ConfigError) as e:
+        validate(c)
+    keys = [part.split("=")[0] for part in str(e.value).removeprefix("bad configuration: ").split("; ")]
+    assert keys == ["airmass", "fidelity.n_modes", "xao.leak", "xao.bwfs.last_mode", "piaan.decimation",
+                    "model", "seed"]
+    with pytest.raises(ConfigError, match="airmass"):
+        resolve(c)
+
+
+def test_partial_plain_config_is_checked_with_the_schema_defaults():
+    """An older store's config without a later key or block validates (schema defaults) and keeps its id."""
+    full = to_plain(compose([]))
+    old = to_plain(compose([]))
+    del old["fidelity"]["science_sample_s"], old["lwe"], old["vibration"]
+    validate(old)
+    assert run_id(old) == run_id(full) and resolve(old).run_id == run_id(full)
+    assert resolve(old).config.fidelity.science_sample_s == 0.0

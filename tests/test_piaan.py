@@ -4,7 +4,6 @@ Tolerances are stated next to each check with where the number comes from. Pupil
 64-96 px keep the file fast; the leak is converged to ~2e-6 absolute at 64 px (measured
 against 192 px), the couplings of order 0.5 to ~1e-4 relative.
 """
-import dataclasses
 
 import hcipy
 import numpy as np

@@ -46,7 +46,7 @@ import hashlib
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, Optional
+from typing import Any, Dict
 
 import numpy as np
 import scipy.fft

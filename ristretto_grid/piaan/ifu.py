@@ -48,7 +48,7 @@ exp(-D(x_j - x_j')/2)`` with the input-plane weights ``C`` (``overlap_weights``)
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, Mapping, Optional, Sequence, Tuple
+from typing import Callable, Optional, Sequence, Tuple
 
 import hcipy
 import numba

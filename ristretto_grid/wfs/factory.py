@@ -9,10 +9,9 @@ equal-photon sub-bands of ``band_m``, each at its centre wavelength.
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
+from ..config import WFSConfig
 from .base import IntensityWFS
 from .pyramid import PyramidWFS
 from .zernike import ZernikeWFS
@@ -26,13 +25,12 @@ OPTICS_FIELDS = {
 }
 
 
-def optics_dict(wfs_cfg: Any) -> dict:
+def optics_dict(wfs_cfg: WFSConfig) -> dict:
     """The optics of a sensor config: the fields its type reads (:data:`OPTICS_FIELDS`)."""
-    fields = OPTICS_FIELDS.get(wfs_cfg.type)
-    if fields is None:
+    if wfs_cfg.type not in OPTICS_FIELDS:
         raise ValueError(f"type={wfs_cfg.type!r}: unknown WFS type (pyramid | zernike)")
     out = {}
-    for k in fields:
+    for k in OPTICS_FIELDS[wfs_cfg.type]:
         v = getattr(wfs_cfg, k)
         out[k] = list(v) if isinstance(v, (list, tuple)) else v
     return out
@@ -45,7 +43,7 @@ def band_wavelengths(band_m, n_wavelengths: int) -> np.ndarray:
     return lo + (hi - lo) * (np.arange(k) + 0.5) / k
 
 
-def make_wfs(wfs_cfg: Any, pupil, n_subap: int, pyramid_padding: int) -> IntensityWFS:
+def make_wfs(wfs_cfg: WFSConfig, pupil, n_subap: int, pyramid_padding: int) -> IntensityWFS:
     """The sensor described by ``wfs_cfg`` (a ``WFSConfig``) on ``pupil`` with ``n_subap``
     pixels across a pupil image."""
     c = wfs_cfg
