@@ -830,6 +830,20 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     check("xao.gain", x["gain"] >= 0, "gain must be >= 0")
     for w in ("rwfs", "bwfs"):
         _check_sensor(f"xao.{w}", x[w], check)
+    _check_acquisition(x, check)
+    _check_control_law(x, check)
+    b = x["bwfs"]
+    check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= n_modes,
+          "B-WFS modes must lie within 1..fidelity.n_modes")
+    for w in ("rwfs", "bwfs"):
+        check(f"xao.{w}.wavelength_m", 300e-9 < x[w]["wavelength_m"] < 5e-6,
+              "wavelength in metres, between 300 nm and 5 um")
+    for w in ("rwfs", "bwfs"):
+        _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
+
+
+def _check_acquisition(x: dict, check: Check) -> None:
+    """Bootstrap, offload, gain ramp, leak, B-WFS gain and the optical-gain settings of ``xao``."""
     check("xao.bootstrap_modulation_lod", x["bootstrap_modulation_lod"] >= 0, "must be >= 0 lambda/D")
     check("xao.offload_modes", x["offload_modes"] >= 1, "must be >= 1")
     check("xao.bootstrap_modes", x["bootstrap_modes"] >= 1, "must be >= 1")
@@ -843,6 +857,10 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     check("xao.optical_gain", x["optical_gain"] in ("none", "probes"),
           "one of probes (modal probes on the residual, control/optical_gain.py), none"
           + ("; 'convolutional' was the old name of probes" if x["optical_gain"] == "convolutional" else ""))
+
+
+def _check_control_law(x: dict, check: Check) -> None:
+    """The control law of ``xao``: optimized modal gains and the predictor."""
     check("xao.gain_mode", x["gain_mode"] in ("fixed", "optimized"), "one of fixed, optimized")
     check("xao.controller", x["controller"] in ("integrator", "predictive"), "one of integrator, predictive")
     check("xao.gain_update_s", x["gain_update_s"] > 0, "must be > 0 s")
@@ -856,14 +874,6 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     check("xao.predictor_regularisation", x["predictor_regularisation"] >= 0, "must be >= 0")
     check("xao.predictor_guard_ratio", x["predictor_guard_ratio"] > 0, "must be > 0")
     check("xao.predictor_guard_tau_s", x["predictor_guard_tau_s"] > 0, "must be > 0 s")
-    b = x["bwfs"]
-    check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= n_modes,
-          "B-WFS modes must lie within 1..fidelity.n_modes")
-    for w in ("rwfs", "bwfs"):
-        check(f"xao.{w}.wavelength_m", 300e-9 < x[w]["wavelength_m"] < 5e-6,
-              "wavelength in metres, between 300 nm and 5 um")
-    for w in ("rwfs", "bwfs"):
-        _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
 
 
 def _check_piaan(p: dict, check: Check) -> None:
