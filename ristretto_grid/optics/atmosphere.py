@@ -34,9 +34,8 @@ Physical content and conventions
     Fourier x2 upsampling + bilinear, worst:        -7.5 / -3.1 / -1.3 %  (prototype)
   Only x3 and x4 stay within 5 % at 2 px for every offset; x4 leaves margin at the same
   per-frame cost (4 taps).  ``subpixel="bilinear"`` selects the plain bilinear on a
-  pupil-sampled screen (oversampling 1), for comparison.  Cost at 120 px, 10 layers, 5 s
-  at p90: 100 MB of screens (185 MB for the 9-layer profile, whose 9 km layer blows
-  diagonally) built in ~9 s; :func:`bench_atmosphere` ~0.35 ms per frame for 7 wavelengths.
+  pupil-sampled screen (oversampling 1), for comparison (memory and time per frame:
+  :func:`bench_atmosphere`, docs/findings/loop-config.md).
 * Chromatic pupil shift: each wavelength samples every layer at its own footprint,
   offset by ``dar_shift_m(h, lambda, lambda_ref, z)`` (refraction.py) along the
   parallactic direction (unit vector (cos q, sin q) in pupil x, y: towards the zenith),

@@ -50,8 +50,8 @@ def _poisson_small(lam, emlam, u, recip, k_out):  # pragma: no cover - compiled
     ``recip[k] = 1 / (k + 1)``. Exact for a uniform ``u`` (the CDF is summed in float64; the
     search stops once the terms fall below 1e-17 of the sum, where rounding would decide).
     Entries with ``lam[i] >= 25`` are left as -1 for the caller (numpy's PTRS sampler).
-    At paper sampling (8292 pixels, ~4 photo-electrons each) a whole read takes 0.30 ms
-    instead of 0.45 ms with numpy's per-pixel sampler.
+    Cheaper than numpy's per-pixel sampler at the loop's few photo-electrons per pixel
+    (docs/findings/loop-config.md).
     """
     for i in range(lam.size):
         m = lam[i]
