@@ -4,7 +4,6 @@ Tolerances are stated next to each check with where the number comes from. Pupil
 64-96 px keep the file fast; the leak is converged to ~2e-6 absolute at 64 px (against
 192 px), the couplings of order 0.5 to ~1e-4 relative.
 """
-import dataclasses
 
 import hcipy
 import numpy as np
@@ -257,10 +256,9 @@ def test_planet_separation_and_config():
     pupil = make_pupil(48)
     ref = PiaanIFU(pupil, wavelengths_m=LAMBDAS)
     cfg = RunConfig()
-    a = PiaanIFU.from_config(cfg, pupil)                                    # RunConfig
-    b = PiaanIFU.from_config(cfg.piaan, pupil)                              # the piaan section
+    a = PiaanIFU.from_config(cfg.piaan, pupil)                              # the piaan block
     np.testing.assert_allclose(a.flat_coupling()[1][1:], ref.flat_coupling()[1][1:], rtol=1e-12)
-    np.testing.assert_allclose(b.flat_coupling()[0], a.flat_coupling()[0], rtol=1e-12)
+    np.testing.assert_allclose(a.flat_coupling()[0], ref.flat_coupling()[0], rtol=1e-12)
     np.testing.assert_allclose(a.fiber_angles_deg[1:], 60.0 * np.arange(6))
     # planet at the fiber separation = default; off the fiber it couples less
     c = PiaanIFU(pupil, wavelengths_m=LAMBDAS, planet_separation_lod=2.0)
