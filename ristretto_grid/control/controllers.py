@@ -24,7 +24,8 @@ Arguments of :meth:`Controller.step`, all ``(n_modes,)`` arrays:
 
 ``gains`` (n_modes,) are the base loop gains of the R-WFS modes and ``gains_b`` those of the
 B-WFS modes (``b_modes``), used where ``b_active``; controllers that tune them (optimized
-modal gains) or predict (a predictive controller) implement the same interface.
+modal gains) or predict (a predictive controller) implement the same interface. The law of a
+run config is built by :func:`ristretto_grid.control.laws.make_law`.
 """
 from __future__ import annotations
 
@@ -126,21 +127,3 @@ class ModalIntegrator(Controller):
     def reset(self) -> None:
         self._a[:] = 0.0
         self._ring[:] = 0.0
-
-
-def make_controller(cfg: Any, n_modes: int, b_modes: Optional[slice]) -> Controller:
-    """The controller of a run config: ``xao.controller`` (integrator | predictive) x
-    ``xao.gain_mode`` (fixed | optimized), control/laws.py; the fixed integrator reads
-    ``xao.gain``, ``xao.bwfs.gain``, ``xao.leak``, ``xao.delay_frames``. ``b_modes`` is the
-    B-WFS mode range (None: no B-WFS)."""
-    x = cfg.xao
-    if isinstance(b_modes, tuple):
-        b_modes = slice(int(b_modes[0]), int(b_modes[1])) if b_modes[1] > b_modes[0] else None
-    if x.controller != "integrator" or x.gain_mode != "fixed":
-        from .laws import make_law
-
-        b = (0, 0) if b_modes is None else (b_modes.start, b_modes.stop)
-        return make_law(cfg, n_modes, b)
-    gains_b = None if b_modes is None else np.full(b_modes.stop - b_modes.start, float(x.bwfs.gain))
-    return ModalIntegrator(n_modes, int(x.delay_frames), np.full(n_modes, float(x.gain)), gains_b, b_modes,
-                           leak=float(x.leak))

@@ -92,7 +92,8 @@ from typing import Any, Callable, Dict, Optional, Sequence
 import numpy as np
 
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
-from .controllers import Controller, make_controller
+from .controllers import Controller
+from .laws import make_law
 from .sequence import AcquisitionSequencer, FrameEvent, SequenceTiming, averaging_start_s  # noqa: F401
 
 RAD_PER_M_1600 = 2 * np.pi / 1600e-9
@@ -240,7 +241,7 @@ def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
 
 def ideal_sensors(cfg: Any, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
     """The ideal sensors of ``ablation.ideal_sensor`` by channel name (empty when off)."""
-    from ..wfs.ideal import IdealSensor, calibrated_noise_rms_m
+    from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
 
     if not cfg.ablation.ideal_sensor:
         return {}
@@ -308,10 +309,10 @@ class Loop:
         if detectors is None:
             detectors = Detectors.from_config(cfg, inst, 1.0 / settings.rate_hz)
         if controller is None:
-            controller = make_controller(cfg, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
+            controller = make_law(cfg.xao, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
         if disturbances is None:
             rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(7921,)))
-            disturbances = build_disturbances(cfg, inst.pupil, inst.hodm, duration_s, rng)
+            disturbances = build_disturbances(cfg.lwe, cfg.vibration, cfg.xao.rate_hz, inst.pupil, inst.hodm, duration_s, rng)
         return cls(inst, settings, AcquisitionSequencer(timing), atmosphere, detectors, controller,
                    OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors))
 

@@ -1,25 +1,11 @@
 """Optimized modal gains of the integrator (Gendron & Lena 1994), from pseudo-open-loop telemetry.
 
-Loop convention (as :mod:`ristretto_grid.control.loop`): one frame = one sample at ``rate_hz``;
-the modal state ``a_k = (1 - leak) a_{k-1} + g m_k`` computed from the measurement of frame k
-acts from frame ``k + d`` (``d = delay_frames >= 1``): ``applied_k = a_{k-d}`` and the
-measured residual is ``m_k = phi_k - applied_k + n_k``. With ``z = exp(2 pi i f / rate)``:
+The loop's transfer functions (rejection ``E``, noise gain ``<|H|^2>``, stability limit
+``g_max(d)``, gain grid) are :mod:`ristretto_grid.servo`. The true residual is ``E phi - H n``,
+so for a turbulence PSD ``S(f)`` and white measurement noise of variance ``sigma^2`` per frame
+the residual variance of a mode is
 
-    C(z) = g / (1 - (1 - leak) z^-1)                       (integrator)
-    E(z) = 1 / (1 + C(z) z^-d)                            (rejection: residual / turbulence)
-    H(z) = 1 - E(z) = C z^-d / (1 + C z^-d)               (noise -> correction)
-
-(identical to :class:`ristretto_grid.fourier.terms.Controller`). The true residual is
-``E phi - H n``, so for a turbulence PSD ``S(f)`` and white measurement noise of variance
-``sigma^2`` per frame the residual variance of a mode is
-
-    sigma_res^2(g) = int_0^{rate/2} |E(f, g)|^2 S(f) df + sigma^2 <|H|^2>(g),
-
-``<|H|^2>`` the noise gain (sum of the squared impulse response of H, exact here, not a grid
-sum). Stability: the poles are the roots of ``z^d - (1 - leak) z^(d-1) + g``; without leak the
-loop is stable for ``0 < g < g_max(d) = 2 sin(pi / (2 (2d - 1)))`` (2 at d = 1, 1 at d = 2,
-0.618 at d = 3; :func:`max_stable_gain` computes it numerically and the tests check the closed
-form).
+    sigma_res^2(g) = int_0^{rate/2} |E(f, g)|^2 S(f) df + sigma^2 <|H|^2>(g).
 
 Estimation from telemetry
 -------------------------
@@ -49,9 +35,6 @@ Both search ``1e-3 g_cap .. g_cap``, ``g_cap = g_max(d, leak) / gain_margin`` (`
 
 Public API
 ----------
-``max_stable_gain(delay_frames, leak=0)``                   -> float
-``rejection(f_over_rate, gain, delay_frames, leak=0)``      -> complex E (broadcast)
-``noise_gain(gain, delay_frames, leak=0)``                  -> <|H|^2>
 ``pol_psd(pol_m, rate_hz)``                                 -> (f_hz, psd (n_modes, n_f))
 ``noise_from_plateau(f_hz, psd, rate_hz)``                  -> N0 per mode [m^2/Hz]
 ``residual_variance(f_hz, psd_turb, noise_var, gains, ...)`` -> (n_modes, n_gains)
@@ -64,105 +47,13 @@ Public API
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from ..servo import gain_grid, max_stable_gain, noise_gain, noise_gains, rejection, rejection2
 from .controllers import ModalIntegrator
 from .telemetry import PolTelemetry
-
-
-# ------------------------------------------------------------------ loop transfer functions
-def _poly(gain: float, delay_frames: int, leak: float) -> np.ndarray:
-    d = int(delay_frames)
-    p = np.zeros(d + 1)
-    p[0] = 1.0
-    p[1] -= (1.0 - leak)
-    p[d] += gain
-    return p
-
-
-def is_stable(gain: float, delay_frames: int, leak: float = 0.0) -> bool:
-    """All closed-loop poles (roots of ``z^d - (1-leak) z^(d-1) + g``) strictly inside |z| = 1."""
-    if gain <= 0:
-        return gain == 0 and leak > 0
-    return bool(np.max(np.abs(np.roots(_poly(gain, delay_frames, leak)))) < 1.0 - 1e-12)
-
-
-@lru_cache(maxsize=64)
-def max_stable_gain(delay_frames: int, leak: float = 0.0) -> float:
-    """Largest integrator gain with a stable loop for a ``delay_frames`` delay (bisection on
-    the pole radius, 1e-10 absolute); ``2 sin(pi / (2 (2d - 1)))`` without leak."""
-    d = int(delay_frames)
-    if d < 1:
-        raise ValueError(f"delay_frames={delay_frames}: must be >= 1")
-    lo, hi = 0.0, 2.0 + 2.0 * leak + 1e-9
-    while is_stable(hi, d, leak):     # pragma: no cover - only for large leaks
-        hi *= 2
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        if is_stable(mid, d, leak):
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo < 1e-10:
-            break
-    return lo
-
-
-def rejection(f_over_rate: Any, gain: Any, delay_frames: int, leak: float = 0.0) -> np.ndarray:
-    """Rejection ``E = (1 - (1-leak) z^-1) / (1 - (1-leak) z^-1 + g z^-d)``, ``z = exp(2 pi i f/rate)``.
-
-    ``f_over_rate`` and ``gain`` broadcast against each other.
-    """
-    x = np.asarray(f_over_rate, dtype=float)
-    g = np.asarray(gain, dtype=float)
-    zinv = np.exp(-2j * np.pi * x)
-    num = 1.0 - (1.0 - leak) * zinv
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return num / (num + g * zinv ** int(delay_frames))
-
-
-def noise_gain(gain: float, delay_frames: int, leak: float = 0.0) -> float:
-    """``<|H|^2>`` = sum of the squared impulse response of ``H`` (inf for an unstable loop).
-
-    Exact: ``D^2 + C W C^T`` with ``W`` the solution of the discrete Lyapunov equation
-    ``W = A W A^T + B B^T`` of a state-space form of ``H`` (``g/(2-g)`` at d = 1 without leak).
-    """
-    from scipy import linalg
-
-    if gain <= 0:
-        return 0.0
-    if not is_stable(gain, delay_frames, leak):
-        return float("inf")
-    d = int(delay_frames)
-    a = _poly(gain, d, leak)                 # 1 + a_1 z^-1 + ... + a_d z^-d
-    A = np.zeros((d, d))                     # controllable canonical form, strictly proper H
-    A[0] = -a[1:]
-    A[1:, :-1] = np.eye(d - 1)
-    B = np.zeros((d, 1))
-    B[0, 0] = 1.0
-    C = np.zeros((1, d))
-    C[0, d - 1] = gain
-    W = linalg.solve_discrete_lyapunov(A, B @ B.T)
-    return float((C @ W @ C.T)[0, 0])
-
-
-def gain_grid(delay_frames: int, leak: float = 0.0, gain_margin: float = 2.0, n_grid: int = 96,
-              min_fraction: float = 1e-3) -> np.ndarray:
-    """Geometric grid of candidate gains from ``min_fraction g_cap`` to ``g_cap = g_max / gain_margin``."""
-    if gain_margin < 1.0:
-        raise ValueError(f"gain_margin={gain_margin}: must be >= 1 (1 = at the stability limit)")
-    g_cap = max_stable_gain(int(delay_frames), float(leak)) / float(gain_margin)
-    if gain_margin == 1.0:
-        g_cap *= 1.0 - 1e-6
-    return np.geomspace(min_fraction * g_cap, g_cap, int(n_grid))
-
-
-@lru_cache(maxsize=64)
-def _noise_gains(delay_frames: int, leak: float, grid: Tuple[float, ...]) -> np.ndarray:
-    return np.array([noise_gain(g, delay_frames, leak) for g in grid])
 
 
 # ------------------------------------------------------------------ telemetry -> PSD -> gains
@@ -216,9 +107,9 @@ def residual_variance(f_hz: np.ndarray, psd_turb: np.ndarray, noise_var: np.ndar
     """``sigma_res^2`` [m^2] (n_modes, n_gains): servo from the turbulence PSD on the Welch grid
     (trapezoid in f) plus ``noise_var x <|H|^2>`` (exact noise gain)."""
     gains = np.asarray(gains, dtype=float)
-    e2 = np.abs(rejection(f_hz[:, None] / float(rate_hz), gains[None, :], delay_frames, leak)) ** 2   # (n_f, n_g)
+    e2 = np.abs(rejection(f_hz[:, None], gains[None, :], delay_frames, leak, rate_hz)) ** 2   # (n_f, n_g)
     servo = (psd_turb * _trapezoid_weights(f_hz)[None, :]) @ e2
-    ng = _noise_gains(int(delay_frames), float(leak), tuple(float(g) for g in gains))
+    ng = noise_gains(delay_frames, leak, gains)
     return servo + np.asarray(noise_var, dtype=float)[:, None] * ng[None, :]
 
 
@@ -243,7 +134,7 @@ def residual_at_gains(f_hz: np.ndarray, psd_turb: np.ndarray, noise_var: np.ndar
                       rate_hz: float, delay_frames: int, leak: float = 0.0) -> np.ndarray:
     """``sigma_res^2`` [m^2] of each mode at its own gain ``gains`` (n_modes,) (or one scalar)."""
     g = np.broadcast_to(np.asarray(gains, dtype=float), (psd_turb.shape[0],))
-    e2 = np.abs(rejection(f_hz[:, None] / float(rate_hz), g[None, :], delay_frames, leak)) ** 2
+    e2 = np.abs(rejection(f_hz[:, None], g[None, :], delay_frames, leak, rate_hz)) ** 2
     servo = np.einsum("mf,fm->m", psd_turb * _trapezoid_weights(f_hz)[None, :], e2)
     uniq, inv = np.unique(g, return_inverse=True)
     ng = np.array([noise_gain(float(v), delay_frames, leak) for v in uniq])[inv]
@@ -314,19 +205,6 @@ def _tapered_periodogram(pol_m: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.
         w[-1] = 1.0
     p *= w[None, :] / (t * np.sum(han * han))
     return p, np.fft.rfftfreq(t), slope
-
-
-def rejection2(f_over_rate: np.ndarray, gain: Any, delay_frames: int, leak: float = 0.0) -> np.ndarray:
-    """``|E|^2`` in real arithmetic (broadcast like :func:`rejection`): with ``N = 1 - (1-leak)
-    z^-1`` and ``Z = z^-d``, ``|E|^2 = |N|^2 / (|N|^2 + 2 g Re(N conj Z) + g^2)``."""
-    w = 2 * np.pi * np.asarray(f_over_rate, dtype=float)
-    c = 1.0 - leak
-    n2 = 1.0 + c * c - 2.0 * c * np.cos(w)
-    d = int(delay_frames)
-    cross = np.cos(d * w) - c * np.cos((d - 1) * w)          # Re(N conj Z)
-    g = np.asarray(gain, dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return n2 / (n2 + 2.0 * g * cross + g * g)
 
 
 def _plateau_variance(p: np.ndarray, fr: np.ndarray, noise_band: float = 0.3) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Analytic propagation of WFS detector noise through the closed loop (issue 17, item 3).
+"""Analytic propagation of WFS detector noise through the closed loop.
 
 The noise-only residual of the loop on a static flat wavefront, per KL mode, from the
 calibrated sensor and the integrator - the theory the end-to-end loop is checked against
@@ -32,13 +32,14 @@ with the residual ``r_k = -a_{k-d}``:
     a_k = (1 - leak) a_{k-1} - g a_{k-d} + g n_k.
 
 The residual variance is ``sigma^2 sum_k h_k^2`` with ``h`` the impulse response of
-``g z^-d / (1 - (1-leak) z^-1 + g z^-d)`` (:func:`noise_gain`). Closed forms without leak
-(:func:`noise_gain_closed_form`):
+``g z^-d / (1 - (1-leak) z^-1 + g z^-d)`` (:func:`ristretto_grid.servo.noise_gain`). Without
+leak, from the variance of the AR(1) and AR(2) processes (the closed forms the tests check it
+against):
 
     d = 1:  g / (2 - g)                      (1 at g = 1: the residual is the last measurement)
     d = 2:  g (1 + g) / ((1 - g) (2 + g))    (0.389 at g = 0.4, 0.6 at g = 0.5)
 
-from the variance of the AR(1) and AR(2) processes. With optical-gain compensation the modal
+With optical-gain compensation the modal
 gain is ``g / og_i`` and the loop gain ``g`` (on a flat wavefront og = 1); in turbulence the
 noise is amplified by ``1 / og_i^2`` at fixed loop gain (:func:`noise_residual_per_mode`'s
 ``compensation``).
@@ -50,33 +51,12 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from ..config import as_structured
+from ..servo import noise_gain
+from ..wfs.detector import Detector
+
 
 # ------------------------------------------------------------------------------ loop transfer
-def noise_gain_closed_form(gain: float, delay_frames: int) -> float:
-    """``sum h_k^2`` of the closed-loop noise transfer of the integrator (no leak), d = 1 or 2.
-
-    Raises ValueError for other delays or for an unstable loop (``g`` outside (0, 2) for
-    d = 1, outside (0, 1) for d = 2).
-    """
-    g, d = float(gain), int(delay_frames)
-    if d == 1:
-        if not 0 < g < 2:
-            raise ValueError(f"gain {g} with delay 1 is unstable (stable for 0 < g < 2)")
-        return g / (2.0 - g)
-    if d == 2:
-        if not 0 < g < 1:
-            raise ValueError(f"gain {g} with delay 2 is unstable (stable for 0 < g < 1)")
-        return g * (1.0 + g) / ((1.0 - g) * (2.0 + g))
-    raise ValueError(f"closed form only for delay 1 or 2, got {d}")
-
-
-def noise_gain(gain: float, delay_frames: int, leak: float = 0.0, n_terms: int = 20000) -> float:
-    """``sum h_k^2`` of the loop's noise transfer by direct recursion (any delay, leak); inf if unstable."""
-    from ..fourier.terms import Controller
-
-    return Controller(1.0, int(delay_frames), float(gain), float(leak)).noise_gain
-
-
 def noise_gain_with_offload(gain: float, delay_frames: int, rate_hz: float, offload_every: int,
                             offload_gain: float, rise_time_s: float, leak: float = 0.0,
                             n_frames: int = 4000) -> float:
@@ -196,9 +176,6 @@ def instrument_noise_residual(inst: Any, cfg: Any) -> dict:
     compensation (1 on a flat wavefront) and aliasing of the other modes into a sensor's
     reconstruction (``R_b`` fitted on its 100 modes only: measured negligible).
     """
-    from ..config import as_structured
-    from ..wfs.detector import Detector
-
     c = as_structured(cfg)
     x = c.xao
     dt = 1.0 / float(x.rate_hz)
@@ -272,8 +249,6 @@ def instrument_nonlinear_bias(inst: Any, cfg: Any, var_m2: np.ndarray, n_samples
                               seed: int = 0) -> np.ndarray:
     """:func:`nonlinear_bias_m` of the sensor that controls each mode (R-WFS, B-WFS after the
     hand-over) for the residual variances ``var_m2`` (n_modes,) [m]."""
-    from ..config import as_structured
-
     x = as_structured(cfg).xao
     bias = nonlinear_bias_m(inst.rwfs.sensor, inst.rwfs.reconstructor, inst.modes, var_m2, n_samples, np.random.default_rng(seed))
     if bool(x.bwfs.enabled) and inst.bwfs is not None:
@@ -311,8 +286,6 @@ def photons_for_low_order_rms(inst: Any, cfg: Any, target_rms_m: float = 10e-9, 
     ``gain`` / ``delay_frames`` (default: the config's loop; F and read noise default to the
     config's detector). The low-order variance is ``P / N + Q / N^2`` (photon + excess noise,
     read noise), solved exactly for ``N``."""
-    from ..config import as_structured
-
     x = as_structured(cfg).xao
     wfs, R, dc = (inst.rwfs.sensor, inst.rwfs.reconstructor, x.rwfs.detector) if sensor == "rwfs" else (inst.bwfs.sensor, inst.bwfs.reconstructor, x.bwfs.detector)
     F = float(dc.excess_noise_factor if excess_noise_factor is None else excess_noise_factor)

@@ -1,4 +1,4 @@
-"""Predictive modal control: a per-mode linear predictor of the pseudo-open-loop signal (issue 12).
+"""Predictive modal control: a per-mode linear predictor of the pseudo-open-loop signal.
 
 Estimator
 ---------
@@ -71,9 +71,9 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from ..servo import max_stable_gain, rejection2
 from .controllers import Controller
-from .modal_gains import (GainOptimizer, _plateau_variance, _tapered_periodogram, apply_optimized_gains,
-                          max_stable_gain, rejection2)
+from .modal_gains import GainOptimizer, _plateau_variance, _tapered_periodogram, apply_optimized_gains
 from .telemetry import PolTelemetry
 
 

@@ -1,4 +1,4 @@
-"""Control laws of the Fourier model (issue 12): optimized modal gains and an ideal-predictor bound.
+"""Control laws of the Fourier model: optimized modal gains and an ideal-predictor bound.
 
 Selected by the same keys as the end-to-end loop: ``xao.gain_mode = fixed | optimized`` and
 ``xao.controller = integrator | predictive`` (:mod:`ristretto_grid.control.laws`).
@@ -14,8 +14,7 @@ PSD of the Fourier mode ``k`` is a sum of lines at ``f = k . v_l`` with powers `
 the temporal integral is closed-form); ``N(k)`` is the per-frame noise PSD before the noise gain
 (``terms.noise_psd`` at unit noise gain). The minimum is taken over a geometric grid of
 ``N_GRID`` gains up to the e2e bound ``g_max(d) / xao.gain_margin``
-(:func:`ristretto_grid.control.modal_gains.gain_grid`), exactly the bound of the end-to-end
-optimiser. Aliasing and differential refraction are then computed with the gain chosen at each
+(:func:`ristretto_grid.servo.gain_grid`), exactly the bound of the end-to-end optimiser. Aliasing and differential refraction are then computed with the gain chosen at each
 ``k`` (they are not part of the optimisation, as in the e2e optimiser, which sees aliasing as
 signal). This is the Fourier-domain counterpart of Gendron & Lena (1994) per Fourier mode.
 
@@ -23,11 +22,7 @@ Ideal-predictor bound (``controller=predictive``)
 -------------------------------------------------
 A perfect ``d``-frame predictor removes the loop delay: the command acting in frame k is what a
 *delay-free* integrator would command from the measurements up to frame k,
-``a_k = (1 - leak) a_{k-1} + g (phi_k + n_k - a_k)``, i.e.
-
-    E_0(z) = (1 - (1-leak) z^-1) / (1 + g - (1-leak) z^-1),   H_0 = 1 - E_0,
-    <|H_0|^2> = (g / (1 + g))^2 / (1 - ((1 - leak) / (1 + g))^2)
-
+``a_k = (1 - leak) a_{k-1} + g (phi_k + n_k - a_k)``: :class:`ristretto_grid.servo.DelayCompensated`
 (stable for every g > 0). Its gain is optimised per ``k`` as above (grid ``1e-3 .. 1e3``; the
 fixed ``xao.gain`` is irrelevant for an ideal predictor, so ``gain_mode`` is ignored). Without
 noise the servo-lag vanishes (``g -> inf``); with noise the bound keeps the lag/noise trade-off
@@ -37,65 +32,33 @@ first-order filter.
 
 Public API
 ----------
-``is_adaptive(c)``                      -> bool (anything but fixed integrator)
-``DelayCompensated(rate_hz, gain, leak)`` the delay-free loop (``terms.Controller``-like)
+``is_adaptive(xao)``                    -> bool (anything but fixed integrator)
 ``expand_groups(model, groups, w_open)`` -> the model's (domain, wfs, controller) groups split by gain
 ``mode_gains(model)``                   -> per-KL-mode gains of each WFS (for the record's ``mode`` dim)
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
-from typing import Any, Dict, List, Mapping, Tuple
+from typing import Any, Dict, List, Tuple
 
 import numpy as np
 
-from . import terms
+from ..config import XaoConfig
+from ..servo import DelayCompensated, Integrator, gain_grid
+from .psd import piston_filter
+from .terms import noise_psd
 
 N_GRID = 48
 PREDICTIVE_GRID = np.geomspace(1e-3, 1e3, 61)
 
 
-def _keys(c: Mapping[str, Any]) -> Tuple[str, str]:
-    x = c["xao"]
-    return str(x.get("gain_mode", "fixed")), str(x.get("controller", "integrator"))
+def _keys(xao: XaoConfig) -> Tuple[str, str]:
+    return str(xao.gain_mode), str(xao.controller)
 
 
-def is_adaptive(c: Mapping[str, Any]) -> bool:
-    """True unless the config is the fixed-gain integrator (today's model)."""
-    return _keys(c) != ("fixed", "integrator")
-
-
-@dataclass(frozen=True)
-class DelayCompensated:
-    """Delay-free integrator (the ideal-predictor bound), ``terms.Controller``'s interface."""
-
-    rate_hz: float
-    gain: float
-    leak: float = 0.0
-    delay_frames: int = 0
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
-
-    def rejection(self, f_hz: np.ndarray) -> np.ndarray:
-        zinv = np.exp(-2j * np.pi * self.period_s * np.asarray(f_hz, dtype=float))
-        num = 1.0 - (1.0 - self.leak) * zinv
-        return num / (num + self.gain)
-
-    def closed_loop(self, f_hz: np.ndarray) -> np.ndarray:
-        return 1.0 - self.rejection(f_hz)
-
-    @property
-    def is_stable(self) -> bool:
-        return self.gain > 0
-
-    @cached_property
-    def noise_gain(self) -> float:
-        g = self.gain
-        rho = (1.0 - self.leak) / (1.0 + g)
-        return float((g / (1.0 + g)) ** 2 / (1.0 - rho ** 2))
+def is_adaptive(xao: XaoConfig) -> bool:
+    """True unless the loop is the fixed-gain integrator."""
+    return _keys(xao) != ("fixed", "integrator")
 
 
 @dataclass(frozen=True)
@@ -104,28 +67,23 @@ class _UnitNoise:
 
 
 def _laws(model: Any, ctrl: Any, predictive: bool) -> List[Any]:
-    from ..control.modal_gains import gain_grid
-
-    x = model.c["xao"]
     if predictive:
         return [DelayCompensated(ctrl.rate_hz, float(g), ctrl.leak) for g in PREDICTIVE_GRID]
-    grid = gain_grid(int(ctrl.delay_frames), float(ctrl.leak), float(x.get("gain_margin", 2.0)), N_GRID)
-    return [terms.Controller(ctrl.rate_hz, int(ctrl.delay_frames), float(g), float(ctrl.leak)) for g in grid]
+    grid = gain_grid(int(ctrl.delay_frames), float(ctrl.leak), float(model.c.xao.gain_margin), N_GRID)
+    return [Integrator(ctrl.rate_hz, int(ctrl.delay_frames), float(g), float(ctrl.leak)) for g in grid]
 
 
 def optimal_law_index(model: Any, domain: np.ndarray, wfs: Any, laws: List[Any], w_open: np.ndarray) -> np.ndarray:
     """Index into ``laws`` of the law minimising servo + noise at each point of ``domain``
     (array over ``domain``'s True points, in their order)."""
-    from . import psd
-
     g = model.grid
     lay = model.layers
     kx, ky = g.kx[domain], g.ky[domain]
     w = w_open[domain]
     noise = np.zeros(kx.shape)
-    if bool(model.c["noise"]["enabled"]):
-        pf = psd.piston_filter(g.k, model.diameter_m)
-        noise = terms.noise_psd(g, domain, wfs, _UnitNoise(), piston=pf)[domain]
+    if bool(model.c.noise.enabled):
+        pf = piston_filter(g.k, model.diameter_m)
+        noise = noise_psd(g, domain, wfs, _UnitNoise(), piston=pf)[domain]
     f_l = [kx * ux + ky * uy for ux, uy in zip(lay.vx_mps, lay.vy_mps)]
     best = np.full(kx.shape, np.inf)
     idx = np.zeros(kx.shape, dtype=int)
@@ -147,7 +105,7 @@ def expand_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], w_open:
     sub-domains of one optimised law each (unchanged for the fixed integrator). Also stores
     ``model.control_map``: one ``(domain, gains over the domain)`` per group, for
     :func:`mode_gains` and the info."""
-    mode, ctl = _keys(model.c)
+    mode, ctl = _keys(model.c.xao)
     if (mode, ctl) == ("fixed", "integrator"):
         return groups
     out = []
@@ -167,7 +125,7 @@ def expand_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], w_open:
 
 def control_info(model: Any) -> Dict[str, Any]:
     """Scalars for the result's info: the keys and the median optimised gain per WFS."""
-    mode, ctl = _keys(model.c)
+    mode, ctl = _keys(model.c.xao)
     info: Dict[str, Any] = {"gain_mode": mode, "controller": ctl}
     maps = getattr(model, "control_map", None)
     if maps:
@@ -185,7 +143,7 @@ def mode_gains(model: Any) -> Dict[str, np.ndarray]:
     maps = getattr(model, "control_map", None)
     if not maps:
         return {}
-    n = int(model.c["fidelity"]["n_modes"])
+    n = int(model.c.fidelity.n_modes)
     j = np.arange(1, n + 1)
     r_lo = np.sqrt((j - 1) / np.pi) / model.diameter_m
     r_hi = np.sqrt(j / np.pi) / model.diameter_m

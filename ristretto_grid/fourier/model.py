@@ -32,7 +32,7 @@ Nyquist frequency.
 
 Public API
 ----------
-``FourierModel(config)``            the model of one run config (plain dict, DictConfig, RunConfig)
+``FourierModel(config)``            the model of one run config (RunConfig, DictConfig or plain dict)
 ``FourierModel.evaluate()``         -> :class:`FourierResult`
 ``simulate_fourier(config)``        -> record Dataset (the sweep's ``model=fourier`` run function)
 ``prepare_instrument(config)``      builds the PIAAN coupling once (the sweep's prepare hook)
@@ -51,14 +51,19 @@ import numpy as np
 import xarray as xr
 
 from .. import record
+from ..cache import cached_arrays
+from ..config import (ConfigError, PiaanConfig, RunConfig, WFSConfig, as_structured, instrument_id, run_id,
+                      to_plain, validate)
 from ..optics.pupil import VLT_DIAMETER_M, VLT_OBSTRUCTION_M, make_pupil
+from ..piaan import PiaanIFU
+from ..servo import Integrator
 from . import control as fcontrol
 from . import inputs, psd, terms
 from .coupling import CoherenceCoupling, from_piaan
 
 #: Order of the error terms in outputs.
 #: ``dar`` is the DAR error of a perfect temporal response, ``servo_dar`` the lag x DAR cross-term
-#: (signed: its WFE is ``sign(v) sqrt(|v|)``, negative where it lowers the variance; issue 17).
+#: (signed: its WFE is ``sign(v) sqrt(|v|)``, negative where it lowers the variance).
 #: Appended last so that the indices of the older terms are unchanged.
 TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism", "servo_dar")
 #: Terms whose variance may be negative (reported signed).
@@ -95,8 +100,8 @@ class FourierModel:
 
     Parameters
     ----------
-    config : plain dict, DictConfig or RunConfig
-        The run config (validated).
+    config : RunConfig, DictConfig or plain dict
+        The run config (validated unless ``_validated``); kept as a :class:`RunConfig` in ``c``.
     coupling : CoherenceCoupling, optional
         Instrument coupling to use instead of the PIAAN built from ``config`` (tests).
     n_alias : int
@@ -106,66 +111,59 @@ class FourierModel:
 
     def __init__(self, config: Any, *, coupling: Optional[CoherenceCoupling] = None, n_alias: int = 2,
                  _validated: bool = False):
-        from ..config import to_plain, validate
-
-        plain = to_plain(config)
+        c = as_structured(config)
         if not _validated:
-            validate(plain)
-        self.c = _plain_full(plain)
-        c = self.c
+            validate(c)
+        self.c: RunConfig = c
         self.diameter_m = VLT_DIAMETER_M
-        self.n_px = int(c["fidelity"]["pupil_px"])
+        self.n_px = int(c.fidelity.pupil_px)
         self.grid = psd.FrequencyGrid.for_pupil(self.diameter_m, self.n_px)
-        self.wavelengths_m = np.asarray(c["piaan"]["wavelengths_m"], dtype=float)
+        self.wavelengths_m = np.asarray(c.piaan.wavelengths_m, dtype=float)
         self.n_alias = int(n_alias)
         self.layers = inputs.layers_from_config(c)
-        self.turbulence = bool(c["atmosphere"]["enabled"])
-        x = c["xao"]
-        self.ctrl_r = terms.Controller(float(x["rate_hz"]), int(x["delay_frames"]), float(x["gain"]),
-                                       float(x["leak"]))
-        self.bwfs_on = bool(x["bwfs"]["enabled"])
-        self.ctrl_b = terms.Controller(float(x["rate_hz"]), int(x["delay_frames"]), float(x["bwfs"]["gain"]),
-                                       float(x["leak"]))
+        self.turbulence = bool(c.atmosphere.enabled)
+        x = c.xao
+        self.ctrl_r = Integrator(float(x.rate_hz), int(x.delay_frames), float(x.gain), float(x.leak))
+        self.bwfs_on = bool(x.bwfs.enabled)
+        self.ctrl_b = Integrator(float(x.rate_hz), int(x.delay_frames), float(x.bwfs.gain), float(x.leak))
         self._coupling = coupling
         self.pupil_area_m2 = 0.25 * np.pi * (VLT_DIAMETER_M ** 2 - VLT_OBSTRUCTION_M ** 2)
-        self.wfs_r = self._wfs_model(x["rwfs"])
-        self.wfs_b = self._wfs_model(x["bwfs"]) if self.bwfs_on else None
+        self.wfs_r = self._wfs_model(x.rwfs)
+        self.wfs_b = self._wfs_model(x.bwfs) if self.bwfs_on else None
 
     # ------------------------------------------------------------------ construction helpers
-    def _wfs_model(self, w: Mapping[str, Any]) -> terms.WfsModel:
-        c = self.c
-        det = w["detector"]
-        rate = float(c["xao"]["rate_hz"])
-        n_ph = float(det["flux_photons_per_ms"]) * 1e3 * float(det["duty_cycle"]) / rate
-        kind = str(w["type"])
+    def _wfs_model(self, w: WFSConfig) -> terms.WfsModel:
+        det = w.detector
+        rate = float(self.c.xao.rate_hz)
+        n_ph = float(det.flux_photons_per_ms) * 1e3 * float(det.duty_cycle) / rate
+        kind = str(w.type)
         zs2 = 0.0
         if kind == "zernike":
-            zs2 = _zernike_s2(self.n_px, float(w["phase_shift_rad"]), float(w["dot_diameter_lod"]))
-        return terms.WfsModel(kind=kind, wavelength_m=float(w["wavelength_m"]),
-                              n_subap=int(c["fidelity"]["n_subap"]), diameter_m=self.diameter_m,
+            zs2 = _zernike_s2(self.n_px, float(w.phase_shift_rad), float(w.dot_diameter_lod))
+        return terms.WfsModel(kind=kind, wavelength_m=float(w.wavelength_m),
+                              n_subap=int(self.c.fidelity.n_subap), diameter_m=self.diameter_m,
                               pupil_area_m2=self.pupil_area_m2, photons_per_frame=n_ph,
-                              excess_noise_factor=float(det["excess_noise_factor"]),
-                              read_noise_e=float(det["read_noise_e"]),
-                              sides=int(w["sides"]), modulation_lod=float(w["modulation_lod"]),
-                              zernike_sensitivity2=zs2, dot_diameter_lod=float(w["dot_diameter_lod"]))
+                              excess_noise_factor=float(det.excess_noise_factor),
+                              read_noise_e=float(det.read_noise_e),
+                              sides=int(w.sides), modulation_lod=float(w.modulation_lod),
+                              zernike_sensitivity2=zs2, dot_diameter_lod=float(w.dot_diameter_lod))
 
     @property
     def coupling(self) -> Optional[CoherenceCoupling]:
-        if self._coupling is None and self.c["piaan"]["enabled"]:
+        if self._coupling is None and self.c.piaan.enabled:
             self._coupling = instrument_coupling(self.c)
         return self._coupling
 
     def domains(self) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(controlled, bwfs, rwfs)`` boolean masks on the grid."""
-        c = self.c
-        f = c["fidelity"]
-        controlled = terms.controlled_domain(self.grid, self.diameter_m, int(f["hodm_actuators"]),
-                                             int(f["n_modes"]), [int(f["n_subap"])], self.pupil_area_m2)
+        f = self.c.fidelity
+        controlled = terms.controlled_domain(self.grid, self.diameter_m, int(f.hodm_actuators),
+                                             int(f.n_modes), [int(f.n_subap)], self.pupil_area_m2)
         bd = np.zeros_like(controlled)
         if self.bwfs_on:
-            b = c["xao"]["bwfs"]
-            k_lo = terms.mode_radius(int(b["first_mode"]) - 1, self.diameter_m, self.pupil_area_m2)
-            k_hi = terms.mode_radius(int(b["last_mode"]), self.diameter_m, self.pupil_area_m2)
+            b = self.c.xao.bwfs
+            k_lo = terms.mode_radius(int(b.first_mode) - 1, self.diameter_m, self.pupil_area_m2)
+            k_hi = terms.mode_radius(int(b.last_mode), self.diameter_m, self.pupil_area_m2)
             bd = controlled & (self.grid.k >= k_lo) & (self.grid.k < k_hi)
         return controlled, bd, controlled & ~bd
 
@@ -183,7 +181,7 @@ class FourierModel:
 
     # ------------------------------------------------------------------ evaluation
     def stable(self) -> Tuple[bool, str]:
-        if fcontrol.is_adaptive(self.c):      # bounded optimized gains / delay-free bound: stable
+        if fcontrol.is_adaptive(self.c.xao):      # bounded optimized gains / delay-free bound: stable
             return True, ""
         bad = []
         for name, ctl, on in (("xao", self.ctrl_r, True), ("xao.bwfs", self.ctrl_b, self.bwfs_on)):
@@ -200,14 +198,15 @@ class FourierModel:
         w_open = self.open_loop_psd()
         pf = psd.piston_filter(g.k, self.diameter_m)
         controlled, bd, rd = self.domains()
-        noise_on = bool(c["noise"]["enabled"])
-        noise_of = {id(self.wfs_r): noise_on and bool(c["noise"].get("rwfs", True)),
-                    id(self.wfs_b): noise_on and bool(c["noise"].get("bwfs", True))}
-        chromatic = bool(c["atmosphere"].get("index_chromatism", True))
+        atm = c.atmosphere
+        noise_on = bool(c.noise.enabled)
+        noise_of = {id(self.wfs_r): noise_on and bool(c.noise.rwfs),
+                    id(self.wfs_b): noise_on and bool(c.noise.bwfs)}
+        chromatic = bool(atm.index_chromatism)
         groups = [(rd, self.wfs_r, self.ctrl_r)]
         if self.bwfs_on and np.any(bd):
             groups.append((bd, self.wfs_b, self.ctrl_b))
-        groups = fcontrol.expand_groups(self, groups, w_open)   # optimized gains / predictor (issue 12)
+        groups = fcontrol.expand_groups(self, groups, w_open)   # optimized gains / predictor
         shape = (nw,) + g.k.shape
         out = {name: np.zeros(shape) for name in TERMS}
         out["fitting"][:] = terms.fitting_psd(w_open, controlled)
@@ -215,25 +214,25 @@ class FourierModel:
             # the uncorrected turbulence is seen with the air index of each science wavelength:
             # (n(lambda) - 1) / (n(lambda_rwfs) - 1) times the OPD the R-WFS row sees (the e2e's
             # atmosphere.index_chromatism scales every row's OPD so, the uncontrolled part included)
-            n_r = inputs.refractivity(self.wfs_r.wavelength_m, c)
+            n_r = inputs.refractivity(self.wfs_r.wavelength_m, atm)
             for i, lam in enumerate(self.wavelengths_m):
-                out["fitting"][i] *= (inputs.refractivity(lam, c) / n_r) ** 2
+                out["fitting"][i] *= (inputs.refractivity(lam, atm) / n_r) ** 2
         for dom, wfs, ctl in groups:
             if self.turbulence:
                 out["aliasing"][:] += terms.aliasing_psd(g, dom, wfs, ctl, lay.weights, lay.vx_mps, lay.vy_mps,
                                                          self._w_of_k, self.n_alias)
                 servo = terms.servo_psd(g, w_open, dom, ctl, lay.weights, lay.vx_mps, lay.vy_mps)
                 out["servo_lag"][:] += servo
-                n_wfs = inputs.refractivity(wfs.wavelength_m, c)
+                n_wfs = inputs.refractivity(wfs.wavelength_m, atm)
                 for i, lam in enumerate(self.wavelengths_m):
-                    shifts = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, c)
+                    shifts = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, atm)
                     if np.any(shifts):
                         both = terms.servo_dar_psd(g, w_open, dom, ctl, lay.weights, lay.vx_mps, lay.vy_mps, shifts)
                         dar = terms.dar_psd(g, w_open, dom, lay.weights, shifts)
                         out["dar"][i] += dar
                         out["servo_dar"][i] += both - servo - dar
                     if chromatic:
-                        out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, c))
+                        out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, atm))
             if noise_of.get(id(wfs), noise_on):
                 out["noise"][:] += terms.noise_psd(g, dom, wfs, ctl, piston=pf)
         return out
@@ -282,7 +281,7 @@ class FourierModel:
             axis = (np.arange(2 * half) - half) * 0.5
         to_nm = lambda v: 1e9 * np.sqrt(np.maximum(v, 0.0))  # noqa: E731
         signed_nm = lambda v: 1e9 * np.sign(v) * np.sqrt(np.abs(v))  # noqa: E731
-        ilam0 = int(np.argmin(np.abs(lam - float(self.c["piaan"]["lambda0_m"]))))
+        ilam0 = int(np.argmin(np.abs(lam - float(self.c.piaan.lambda0_m))))
         info = {
             "r0_500_m": self.layers.r0_500_m, "v_eff_mps": self.layers.v_eff_mps,
             "tau0_s": 0.314 * self.layers.r0_500_m / max(self.layers.v_eff_mps, 1e-12),
@@ -295,7 +294,7 @@ class FourierModel:
             "coupling_model": cpl.description if cpl is not None else "none (piaan.enabled=false)",
             "eval_s": time.perf_counter() - t0,
         }
-        if fcontrol.is_adaptive(self.c):
+        if fcontrol.is_adaptive(self.c.xao):
             info.update(fcontrol.control_info(self))
         return FourierResult(
             wavelengths_m=lam, terms_psd=tps, tail_variance_m2=float(tail),
@@ -307,40 +306,21 @@ class FourierModel:
 
 
 # ---------------------------------------------------------------------- instrument part
-def _plain_full(c: Mapping[str, Any]) -> dict:
-    """A plain config with every schema default filled in (partial dicts are accepted)."""
-    import dataclasses
-
-    from omegaconf import OmegaConf
-
-    from ..config import RunConfig
-
-    if all(f.name in c for f in dataclasses.fields(RunConfig)):
-        return dict(c)          # already complete (a composed, resolved config)
-
-    base = OmegaConf.structured(RunConfig)
-    merged = OmegaConf.merge(base, {k: v for k, v in c.items() if v is not None or k in ("duration_s", "store")})
-    return OmegaConf.to_container(merged, resolve=True)
-
-
 @lru_cache(maxsize=8)
 def _zernike_s2(n_px: int, phase_shift_rad: float, dot_diameter_lod: float) -> float:
     p = np.asarray(make_pupil(n_px).transmission).reshape(n_px, n_px)
     return terms.zernike_sensitivity2(p, phase_shift_rad, dot_diameter_lod)
 
 
-def _coupling_key(c: Mapping[str, Any]) -> str:
-    return json.dumps({"pupil_px": int(c["fidelity"]["pupil_px"]), "piaan": c["piaan"]},
+def _coupling_key(c: RunConfig) -> str:
+    return json.dumps({"pupil_px": int(c.fidelity.pupil_px), "piaan": to_plain(c.piaan)},
                       sort_keys=True, default=float)
 
 
 def instrument_coupling(config: Any) -> CoherenceCoupling:
     """The coherence coupling of the PIAAN of ``config`` (built once per process and design,
     kept on disk by :func:`ristretto_grid.cache.cached_arrays`)."""
-    from ..config import to_plain
-
-    c = config if isinstance(config, dict) else to_plain(config)
-    return _coupling_cached(_coupling_key(_plain_full(c)))
+    return _coupling_cached(_coupling_key(as_structured(config)))
 
 
 #: Bump when the coupling construction changes (invalidates the disk cache).
@@ -350,15 +330,9 @@ _COUPLING_VERSION = 1
 @lru_cache(maxsize=4)
 def _coupling_cached(key: str) -> CoherenceCoupling:
     """PIAAN coherence coupling, from the on-disk cache (``ristretto_grid.cache``) or built."""
-    from ..cache import cached_arrays
-
     k = json.loads(key)
 
     def build() -> Dict[str, np.ndarray]:
-        from ..piaan import PiaanIFU
-
-        from ..config import PiaanConfig
-
         ifu = PiaanIFU.from_config(PiaanConfig(**k["piaan"]), make_pupil(int(k["pupil_px"])))
         cc = from_piaan(ifu)
         return {"star_corr": cc.star_corr, "planet_corr": cc.planet_corr, "pupil_corr": cc.pupil_corr,
@@ -385,23 +359,21 @@ def simulate_fourier(config: Any, *, progress: Any = None) -> xr.Dataset:
     model ``status='failed'`` (configuration errors still raise). Extra variable:
     ``wfe_term_nm`` (term, wavelength). ``progress`` is accepted and ignored.
     """
-    from ..config import ConfigError, instrument_id, run_id, to_plain, validate
-
-    plain = to_plain(config)
-    validate(plain)
-    plain = _plain_full(plain)
-    wl = list(plain["piaan"]["wavelengths_m"])
+    c = as_structured(config)
+    validate(c)
+    plain = to_plain(c)                       # the identities hash the plain form
+    wl = list(c.piaan.wavelengths_m)
     attrs = {"run_id": run_id(plain), "instrument_id": instrument_id(plain), "model": "fourier",
-             "seed": int(plain.get("seed", 0) or 0), "host": socket.gethostname(), "pid": os.getpid()}
+             "seed": int(c.seed), "host": socket.gethostname(), "pid": os.getpid()}
     t_start = time.time()
     tc = time.perf_counter()
     try:
-        model = FourierModel(plain, _validated=True)
+        model = FourierModel(c, _validated=True)
         ok, why = model.stable()
         if not ok:
             return record.failed_record(record.STATUS_DIVERGED, why, wl, attrs={**attrs, "start_time": t_start})
         cal = 0.0
-        if model.c["piaan"]["enabled"]:
+        if c.piaan.enabled:
             t1 = time.perf_counter()
             model.coupling
             cal = time.perf_counter() - t1

@@ -8,16 +8,12 @@ Shack-Hartmann gradient), and layers add in power (independent layers), not in a
 
 Controller (SPEC section 4)
 ---------------------------
-Integrator with leak on a measurement delayed by ``d`` frames (the measurement of frame k
-acts from frame k+d), ``z = exp(2 pi i f T)``, ``T = 1/rate``:
-
-    C(z) = g / (1 - (1 - leak) z^-1),   E(f) = 1 / (1 + C z^-d)   (rejection),
-    H(f) = 1 - E(f) = C z^-d / (1 + C z^-d)                     (closed loop / noise),
-
-noise gain ``<|H|^2>`` over ``|f T| < 1/2`` (= sum of the squared impulse response). With
-``g = 1, d = 1, leak = 0`` the loop is a pure one-frame delay (``c_k = phi_{k-1}``). The
-e2e simulation samples the turbulence once per frame, so no frame-integration sinc is
-applied. Each layer's temporal frequency is ``f = k . v`` (frozen flow).
+The loop's temporal response is :class:`ristretto_grid.servo.Integrator` (integrator with leak
+on a measurement delayed by ``d`` frames): rejection ``E(f)``, closed loop ``H = 1 - E`` and
+the noise gain ``<|H|^2>``. With ``g = 1, d = 1, leak = 0`` the loop is a pure one-frame
+delay (``c_k = phi_{k-1}``). The e2e simulation samples the turbulence once per frame, so no
+frame-integration sinc is applied. Each layer's temporal frequency is ``f = k . v`` (frozen
+flow).
 
 WFS sensing (SPEC section 3)
 ----------------------------
@@ -88,8 +84,8 @@ WFS beam (SPEC section 1), so its residual is ``phi - H e^{2 pi i k.Delta} phi``
 computed as the difference ``W_servo+dar - W_servo - W_dar`` so that the total is unchanged.
 
 The cross-term is negative where the lag and the footprint shift partly compensate (the
-science beam's footprint leads the WFS beam's along the wind): before issue 17 the model
-reported only ``W_servo+dar - W_servo`` (clipped at zero in the WFE), which hid the DAR error.
+science beam's footprint leads the WFS beam's along the wind). Reporting only
+``W_servo+dar - W_servo`` (clipped at zero in the WFE) would hide the DAR error.
 
 Chromatism: the turbulence OPD scales as ``n - 1``; a correction measured at ``lambda_w``
 leaves ``((n_s - n_w) / (n_w - 1))^2 W(k)`` at ``lambda_s`` in the corrected domain.
@@ -99,72 +95,12 @@ Fitting: ``W(k)`` outside the controlled domain.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Optional, Sequence
 
 import numpy as np
-from scipy import signal
 
+from ..servo import Integrator
 from .psd import FrequencyGrid
-
-
-# ------------------------------------------------------------------------------ controller
-@dataclass(frozen=True)
-class Controller:
-    """Integrator with leak and a pure delay of ``delay_frames`` frames at ``rate_hz``."""
-
-    rate_hz: float
-    delay_frames: int
-    gain: float
-    leak: float = 0.0
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.rate_hz
-
-    def rejection(self, f_hz: np.ndarray) -> np.ndarray:
-        """Rejection transfer ``E(f) = 1 / (1 + C z^-d)`` (residual / disturbance)."""
-        ph = (-2 * np.pi * self.period_s) * np.asarray(f_hz, dtype=float)
-        zinv = np.cos(ph) + 1j * np.sin(ph)
-        num = 1.0 - (1.0 - self.leak) * zinv
-        zd = zinv
-        for _ in range(int(self.delay_frames) - 1):
-            zd = zd * zinv
-        den = num + self.gain * zd
-        # den = 0 only on the unit circle of an unstable loop; f = 0 without leak gives E = 0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return num / den
-
-    def closed_loop(self, f_hz: np.ndarray) -> np.ndarray:
-        """``H(f) = 1 - E(f)``: the correction's response to a disturbance or a measurement error."""
-        return 1.0 - self.rejection(f_hz)
-
-    @cached_property
-    def is_stable(self) -> bool:
-        """All poles of the closed loop inside the unit circle."""
-        d = int(self.delay_frames)
-        poly = np.zeros(d + 1)
-        poly[0] = 1.0
-        poly[1] -= (1.0 - self.leak)
-        poly[d] += self.gain
-        return bool(np.all(np.abs(np.roots(poly)) < 1.0 - 1e-9))
-
-    @cached_property
-    def noise_gain(self) -> float:
-        """``sum h_k^2`` of the impulse response of ``H`` (= ``<|H|^2>`` over the band)."""
-        if not self.is_stable:
-            return float("inf")
-        d = int(self.delay_frames)
-        b = np.zeros(d + 1)
-        b[d] = self.gain
-        a = np.zeros(d + 1)
-        a[0] = 1.0
-        a[1] -= (1.0 - self.leak)
-        a[d] += self.gain
-        imp = np.zeros(20000)
-        imp[0] = 1.0
-        h = signal.lfilter(b, a, imp)
-        return float(np.sum(h * h))
 
 
 # ------------------------------------------------------------------------------ WFS models
@@ -283,7 +219,7 @@ def mode_radius(n_modes: float, diameter_m: float, pupil_area_m2: Optional[float
 
     A pupil of area ``A`` has ``A`` degrees of freedom per unit area of the frequency plane
     (cycles/m)^2 (Landau-Pollak), so ``pi k^2 A = n``: ``k = sqrt(n / (pi A))``. ``None`` takes
-    ``A = D^2`` (the full D x D square: ``sqrt(n/pi)/D``, the form before issue 17). For the
+    ``A = D^2`` (the full D x D square: ``sqrt(n/pi)/D``). For the
     VLT pupil ``A = 0.77 D^2``: the KL modes of the quick instrument hold 20.9 degrees of freedom
     within 3 cycles per pupil (``noise_theory.low_order_weights``), against 21.8 from ``A`` and
     28.3 from ``D^2`` (``tests/test_fourier_modal.py``).
@@ -298,7 +234,7 @@ def fitting_psd(w_open: np.ndarray, controlled: np.ndarray) -> np.ndarray:
     return np.where(controlled, 0.0, w_open)
 
 
-def servo_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, ctrl: Controller,
+def servo_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, ctrl: Integrator,
               weights: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
     """``sum_l w_l |E(k.v_l)|^2 W(k)`` in ``domain``."""
     kx, ky = grid.kx[domain], grid.ky[domain]
@@ -310,7 +246,7 @@ def servo_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, ctrl:
     return out
 
 
-def servo_dar_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, ctrl: Controller,
+def servo_dar_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, ctrl: Integrator,
                   weights: np.ndarray, vx: np.ndarray, vy: np.ndarray,
                   shifts_m: np.ndarray) -> np.ndarray:
     """``sum_l w_l |1 - H(k.v_l) exp(2 pi i k.Delta_l)|^2 W(k)`` in ``domain``.
@@ -342,7 +278,7 @@ def dar_psd(grid: FrequencyGrid, w_open: np.ndarray, domain: np.ndarray, weights
     return out
 
 
-def noise_psd(grid: FrequencyGrid, domain: np.ndarray, wfs: WfsModel, ctrl: Controller,
+def noise_psd(grid: FrequencyGrid, domain: np.ndarray, wfs: WfsModel, ctrl: Integrator,
               piston: Optional[np.ndarray] = None) -> np.ndarray:
     """Measurement-noise OPD PSD in ``domain`` (module docstring), with the loop's noise gain."""
     kx, ky = grid.kx[domain], grid.ky[domain]
@@ -357,7 +293,7 @@ def noise_psd(grid: FrequencyGrid, domain: np.ndarray, wfs: WfsModel, ctrl: Cont
     return out
 
 
-def aliasing_psd(grid: FrequencyGrid, domain: np.ndarray, wfs: WfsModel, ctrl: Controller,
+def aliasing_psd(grid: FrequencyGrid, domain: np.ndarray, wfs: WfsModel, ctrl: Integrator,
                  weights: np.ndarray, vx: np.ndarray, vy: np.ndarray, w_of_k,
                  n_alias: int = 2) -> np.ndarray:
     """Aliasing OPD PSD in ``domain`` (module docstring): shifts ``|m|, |n| <= n_alias``.

@@ -13,127 +13,42 @@ The models live in their own modules, with their equations:
 Dead HODM actuators are not a disturbance object: the HODM holds them at ``dm.dead_value_m``
 (``optics/dm.py``), so their OPD is in the DM's.
 
-Common machinery: :class:`ModalSeries`, an OPD ``sum_i a_i(t) B_i`` from a basis ``B``
-(k, n_px**2) and coefficient samples ``a`` (n_t, k) on a uniform time grid of step ``dt_s``
-starting at t = 0; between samples the coefficients are interpolated linearly (exact at the
-samples, i.e. at the loop's frame times when ``dt_s`` is the frame). Asking past the generated
-span (``duration_s`` + a few frames) raises :class:`ValueError` rather than inventing values.
+Common machinery (``optics/modal_series.py``, re-exported here): :class:`Disturbance` and
+:class:`ModalSeries`, an OPD ``sum_i a_i(t) B_i`` from a basis and coefficient samples on a
+uniform time grid.
 
 Random streams: :func:`build_disturbances` draws exactly 2 child seeds from ``rng`` (one per
 disturbance type, whether enabled or not), so the LWE realisation does not depend on whether
-vibrations are on. Give it a generator dedicated to disturbances (for instance
-``np.random.default_rng([cfg.seed, 5])``) so the turbulence and noise streams are unchanged.
+vibrations are on. Give it a generator dedicated to disturbances (the loop uses
+``SeedSequence(cfg.seed, spawn_key=(7921,))``) so the turbulence and noise streams are unchanged.
 """
 from __future__ import annotations
 
-import math
-from typing import Any, List, Optional, Protocol, runtime_checkable
+from typing import Any, List
 
 import numpy as np
 
-#: Frames generated past ``duration_s`` (the loop may ask a little past the end).
-MARGIN_FRAMES = 8
+from ..config import LweConfig, VibrationConfig
+from .lwe import LowWindEffect
+from .modal_series import MARGIN_FRAMES, Disturbance, ModalSeries, n_samples  # noqa: F401  (the interface)
+from .vibration import Vibration
 
 
-@runtime_checkable
-class Disturbance(Protocol):
-    """An achromatic OPD on the pupil as a function of time."""
+def build_disturbances(lwe: LweConfig, vibration: VibrationConfig, rate_hz: float, pupil: Any, hodm: Any,
+                       duration_s: float, rng: np.random.Generator) -> List[Disturbance]:
+    """The enabled disturbances of a run's ``lwe`` and ``vibration`` blocks, empty when none.
 
-    def opd_m(self, t_s: float) -> Optional[np.ndarray]:
-        """OPD [m] at time ``t_s`` [s], shape (n_px**2,), float32, pupil-grid pixel order; None: nothing.
-
-        The returned array may be an internal buffer reused by the next call: add it, do not keep it.
-        """
-        ...
-
-
-def n_samples(duration_s: float, dt_s: float) -> int:
-    """Samples of a series covering [0, duration_s] at step dt_s, plus MARGIN_FRAMES."""
-    if not duration_s > 0 or not dt_s > 0:
-        raise ValueError(f"duration_s={duration_s}, dt_s={dt_s}: both must be > 0 s")
-    return int(math.ceil(duration_s / dt_s - 1e-9)) + 1 + MARGIN_FRAMES
-
-
-class ModalSeries:
-    """OPD ``sum_i a_i(t) basis_i`` [m] (see the module docstring).
-
-    Parameters
-    ----------
-    basis : (k, n_px**2)
-        Dimensionless (or per-metre-of-coefficient) OPD shapes; stored float32.
-    coefficients_m : (n_t, k) or (k,)
-        Coefficient samples [m] at t = j dt_s (j = 0..n_t-1); a 1-D array is a static pattern.
-    dt_s : float
-        Sample step [s] (ignored for a static pattern).
-    name : str
-        What it is (for messages and the record).
+    ``rate_hz``: the loop's frame rate (series are generated over ``duration_s``, the run's
+    simulated time, at the frame step ``1 / rate_hz``); ``pupil``: the run's
+    :class:`~ristretto_grid.optics.pupil.Pupil`; ``hodm``: the instrument's HODM (the smooth LWE
+    mode is its least-squares fit); ``rng``: a generator dedicated to the disturbances (2 child
+    seeds drawn from it, see the module docstring).
     """
-
-    def __init__(self, basis: np.ndarray, coefficients_m: np.ndarray, dt_s: float = 0.0, name: str = ""):
-        B = np.ascontiguousarray(basis, dtype=np.float32)
-        a = np.asarray(coefficients_m, dtype=np.float64)
-        if B.ndim != 2:
-            raise ValueError(f"{name}: basis must be (k, n_px**2), got shape {B.shape}")
-        self.name = name
-        self.basis = B
-        self.static = a.ndim == 1
-        if a.shape[-1] != B.shape[0]:
-            raise ValueError(f"{name}: {a.shape[-1]} coefficients for {B.shape[0]} basis maps")
-        self.coefficients_m = a
-        self.dt_s = float(dt_s)
-        self._buf = np.empty(B.shape[1], dtype=np.float32)
-        self._a32 = np.empty(B.shape[0], dtype=np.float32)
-        if self.static:
-            self._static = (a.astype(np.float32) @ B).astype(np.float32)
-            self._static.setflags(write=False)
-        else:
-            if not self.dt_s > 0:
-                raise ValueError(f"{name}: dt_s must be > 0 s for a time series")
-            self.span_s = (a.shape[0] - 1) * self.dt_s
-
-    def coefficients_at(self, t_s: float) -> np.ndarray:
-        """Coefficients [m] at ``t_s`` [s] (linear interpolation between samples)."""
-        if self.static:
-            return self.coefficients_m
-        if t_s < 0 or t_s > self.span_s * (1 + 1e-12):
-            raise ValueError(f"{self.name}: t_s={t_s} s outside the generated span [0, {self.span_s:.6g}] s "
-                             "(build it with the run's duration)")
-        x = t_s / self.dt_s
-        j = int(math.floor(x + 1e-9))
-        f = x - j
-        a = self.coefficients_m
-        if f <= 1e-9 or j + 1 >= a.shape[0]:
-            return a[min(j, a.shape[0] - 1)]
-        return (1.0 - f) * a[j] + f * a[j + 1]
-
-    def opd_m(self, t_s: float) -> Optional[np.ndarray]:
-        if self.static:
-            return self._static
-        self._a32[:] = self.coefficients_at(t_s)
-        return np.matmul(self._a32, self.basis, out=self._buf)
-
-
-def build_disturbances(cfg: Any, pupil: Any, hodm: Any, duration_s: float,
-                       rng: np.random.Generator) -> List[Disturbance]:
-    """The enabled disturbances of a run config (``lwe``, ``vibration``), empty when none.
-
-    ``pupil``: the run's :class:`~ristretto_grid.optics.pupil.Pupil`; ``hodm``: the instrument's
-    HODM (the smooth LWE mode is its least-squares fit); ``duration_s``: the run's simulated time
-    (series are generated over it at the frame step 1 / ``xao.rate_hz``); ``rng``: a generator
-    dedicated to the disturbances (2 child seeds drawn from it, see the module docstring).
-    """
-    from ..config import to_plain
-    from .lwe import LowWindEffect
-    from .vibration import Vibration
-
-    c = to_plain(cfg)
     seeds = rng.integers(0, 2 ** 63 - 1, size=2)
-    dt_s = 1.0 / float(c["xao"]["rate_hz"])
+    dt_s = 1.0 / float(rate_hz)
     out: List[Disturbance] = []
-    lw = c.get("lwe")
-    if lw and lw.get("enabled"):
-        out.append(LowWindEffect.from_config(lw, pupil, hodm, duration_s, dt_s, np.random.default_rng(seeds[0])))
-    vb = c.get("vibration")
-    if vb and vb.get("enabled"):
-        out.append(Vibration.from_config(vb, pupil, duration_s, dt_s, np.random.default_rng(seeds[1])))
+    if lwe.enabled:
+        out.append(LowWindEffect.from_config(lwe, pupil, hodm, duration_s, dt_s, np.random.default_rng(seeds[0])))
+    if vibration.enabled:
+        out.append(Vibration(vibration, pupil, duration_s, dt_s, np.random.default_rng(seeds[1])))
     return out

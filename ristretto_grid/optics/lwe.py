@@ -65,7 +65,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import scipy.signal
 
-from .disturbances import ModalSeries, n_samples
+from ..config import LWE_MAX_MODES, LweConfig, LweModeConfig
+from .modal_series import ModalSeries, n_samples
 from .pupil import Pupil
 
 #: Petal terms, in the order of each quadrant's coefficients.
@@ -208,17 +209,17 @@ def gauss_markov_psd(f_hz: np.ndarray, rms_m: float, correlation_hz: float) -> n
 
 
 # --------------------------------------------------------------------------- the disturbance
-def mode_basis(mode: Dict[str, Any], pupil: Pupil, hodm: Any, cooling_width_m: float) -> np.ndarray:
-    """Basis maps (k, n_px**2) of one ``lwe.modes`` entry (plain dict)."""
-    kind = mode["kind"]
+def mode_basis(mode: LweModeConfig, pupil: Pupil, hodm: Any, cooling_width_m: float) -> np.ndarray:
+    """Basis maps (k, n_px**2) of one ``lwe.modes`` entry."""
+    kind = mode.kind
     if kind == "petal":
-        return petal_basis(pupil, mode["quadrants"], mode["terms"])
+        return petal_basis(pupil, mode.quadrants, mode.terms)
     if kind == "smooth":
         if hodm is None:
             raise ValueError("the smooth LWE mode needs the HODM (its least-squares fit)")
-        return smooth_basis(pupil, hodm, mode["quadrants"], mode["terms"])
+        return smooth_basis(pupil, hodm, mode.quadrants, mode.terms)
     if kind == "cooling":
-        return cooling_basis(pupil, mode["spiders"], cooling_width_m)
+        return cooling_basis(pupil, mode.spiders, cooling_width_m)
     raise ValueError(f"lwe mode kind {kind!r}: one of petal, smooth, cooling")
 
 
@@ -244,32 +245,29 @@ class LowWindEffect(ModalSeries):
         super().__init__(np.concatenate(bases, axis=0), coef, dt_s, name="lwe")
 
     @classmethod
-    def from_config(cls, lwe: Any, pupil: Pupil, hodm: Any, duration_s: float, dt_s: float,
+    def from_config(cls, lwe: LweConfig, pupil: Pupil, hodm: Any, duration_s: float, dt_s: float,
                     rng: np.random.Generator) -> "LowWindEffect":
-        """From the ``lwe`` block (plain dict or LweConfig); series over ``duration_s`` at step ``dt_s``.
+        """From the ``lwe`` block; series over ``duration_s`` at step ``dt_s``.
 
         Mode ``i`` draws from its own child generator (seed ``i`` of 3 drawn from ``rng``), so a mode's
         realisation does not depend on the others.
         """
-        from ..config import LWE_MAX_MODES, to_plain
-
-        c = to_plain(lwe) if not isinstance(lwe, dict) else lwe
-        modes = list(c["modes"])
+        modes = list(lwe.modes)
         if not 1 <= len(modes) <= LWE_MAX_MODES:
             raise ValueError(f"lwe.modes: 1 to {LWE_MAX_MODES} modes, got {len(modes)}")
         seeds = rng.integers(0, 2 ** 63 - 1, size=LWE_MAX_MODES)
         n = n_samples(duration_s, dt_s)
         bases, coefs = [], []
         for i, m in enumerate(modes):
-            B = mode_basis(m, pupil, hodm, float(c["cooling_width_m"]))
+            B = mode_basis(m, pupil, hodm, float(lwe.cooling_width_m))
             k = B.shape[0]
-            if m.get("static"):
-                w = np.ones(k) if m.get("weights") is None else np.asarray(m["weights"], dtype=np.float64)
+            if m.static:
+                w = np.ones(k) if m.weights is None else np.asarray(m.weights, dtype=np.float64)
                 if w.shape != (k,):
                     raise ValueError(f"lwe.modes[{i}]: {k} weights needed, got {w.size}")
-                coefs.append(float(m["amplitude_m"]) * w)
+                coefs.append(float(m.amplitude_m) * w)
             else:
-                coefs.append(gauss_markov(n, k, dt_s, float(m["amplitude_m"]), float(m["correlation_hz"]),
+                coefs.append(gauss_markov(n, k, dt_s, float(m.amplitude_m), float(m.correlation_hz),
                                           np.random.default_rng(seeds[i])))
             bases.append(B)
-        return cls(bases, coefs, dt_s, [m["kind"] for m in modes])
+        return cls(bases, coefs, dt_s, [m.kind for m in modes])

@@ -37,12 +37,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, List, Optional, Sequence
 
 import hcipy
 import numpy as np
 
-from .disturbances import ModalSeries, n_samples
+from ..config import VibrationConfig
+from .modal_series import ModalSeries, n_samples
 from .pupil import Pupil
 
 #: Largest synthesis grid (samples).
@@ -95,40 +96,31 @@ def load_psd_file(path: str) -> np.ndarray:
     return a
 
 
-def _plain(vib: Any) -> Dict[str, Any]:
-    if isinstance(vib, dict):
-        return vib
-    from ..config import to_plain
-    return to_plain(vib)
-
-
-def vibration_modes(vib: Any) -> List[int]:
+def vibration_modes(vib: VibrationConfig) -> List[int]:
     """Noll indices with a non-zero PSD, sorted."""
-    v = _plain(vib)
-    js = {int(j) for p in v.get("peaks") or [] for j in p["modes"]}
-    if v.get("psd_file"):
-        js |= {int(j) for j in v.get("psd_file_modes") or []}
+    js = {int(j) for p in vib.peaks for j in p.modes}
+    if vib.psd_file:
+        js |= {int(j) for j in vib.psd_file_modes}
     return sorted(js)
 
 
-def vibration_psd(vib: Any, f_hz: np.ndarray, mode: int = 2, table: Optional[np.ndarray] = None) -> np.ndarray:
+def vibration_psd(vib: VibrationConfig, f_hz: np.ndarray, mode: int = 2,
+                  table: Optional[np.ndarray] = None) -> np.ndarray:
     """Analytic one-sided PSD [m^2/Hz] of Noll mode ``mode``'s coefficient for a ``vibration`` block."""
-    v = _plain(vib)
     f = np.asarray(f_hz, dtype=np.float64)
     s = np.zeros_like(f)
-    for p in v.get("peaks") or []:
-        if int(mode) in [int(j) for j in p["modes"]]:
-            s = s + peak_psd(f, p["frequency_hz"], p["damping"], p["rms_m"])
-    if v.get("psd_file") and int(mode) in [int(j) for j in v.get("psd_file_modes") or []]:
-        t = load_psd_file(v["psd_file"]) if table is None else table
+    for p in vib.peaks:
+        if int(mode) in [int(j) for j in p.modes]:
+            s = s + peak_psd(f, p.frequency_hz, p.damping, p.rms_m)
+    if vib.psd_file and int(mode) in [int(j) for j in vib.psd_file_modes]:
+        t = load_psd_file(vib.psd_file) if table is None else table
         s = s + np.interp(f, t[:, 0], t[:, 1], left=0.0, right=0.0)
     return s
 
 
-def synthesis_length(vib: Any, n_frames: int, dt_s: float) -> int:
+def synthesis_length(vib: VibrationConfig, n_frames: int, dt_s: float) -> int:
     """``M`` of the module docstring."""
-    v = _plain(vib)
-    df_max = min([0.25 * float(p["damping"]) * float(p["frequency_hz"]) for p in v.get("peaks") or []] or [np.inf])
+    df_max = min([0.25 * float(p.damping) * float(p.frequency_hz) for p in vib.peaks] or [np.inf])
     m = max(int(n_frames), 16)
     if np.isfinite(df_max):
         m = max(m, int(math.ceil(1.0 / (df_max * dt_s))))
@@ -159,22 +151,18 @@ class Vibration(ModalSeries):
     Attributes: ``noll`` (mode indices), ``coefficients_m`` (n_t, n_modes) [m], ``psd(f, mode)``.
     """
 
-    def __init__(self, vib: Any, pupil: Pupil, duration_s: float, dt_s: float, rng: np.random.Generator):
-        self.config = _plain(vib)
-        self.noll = vibration_modes(self.config)
+    def __init__(self, vib: VibrationConfig, pupil: Pupil, duration_s: float, dt_s: float,
+                 rng: np.random.Generator):
+        self.config = vib
+        self.noll = vibration_modes(vib)
         if not self.noll:
             raise ValueError("vibration: no mode has a PSD (give peaks, or psd_file with psd_file_modes)")
-        self._table = load_psd_file(self.config["psd_file"]) if self.config.get("psd_file") else None
+        self._table = load_psd_file(vib.psd_file) if vib.psd_file else None
         n = n_samples(duration_s, dt_s)
         self.synthesis_samples = synthesis_length(self.config, n, dt_s)
         cols = [synthesize(lambda f, j=j: self.psd(f, j), self.synthesis_samples, dt_s, 1, rng)[:n, 0]
                 for j in self.noll]
         super().__init__(zernike_modes(pupil, self.noll), np.stack(cols, axis=1), dt_s, name="vibration")
-
-    @classmethod
-    def from_config(cls, vib: Any, pupil: Pupil, duration_s: float, dt_s: float,
-                    rng: np.random.Generator) -> "Vibration":
-        return cls(vib, pupil, duration_s, dt_s, rng)
 
     def psd(self, f_hz: np.ndarray, mode: int = 2) -> np.ndarray:
         """Analytic one-sided PSD [m^2/Hz] of Noll mode ``mode``'s coefficient."""

@@ -1,4 +1,4 @@
-"""Acceptance checks of issue 12's control laws, written against any *loop runner*.
+"""Acceptance checks of the control laws, written against any *loop runner* (a test helper).
 
 A runner is ``runner(overrides: dict) -> dict``: the overrides are dotted config keys (Hydra
 style, e.g. ``{"xao.controller": "predictive"}``) on top of the scenario the runner stands
@@ -8,20 +8,33 @@ for; the result has at least
 * ``wfe_nm``: residual wavefront error [nm RMS] averaged over the converged part of the run;
 * ``gains`` (n_modes,): the R-WFS per-mode gains at the end of the run (optimized runs).
 
-:func:`modal_runner` is such a runner on the modal bench (:mod:`.modal_sim`, no optics): the
-tests use it now. After the loop split (issue 11) the same checks run on the end-to-end loop
-with a runner that composes the config with the overrides, runs ``simulate`` and returns the
-record's ``status``, ``wfe_nm`` and the per-mode gains; the scenario dicts below
-(``FROZEN_FLOW``, ``STATIC_NOISY``, ``TURBULENT_NOISY``) are the e2e overrides to start from.
+:func:`modal_runner` is such a runner on the modal bench
+(:mod:`ristretto_grid.control.modal_sim`, no optics, ``tests/test_control_laws.py``);
+:func:`e2e_runner` runs the end-to-end loop (``tests/test_control_e2e.py``): it composes the
+config with the overrides, runs ``simulate`` and returns the record's ``status``, ``wfe_nm``
+and the per-mode gains. The scenario dicts below (``FROZEN_FLOW``, ``STATIC_NOISY``,
+``TURBULENT_NOISY``) are the overrides to start from; a key they do not set takes the schema's
+default (:func:`schema_default`).
 
-Checks (issue 12, item 4): each returns the numbers it compared and raises AssertionError with
-them when the check fails.
+Checks: each returns the numbers it compared and raises AssertionError with them when the
+check fails. The module lives next to the tests (pytest puts ``tests/`` on ``sys.path``): it
+runs whole simulations, so it is no part of the library.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, Dict, Mapping, Optional
 
 import numpy as np
+
+from ristretto_grid.config import RunConfig, XaoConfig, as_structured, compose, validate
+from ristretto_grid.config import duration_s as run_duration_s
+from ristretto_grid.control.laws import make_law
+from ristretto_grid.control.loop import Divergence, Loop
+from ristretto_grid.control.modal_sim import frozen_flow_modes, run_modal_loop
+from ristretto_grid.instrument import Instrument
+from ristretto_grid.servo import max_stable_gain
+from ristretto_grid.simulate import _threads_one, simulate
 
 Runner = Callable[[Dict[str, Any]], Mapping[str, Any]]
 
@@ -37,6 +50,19 @@ STATIC_NOISY: Dict[str, Any] = {"atmosphere.enabled": False, "noise.enabled": Tr
 #: turbulence and noise (the default atmosphere), delay 1
 TURBULENT_NOISY: Dict[str, Any] = {"noise.enabled": True, "xao.delay_frames": 1, "xao.gain": 1.0,
                                    "xao.rate_hz": 4000.0}
+
+
+def schema_default(key: str) -> Any:
+    """The schema's default of a dotted run-config key (``xao.bwfs.gain`` -> 0.5)."""
+    node: Any = RunConfig()
+    for part in key.split("."):
+        node = getattr(node, part)
+    return node
+
+
+def _value(overrides: Mapping[str, Any], key: str) -> Any:
+    """``overrides[key]``, else the schema's default."""
+    return overrides[key] if key in overrides else schema_default(key)
 
 
 def _ok(r: Mapping[str, Any]) -> bool:
@@ -73,16 +99,13 @@ def check_gain_falls_with_snr(runner: Runner, flux_factor: float = 0.01,
                               scenario: Mapping[str, Any] = TURBULENT_NOISY) -> Dict[str, float]:
     """Turbulence + noise: dividing the WFS flux by ``1/flux_factor`` lowers the optimized gains
     (median over the modes), and the gains never exceed the stability bound."""
-    from ..config import DetectorConfig
-    from .modal_gains import max_stable_gain
-
     base = {**scenario, "xao.controller": "integrator", "xao.gain_mode": "optimized"}
-    flux = float(base.get("xao.rwfs.detector.flux_photons_per_ms", DetectorConfig().flux_photons_per_ms))
+    flux = float(_value(base, "xao.rwfs.detector.flux_photons_per_ms"))
     rh = runner({**base, "xao.rwfs.detector.flux_photons_per_ms": flux})
     rl = runner({**base, "xao.rwfs.detector.flux_photons_per_ms": flux * flux_factor})
     gh, gl = np.asarray(rh["gains"]), np.asarray(rl["gains"])
-    d = int(base.get("xao.delay_frames", 1))
-    cap = max_stable_gain(d) / float(base.get("xao.gain_margin", 2.0))
+    d = int(_value(base, "xao.delay_frames"))
+    cap = max_stable_gain(d) / float(_value(base, "xao.gain_margin"))
     out = {"median_gain_bright": float(np.median(gh)), "median_gain_faint": float(np.median(gl)),
            "max_gain": float(max(gh.max(), gl.max())), "gain_cap": cap}
     assert out["median_gain_faint"] < out["median_gain_bright"], f"gain does not fall with the SNR: {out}"
@@ -126,34 +149,30 @@ def modal_runner(n_modes: int = 24, duration_s: float = 0.6, noise_rms_m: float 
     one layer at ``atmosphere.speeds_mps[0]``, off with ``atmosphere.enabled=false``), white
     measurement noise of ``noise_rms_m`` per mode and frame at the default R-WFS flux, scaled as
     ``1/sqrt(flux)`` (off with ``noise.enabled=false``), the controller of
-    :func:`.laws.make_law` for the overridden ``xao`` keys, seeded by ``seed``. ``wfe_nm`` is
+    :func:`ristretto_grid.control.laws.make_law` for the overridden ``xao`` keys (the schema's
+    defaults for the others), seeded by ``seed``. ``wfe_nm`` is
     the RMS residual summed over the modes, from the second third of the run; divergence: a
     residual above 10 um RMS."""
-    from ..config import DetectorConfig, XaoConfig
-    from .laws import make_law
-    from .modal_sim import frozen_flow_modes, run_modal_loop
-
-    flux0 = DetectorConfig().flux_photons_per_ms
+    flux0 = schema_default("xao.rwfs.detector.flux_photons_per_ms")
 
     def run(ov: Dict[str, Any]) -> Dict[str, Any]:
         x = {f.split(".", 1)[1]: v for f, v in ov.items() if f.startswith("xao.") and f.count(".") == 1}
-        xd = {k: getattr(XaoConfig(), k) for k in XaoConfig.__dataclass_fields__ if k not in ("rwfs", "bwfs")}
-        xd.update(x)
-        xd["bwfs"] = {"gain": ov.get("xao.bwfs.gain", 0.5)}
-        rate = float(xd["rate_hz"])
+        base = XaoConfig()
+        xao = dataclasses.replace(base, **x, bwfs=dataclasses.replace(base.bwfs, gain=_value(ov, "xao.bwfs.gain")))
+        rate = float(xao.rate_hz)
         n_frames = int(round(duration_s * rate))
-        seed = int(ov.get("seed", 1))
-        if ov.get("atmosphere.enabled", True):
-            v = float((ov.get("atmosphere.speeds_mps") or [10.0])[0])
+        seed = int(_value(ov, "seed"))
+        if _value(ov, "atmosphere.enabled"):
+            v = float((ov["atmosphere.speeds_mps"] if "atmosphere.speeds_mps" in ov else [10.0])[0])
             phi = frozen_flow_modes(n_modes, n_frames, rate, wind_mps=v, r0_m=r0_m, diameter_m=diameter_m,
                                     seed=seed)
         else:
             phi = np.zeros((n_frames, n_modes))
         sig = 0.0
-        if ov.get("noise.enabled", True):
-            flux = float(ov.get("xao.rwfs.detector.flux_photons_per_ms", flux0))
+        if _value(ov, "noise.enabled"):
+            flux = float(_value(ov, "xao.rwfs.detector.flux_photons_per_ms"))
             sig = noise_rms_m * np.sqrt(flux0 / flux)
-        ctl = make_law(xd, n_modes, (0, 0))
+        ctl = make_law(xao, n_modes, (0, 0))
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(12,)))
         res = run_modal_loop(ctl, phi, sig, rng, divergence_m=1e-5)
         if res.diverged:
@@ -236,13 +255,9 @@ def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = 
         raise ValueError(f"late_metric={late_metric!r}: one of controlled, total")
 
     def compose_run(ov: Dict[str, Any]) -> Any:
-        from ..config import compose
-
         return compose(list(base_overrides) + [f"{k}={_hydra_value(v)}" for k, v in ov.items()])
 
     def run(ov: Dict[str, Any]) -> Dict[str, Any]:
-        from ..simulate import simulate
-
         ds = simulate(compose_run(ov))
         out: Dict[str, Any] = {"status": str(ds["status"].values), "wfe_nm": float(ds["wfe_nm"].values)}
         if gains_variable in ds:
@@ -250,15 +265,10 @@ def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = 
         return out
 
     def run_late(ov: Dict[str, Any]) -> Dict[str, Any]:
-        from ..config import as_structured, duration_s, validate
-        from ..instrument import Instrument
-        from ..simulate import _threads_one
-        from .loop import Divergence, Loop
-
         cfg_dc = compose_run(ov)
         validate(cfg_dc)
         cfg = as_structured(cfg_dc)
-        dur = duration_s(cfg_dc)
+        dur = run_duration_s(cfg_dc)
         if not 0 < late_from_s < dur:
             raise ValueError(f"late_from_s={late_from_s} s: must lie inside the run (0, {dur} s)")
         with _threads_one():

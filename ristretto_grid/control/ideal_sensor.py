@@ -16,7 +16,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..control.reconstructor import LoopMatrix
+from .reconstructor import LoopMatrix
 
 
 def calibrated_noise_rms_m(channel: Any, detector: Any, rng: np.random.Generator, n_draws: int = 64) -> np.ndarray:
