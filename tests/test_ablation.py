@@ -61,7 +61,7 @@ def test_ideal_lag_free_loop_leaves_exactly_the_projection_residual():
 def test_ideal_sensor_noise_is_the_calibrated_noise():
     """The ideal sensor's noise has the per-mode variance of the real sensor's estimate on a
     flat wavefront (Monte Carlo over 64 reads: 9 % statistical error per mode)."""
-    from ristretto_grid.wfs.ideal import calibrated_noise_rms_m
+    from ristretto_grid.control.ideal_sensor import calibrated_noise_rms_m
 
     cfg = as_structured(compose(["xao=baseline"]))
     inst = Instrument.build(cfg)

@@ -1,11 +1,11 @@
-"""Issue 12, item 4, in the end-to-end loop: the control laws against numbers from theory.
+"""The control laws in the end-to-end loop against numbers from theory.
 
-The same acceptance checks as tests/test_control_laws.py (control/acceptance.py), run on the
+The same acceptance checks as tests/test_control_laws.py (tests/control_acceptance.py), run on the
 real closed loop (``Loop`` of ``simulate``: atmosphere, DMs, the unmodulated pyramid with its
 modulated bootstrap, optical gains, delay line) at quick fidelity, the B-WFS and the PIAAN
 off where they are not the point (they cost time and the hand-over restarts the telemetry).
 
-The residuals are measured from ``LATE_S`` to the end of the run (``acceptance.LateResidual``):
+The residuals are measured from ``LATE_S`` to the end of the run (``control_acceptance.LateResidual``):
 the adaptive laws make their first update ~0.16 s into a run (bootstrap 0.03 s + gain ramp +
 ``control_settle_s`` 0.02 s + a 0.1 s telemetry window), after the record's averaging start.
 "Residual in the controlled modes" is the sum over the 1000 KL modes of the residual's
@@ -19,8 +19,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ristretto_grid.control import acceptance as acc
-from ristretto_grid.control import modal_gains as mg
+import control_acceptance as acc
+
+from ristretto_grid import servo
 
 BASE = ("fidelity=quick", "xao.bwfs.enabled=false", "piaan.enabled=false")
 LATE_S = 0.2
@@ -87,7 +88,7 @@ def test_prediction_with_the_pyramid_beats_the_integrator(runs):
     assert wp < wi, {"integrator_nm": wi, "predictive_nm": wp, "lag_free_floor_nm": wf}
 
 
-@pytest.mark.xfail(strict=True, reason="issue 12 finding: with the pyramid the controlled-mode residual "
+@pytest.mark.xfail(strict=True, reason="finding: with the pyramid the controlled-mode residual "
                    "is floored by the sensor's aliasing (previous test); the 2x of the theory holds "
                    "with the ideal sensor only")
 def test_prediction_with_the_pyramid_halves_the_residual(runs):
@@ -114,7 +115,7 @@ def test_optimized_gains_lower_the_static_noise_residual_e2e(runs):
     opt = ro["controller"].optimizer
     assert opt.n_updates >= 1
     pol = opt.telemetry.series()
-    noise = np.var(pol, axis=0).sum() * 1e18 * mg.noise_gain(1.0, 1)
+    noise = np.var(pol, axis=0).sum() * 1e18 * servo.noise_gain(1.0, 1)
     print(f"\n(b) static: {out}, fixed {rf['wfe_nm']:.2f} nm vs theory {np.sqrt(noise):.2f} nm, "
           f"max optimized gain {ro['gains'].max():.4f}")
     assert rf["wfe_nm"] == pytest.approx(np.sqrt(noise), rel=0.1), (rf["wfe_nm"], np.sqrt(noise))
@@ -160,7 +161,7 @@ def test_optimized_gains_never_less_stable_e2e(runs):
     print("\n(c)", {k: (v["status"], round(float(v["wfe_nm"]), 2), float(np.max(v["gains"]))) for k, v in r.items()},
           r["fixed_2.5"].get("reason"))
     assert st == {"fixed_0.4": "ok", "optimized_0.4": "ok", "fixed_2.5": "diverged", "optimized_2.5": "ok"}, st
-    cap = mg.max_stable_gain(2) / 2.0
+    cap = servo.max_stable_gain(2) / 2.0
     for k in ("optimized_0.4", "optimized_2.5"):
         c = r[k]["controller"]
         assert c.optimizer.n_updates >= 1, k

@@ -1,4 +1,4 @@
-"""Control laws of issue 12 (optimized modal gains, predictive control) on the modal bench.
+"""Control laws (optimized modal gains, predictive control) on the modal bench.
 
 Numbers from theory: the integrator's stability limit g_max(d) = 2 sin(pi / (2 (2d - 1))),
 its noise gain g / (2 - g) at d = 1, its rejection |E(f)| on a sinusoid, the optimal gain of an
@@ -13,10 +13,15 @@ import time
 import numpy as np
 import pytest
 
-from ristretto_grid.control import acceptance as acc
+import control_acceptance as acc
+from scipy import linalg
+
+from ristretto_grid import servo
+from ristretto_grid.config import ConfigError, as_structured, compose
 from ristretto_grid.control import modal_gains as mg
 from ristretto_grid.control import predictor as pr
 from ristretto_grid.control.controllers import ModalIntegrator
+from ristretto_grid.control.laws import make_law
 from ristretto_grid.control.modal_sim import ar2_series, frozen_flow_modes, run_modal_loop
 from ristretto_grid.control.telemetry import PolTelemetry
 
@@ -24,28 +29,48 @@ from ristretto_grid.control.telemetry import PolTelemetry
 # --------------------------------------------------------------------------- transfer functions
 def test_max_stable_gain_closed_form():
     # pure integrator with a d-frame delay: poles of z^d - z^(d-1) + g, stable for g < 2 sin(pi/(2(2d-1)))
-    assert mg.max_stable_gain(1) == pytest.approx(2.0, abs=1e-8)
-    assert mg.max_stable_gain(2) == pytest.approx(1.0, abs=1e-8)
+    assert servo.max_stable_gain(1) == pytest.approx(2.0, abs=1e-8)
+    assert servo.max_stable_gain(2) == pytest.approx(1.0, abs=1e-8)
     for d in range(1, 6):
-        g = mg.max_stable_gain(d)
+        g = servo.max_stable_gain(d)
         assert g == pytest.approx(2 * np.sin(np.pi / (2 * (2 * d - 1))), abs=1e-8)
-        assert mg.is_stable(0.999 * g, d) and not mg.is_stable(1.001 * g, d)
+        assert servo.is_stable(0.999 * g, d) and not servo.is_stable(1.001 * g, d)
     # with a leak l: d = 1 pole 1 - l - g -> g_max = 2 - l; d = 2 complex poles of modulus sqrt(g) -> 1
-    assert mg.max_stable_gain(1, 0.05) == pytest.approx(1.95, abs=1e-8)
-    assert mg.max_stable_gain(2, 0.05) == pytest.approx(1.0, abs=1e-8)
+    assert servo.max_stable_gain(1, 0.05) == pytest.approx(1.95, abs=1e-8)
+    assert servo.max_stable_gain(2, 0.05) == pytest.approx(1.0, abs=1e-8)
 
 
-def test_transfer_functions_match_fourier_controller():
-    from ristretto_grid.fourier.terms import Controller
+def _noise_gain_lyapunov(gain, delay_frames, leak=0.0):
+    """Oracle: ``<|H|^2> = C W C^T``, ``W`` the solution of the discrete Lyapunov equation
+    ``W = A W A^T + B B^T`` of the controllable canonical form of ``H`` (exact, any delay)."""
+    d = int(delay_frames)
+    a = np.zeros(d + 1)
+    a[0], a[1], a[d] = 1.0, a[1] - (1.0 - leak), a[d] + gain
+    A = np.zeros((d, d))
+    A[0] = -a[1:]
+    A[1:, :-1] = np.eye(d - 1)
+    B = np.zeros((d, 1))
+    B[0, 0] = 1.0
+    C = np.zeros((1, d))
+    C[0, d - 1] = gain
+    W = linalg.solve_discrete_lyapunov(A, B @ B.T)
+    return float((C @ W @ C.T)[0, 0])
 
+
+def test_transfer_functions_against_oracles():
     f = np.linspace(0, 2000, 401)
     for d, g, leak in ((1, 1.0, 0.0), (2, 0.4, 0.0), (3, 0.3, 0.01), (2, 0.7, 0.002)):
-        c = Controller(4000.0, d, g, leak)
-        np.testing.assert_allclose(mg.rejection(f / 4000.0, g, d, leak), c.rejection(f), rtol=1e-12, atol=1e-12)
-        assert mg.noise_gain(g, d, leak) == pytest.approx(c.noise_gain, rel=1e-6)
+        zinv = np.exp(-2j * np.pi * f / 4000.0)
+        e = (1 - (1 - leak) * zinv) / (1 - (1 - leak) * zinv + g * zinv ** d)
+        c = servo.Integrator(4000.0, d, g, leak)
+        np.testing.assert_allclose(servo.rejection(f / 4000.0, g, d, leak), e, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(c.rejection(f), e, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(servo.rejection2(f / 4000.0, g, d, leak), np.abs(e) ** 2, rtol=1e-10, atol=1e-12)
+        assert servo.noise_gain(g, d, leak) == pytest.approx(_noise_gain_lyapunov(g, d, leak), rel=1e-6)
+        assert c.noise_gain == servo.noise_gain(g, d, leak)
     for g in (0.05, 0.5, 1.0, 1.5):        # d = 1: sum h^2 = g / (2 - g)
-        assert mg.noise_gain(g, 1) == pytest.approx(g / (2 - g), rel=1e-12)
-    assert mg.noise_gain(1.2, 2) == np.inf
+        assert servo.noise_gain(g, 1) == pytest.approx(g / (2 - g), rel=1e-12)
+    assert servo.noise_gain(1.2, 2) == np.inf
 
 
 @pytest.mark.parametrize("d,g", [(1, 1.0), (2, 0.4), (3, 0.25)])
@@ -57,7 +82,7 @@ def test_integrator_delay_convention(d, g):
     phi = np.sin(2 * np.pi * f0 * t)[:, None]
     res = run_modal_loop(ModalIntegrator(1, d, g, [], (0, 0)), phi)
     amp = np.sqrt(2 * np.mean(res.residual_m[n // 2:, 0] ** 2))
-    assert amp == pytest.approx(abs(mg.rejection(f0 / rate, g, d)), rel=5e-3)
+    assert amp == pytest.approx(abs(servo.rejection(f0 / rate, g, d)), rel=5e-3)
 
 
 def test_welch_matches_scipy():
@@ -77,9 +102,9 @@ def _ar1_optimum(a, q, r, rate, d, grid):
     r, from the exact one-sided PSD 2 q / (rate |1 - a e^{-iw}|^2) on a fine grid."""
     f = np.concatenate([np.linspace(0, 50, 5001), np.linspace(50.05, rate / 2, 4000)])
     s = 2 * q / (rate * np.abs(1 - a * np.exp(-2j * np.pi * f / rate)) ** 2)
-    e2 = np.abs(mg.rejection(f[:, None] / rate, grid[None, :], d)) ** 2
+    e2 = np.abs(servo.rejection(f[:, None] / rate, grid[None, :], d)) ** 2
     servo = np.trapezoid(s[:, None] * e2, f, axis=0)
-    return servo + r * np.array([mg.noise_gain(g, d) for g in grid])
+    return servo + r * np.array([servo.noise_gain(g, d) for g in grid])
 
 
 @pytest.mark.parametrize("d,method", [(1, "replay"), (2, "replay"), (1, "psd"), (2, "psd")])
@@ -95,7 +120,7 @@ def test_optimal_gain_matches_theory(d, method):
     phi = lfilter([1.0], [1.0, -a], rng.standard_normal((n, m)) * np.sqrt(q), axis=0)
     pol = phi + rng.standard_normal((n, m)) * np.sqrt(r)
     opt = mg.optimize_gains(pol, rate, d, gain_margin=1.0, n_grid=200, method=method)
-    grid = mg.gain_grid(d, 0.0, 1.0, 300)
+    grid = servo.gain_grid(d, 0.0, 1.0, 300)
     exact = _ar1_optimum(a, q, r, rate, d, grid)
     g_true = grid[np.argmin(exact)]
     assert np.median(opt.noise_var_m2) == pytest.approx(r, rel=0.1)
@@ -116,7 +141,7 @@ def test_replay_cost_matches_the_running_loop(noise_m):
     # on the whole 2 s series, measured over that window) is within 2 % of the best gain's.
     m, n, w0, win, d, rate = 8, 4000, 2000, 400, 2, 2000.0
     phi = frozen_flow_modes(m, n, rate, seed=2) + noise_m * np.random.default_rng(0).standard_normal((n, m))
-    grid = mg.gain_grid(d, 0.0, 2.0, 40)
+    grid = servo.gain_grid(d, 0.0, 2.0, 40)
     big = np.repeat(grid[:, None], m, axis=1)
     a = np.zeros(big.shape)
     ring = np.zeros((d,) + big.shape)
@@ -143,7 +168,7 @@ def test_static_noise_optimized_gains_lower_residual():
     n, m, sig, rate = 8000, 6, 10e-9, 4000.0
     zero = np.zeros((n, m))
     rf = run_modal_loop(ModalIntegrator(m, 1, 1.0, [], (0, 0)), zero, sig, np.random.default_rng(1))
-    assert np.mean(rf.residual_var_m2(n // 2)) == pytest.approx(sig ** 2 * mg.noise_gain(1.0, 1), rel=0.05)
+    assert np.mean(rf.residual_var_m2(n // 2)) == pytest.approx(sig ** 2 * servo.noise_gain(1.0, 1), rel=0.05)
     ctl = mg.OptimizedGainController(m, 1, 1.0, [], (0, 0), rate_hz=rate, update_s=0.05, window_s=0.1)
     ro = run_modal_loop(ctl, zero, sig, np.random.default_rng(1))
     assert ctl.optimizer.n_updates >= 3
@@ -172,10 +197,10 @@ def test_optimized_gains_never_exceed_the_bound(d, margin):
     rate = 2000.0
     pol = ar2_series(1000, 3, rate, [50.0, 200.0, 400.0], q=1.0, seed=d) + 1e-12 * np.random.default_rng(0).standard_normal((1000, 3))
     opt = mg.optimize_gains(pol, rate, d, gain_margin=margin)
-    cap = mg.max_stable_gain(d) / margin
+    cap = servo.max_stable_gain(d) / margin
     assert np.all(opt.gains <= cap * (1 + 1e-12))
     assert np.all(opt.gains > 0)
-    assert all(mg.is_stable(g, d) for g in opt.gains)
+    assert all(servo.is_stable(g, d) for g in opt.gains)
 
 
 def test_optimized_controller_stable_where_fixed_diverges():
@@ -235,7 +260,7 @@ def test_predictor_weights_of_a_sinusoid(d):
 
 
 def test_prediction_beats_integrator_frozen_flow():
-    # Issue 12 item 4: frozen flow, one layer (10 m/s), no noise, delay 2, 2 kHz: the predictive
+    # Frozen flow, one layer (10 m/s), no noise, delay 2, 2 kHz: the predictive
     # controller's residual is >= 2x below the integrator's (fixed 0.4 and optimized gains).
     rate, d, m = 2000.0, 2, 16
     n = 2400
@@ -364,14 +389,11 @@ def test_predictor_cost():
 
 # --------------------------------------------------------------------------- config
 def test_config_keys_and_dispatch():
-    from ristretto_grid.config import ConfigError, compose
-    from ristretto_grid.control.controllers import make_controller
-
     c = compose(["xao.gain_mode=optimized", "xao.controller=predictive", "fidelity=quick"])
-    ctl = make_controller(c, 50, (0, 10))
+    ctl = make_law(as_structured(c).xao, 50, (0, 10))
     assert isinstance(ctl, pr.PredictiveController) and ctl.gain_optimizer is not None
-    assert type(make_controller(compose([]), 50, (0, 10))) is ModalIntegrator
-    assert isinstance(make_controller(compose(["xao.gain_mode=optimized"]), 50, (0, 10)), mg.OptimizedGainController)
+    assert type(make_law(as_structured(compose([])).xao, 50, (0, 10))) is ModalIntegrator
+    assert isinstance(make_law(as_structured(compose(["xao.gain_mode=optimized"])).xao, 50, (0, 10)), mg.OptimizedGainController)
     with pytest.raises(ConfigError, match="xao.controller"):
         compose(["xao.controller=kalman"])
     with pytest.raises(ConfigError, match="xao.gain_margin"):

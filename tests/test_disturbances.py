@@ -1,4 +1,4 @@
-"""Disturbances besides turbulence (issue 13, SPEC section 5): low-wind effect and vibrations, unit level.
+"""Disturbances besides turbulence (SPEC section 5): low-wind effect and vibrations, unit level.
 
 Models and units: ristretto_grid/optics/lwe.py and optics/vibration.py docstrings. No frame loop here.
 """
@@ -11,13 +11,14 @@ import pytest
 import scipy.integrate
 import scipy.signal
 
-from ristretto_grid.config import ConfigError, compose, physics_dict, run_id, to_plain
-from ristretto_grid.fourier.terms import Controller
+from ristretto_grid.config import (ConfigError, VibrationConfig, VibrationPeakConfig, as_structured, compose,
+                                   physics_dict, run_id, to_plain)
 from ristretto_grid.optics import lwe as L
 from ristretto_grid.optics import vibration as V
 from ristretto_grid.optics.disturbances import Disturbance, ModalSeries, build_disturbances
 from ristretto_grid.optics.dm import HODM
 from ristretto_grid.optics.pupil import make_pupil
+from ristretto_grid.servo import Integrator
 
 PETAL_100NM_Q0 = "lwe.modes=[{kind:petal,amplitude_m:1e-7,static:true,quadrants:[0],terms:[piston]}]"
 
@@ -34,6 +35,12 @@ def pupil64():
 
 def _cfg(*ov):
     return compose(["lwe.enabled=true", *ov])
+
+
+def _build(cfg, pupil, hodm, duration_s, rng):
+    """build_disturbances of a composed run config."""
+    c = as_structured(cfg)
+    return build_disturbances(c.lwe, c.vibration, c.xao.rate_hz, pupil, hodm, duration_s, rng)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -64,7 +71,7 @@ def test_petal_piston_is_exactly_the_step_on_its_quadrant(pupil96):
     """100 nm piston on quadrant 0: OPD = 100 nm x f_0 (1 inside, 0 on the other quadrants, one-pixel edge)."""
     p = pupil96
     cfg = _cfg(PETAL_100NM_Q0)
-    (d,) = build_disturbances(cfg, p, None, 0.01, np.random.default_rng(0))
+    (d,) = _build(cfg, p, None, 0.01, np.random.default_rng(0))
     assert isinstance(d, Disturbance)
     opd = d.opd_m(0.0)
     assert opd.dtype == np.float32 and opd.shape == (96 * 96,)
@@ -110,7 +117,7 @@ def test_local_cooling_step_at_the_spider_and_exponential_decay(pupil96):
     s, w = 200e-9, 0.3
     cfg = _cfg(f"lwe.modes=[{{kind:cooling,amplitude_m:{s},static:true,spiders:[0]}}]",
                f"lwe.cooling_width_m={w}")
-    (d,) = build_disturbances(cfg, p, None, 0.01, np.random.default_rng(0))
+    (d,) = _build(cfg, p, None, 0.01, np.random.default_rng(0))
     opd = d.opd_m(0.0).astype(np.float64)
     frac = L.quadrant_fractions(p)
     x, y = np.asarray(p.grid.x), np.asarray(p.grid.y)
@@ -142,7 +149,7 @@ def test_infinite_cooling_width_is_the_petal_piston(pupil96):
         np.testing.assert_allclose(C[j], 0.5 * (P[qa] - P[qb]), atol=1e-15)
     cfg = compose(["lwe.enabled=true", "lwe.cooling_width_m=inf",
                    "lwe.modes=[{kind:cooling,amplitude_m:1e-7,static:true,spiders:[1]}]"])
-    (d,) = build_disturbances(cfg, p, None, 0.01, np.random.default_rng(0))
+    (d,) = _build(cfg, p, None, 0.01, np.random.default_rng(0))
     np.testing.assert_allclose(d.opd_m(0.0), 0.5e-7 * (P[2] - P[3]), rtol=1e-6, atol=1e-15)
 
 
@@ -154,7 +161,7 @@ def test_smooth_pattern_is_in_the_hodm_range(pupil64):
     h = HODM(p, n_across=21)
     wn = p.transmission / p.transmission.sum()
     cfg = _cfg("lwe.modes=[{kind:smooth,amplitude_m:1e-6,static:true,weights:[1,-1,1,-1]}]")
-    (d,) = build_disturbances(cfg, p, h, 0.01, np.random.default_rng(0))
+    (d,) = _build(cfg, p, h, 0.01, np.random.default_rng(0))
     sm = d.opd_m(0.0).astype(np.float64)
     petal = 1e-6 * np.array([1.0, -1, 1, -1]) @ L.petal_basis(p)
 
@@ -193,9 +200,9 @@ def test_gauss_markov_rms_correlation_and_stationary_start():
 def test_random_lwe_modes_reproducible_and_interpolated(pupil64):
     cfg = _cfg("lwe.modes=[{kind:petal,amplitude_m:2e-7,correlation_hz:5,terms:[piston,tip]},"
                "{kind:cooling,amplitude_m:1e-7,correlation_hz:1}]")
-    a = build_disturbances(cfg, pupil64, None, 0.05, np.random.default_rng(7))[0]
-    b = build_disturbances(cfg, pupil64, None, 0.05, np.random.default_rng(7))[0]
-    c = build_disturbances(cfg, pupil64, None, 0.05, np.random.default_rng(8))[0]
+    a = _build(cfg, pupil64, None, 0.05, np.random.default_rng(7))[0]
+    b = _build(cfg, pupil64, None, 0.05, np.random.default_rng(7))[0]
+    c = _build(cfg, pupil64, None, 0.05, np.random.default_rng(8))[0]
     dt = 1 / 4000.0
     np.testing.assert_array_equal(a.opd_m(0.0), b.opd_m(0.0))
     assert not np.array_equal(a.opd_m(0.0).copy(), c.opd_m(0.0))
@@ -210,8 +217,10 @@ def test_random_lwe_modes_reproducible_and_interpolated(pupil64):
 
 # --------------------------------------------------------------------------- vibration
 def _vib(*peaks, psd_file=None, modes=(2, 3)):
-    return {"enabled": True, "peaks": [dict(frequency_hz=f, damping=z, rms_m=r, modes=list(m)) for f, z, r, m in peaks],
-            "psd_file": psd_file, "psd_file_modes": list(modes)}
+    return VibrationConfig(enabled=True, psd_file=psd_file, psd_file_modes=list(modes),
+                           peaks=[VibrationPeakConfig(frequency_hz=f, damping=z, rms_m=r, modes=list(m))
+                                  for f, z, r, m in peaks])
+
 
 
 def test_peak_psd_normalisation_and_maximum():
@@ -259,7 +268,7 @@ def test_vibration_rms_and_peak_frequency(pupil64):
 
 def test_closed_loop_residual_matches_rejection_times_psd(pupil64):
     """Integrator (2 kHz, delay 2, gain 0.4) on the tip series: residual variance = int |E(f)|^2 S(f) df
-    within 20 % (issue 13). Peaks at 30 Hz (rejected) and 150 Hz (near the overshoot, |E| > 1)."""
+    within 20 %. Peaks at 30 Hz (rejected) and 150 Hz (near the overshoot, |E| > 1)."""
     rate, d, g = 2000.0, 2, 0.4
     vib = _vib((30.0, 0.05, 20e-9, (2,)), (150.0, 0.05, 5e-9, (2,)))
     v = V.Vibration(vib, pupil64, 30.0, 1 / rate, np.random.default_rng(5))
@@ -269,7 +278,7 @@ def test_closed_loop_residual_matches_rejection_times_psd(pupil64):
     for k in range(x.size):                                                 # c_k acts on frame k
         e[k] = x[k] - c[k]
         c[k + 1] = c[k] + (g * e[k + 1 - d] if k + 1 - d >= 0 else 0.0)
-    ctrl = Controller(rate_hz=rate, delay_frames=d, gain=g)
+    ctrl = Integrator(rate_hz=rate, delay_frames=d, gain=g)
     f = np.linspace(0, rate / 2, 400001)[1:]
     pred = np.trapezoid(np.abs(ctrl.rejection(f)) ** 2 * v.psd(f, 2), f)
     meas = np.mean(e[int(0.2 * rate):] ** 2)
@@ -281,7 +290,7 @@ def test_vibration_psd_file(tmp_path, pupil64):
     """A flat 1e-18 m^2/Hz band from 10 to 50 Hz: variance 4e-17 m^2 (6.3 nm RMS) on mode 4 only."""
     path = tmp_path / "psd.txt"
     path.write_text("# f [Hz], PSD [m^2/Hz]\n9.999, 0\n10, 1e-18\n50, 1e-18\n50.001, 0\n")
-    vib = {"enabled": True, "peaks": [], "psd_file": str(path), "psd_file_modes": [4]}
+    vib = VibrationConfig(enabled=True, peaks=[], psd_file=str(path), psd_file_modes=[4])
     assert V.vibration_psd(vib, np.array([5.0, 30.0, 60.0]), 4).tolist() == [0.0, 1e-18, 0.0]
     assert V.vibration_psd(vib, np.array([30.0]), 2).tolist() == [0.0]
     v = V.Vibration(vib, pupil64, 20.0, 1e-3, np.random.default_rng(2))
@@ -294,9 +303,9 @@ def test_vibration_psd_file(tmp_path, pupil64):
 def test_build_disturbances_streams_are_independent(pupil64):
     lw = ["lwe.enabled=true", "lwe.modes=[{kind:petal,amplitude_m:1e-7,correlation_hz:3}]"]
     vb = ["vibration.enabled=true", "vibration.peaks=[{frequency_hz:20,damping:0.05,rms_m:1e-8,modes:[2,3]}]"]
-    assert build_disturbances(compose([]), pupil64, None, 0.05, np.random.default_rng(1)) == []
-    only = build_disturbances(compose(lw), pupil64, None, 0.05, np.random.default_rng(1))
-    both = build_disturbances(compose(lw + vb), pupil64, None, 0.05, np.random.default_rng(1))
+    assert _build(compose([]), pupil64, None, 0.05, np.random.default_rng(1)) == []
+    only = _build(compose(lw), pupil64, None, 0.05, np.random.default_rng(1))
+    both = _build(compose(lw + vb), pupil64, None, 0.05, np.random.default_rng(1))
     assert len(only) == 1 and len(both) == 2 and isinstance(both[1], V.Vibration)
     np.testing.assert_array_equal(only[0].opd_m(0.02), both[0].opd_m(0.02))
     for dist in both:
@@ -365,7 +374,7 @@ def test_lwe_group_options_build(pupil64):
     for name in ("petal", "smooth", "cooling"):
         cfg = compose([f"lwe={name}"])
         assert cfg.lwe.name == name and cfg.lwe.enabled
-        (d,) = build_disturbances(cfg, pupil64, h, 0.02, np.random.default_rng(0))
+        (d,) = _build(cfg, pupil64, h, 0.02, np.random.default_rng(0))
         assert np.all(np.isfinite(d.opd_m(0.01))) and np.std(d.opd_m(0.01)) > 1e-9
     assert compose(["lwe=disabled"]).lwe.enabled is False
 

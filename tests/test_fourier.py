@@ -12,8 +12,9 @@ from scipy import integrate
 from ristretto_grid import record
 from ristretto_grid.config import compose, to_plain
 from ristretto_grid.fourier import coupling as fc
-from ristretto_grid.fourier import psd, terms
+from ristretto_grid.fourier import inputs, psd, terms
 from ristretto_grid.fourier.model import TERMS, FourierModel, simulate_fourier
+from ristretto_grid.servo import Integrator
 
 
 @pytest.fixture(autouse=True)
@@ -89,20 +90,20 @@ def test_fitting_coefficient(n_act, n_modes):
 # --------------------------------------------------------------------------- controller
 def test_controller_transfer_functions():
     # g = 1, d = 1: pure one-frame delay, |E|^2 = 4 sin^2(pi f T), noise gain 1.
-    c = terms.Controller(1000.0, 1, 1.0)
+    c = Integrator(1000.0, 1, 1.0)
     f = np.linspace(1, 499, 50)
     assert np.allclose(np.abs(c.rejection(f)) ** 2, 4 * np.sin(np.pi * f / 1000) ** 2)
     assert c.noise_gain == pytest.approx(1.0)
     # g = 0.5, d = 1: H = g z^-1 / (1 - (1-g) z^-1), sum h^2 = g / (2 - g) = 1/3
-    assert terms.Controller(1000.0, 1, 0.5).noise_gain == pytest.approx(1 / 3, rel=1e-6)
+    assert Integrator(1000.0, 1, 0.5).noise_gain == pytest.approx(1 / 3, rel=1e-6)
     # noise gain = band average of |H|^2 (d = 2, g = 0.4)
-    c2 = terms.Controller(2000.0, 2, 0.4)
+    c2 = Integrator(2000.0, 2, 0.4)
     ff = (np.arange(20000) + 0.5) / 20000 * 2000 - 1000
     assert np.mean(np.abs(c2.closed_loop(ff)) ** 2) == pytest.approx(c2.noise_gain, rel=1e-4)
     # stability: d = 2 is stable for g < 1 (z^2 - z + g = 0)
-    assert terms.Controller(2000.0, 2, 0.95).is_stable
-    assert not terms.Controller(2000.0, 2, 1.05).is_stable
-    assert not terms.Controller(2000.0, 1, 2.1).is_stable
+    assert Integrator(2000.0, 2, 0.95).is_stable
+    assert not Integrator(2000.0, 2, 1.05).is_stable
+    assert not Integrator(2000.0, 1, 2.1).is_stable
     assert abs(c.rejection(np.array([0.0]))[0]) == 0.0
 
 
@@ -110,7 +111,7 @@ def _one_layer_servo(rate, delay, gain, grid, l0=1e5, v=10.0, r0=0.2, big_domain
     D = 8.0
     w = psd.von_karman_opd(grid.k, r0, l0)
     dom = np.ones(grid.k.shape, bool) if big_domain else terms.controlled_domain(grid, D, 41, 1200, [60])
-    ctl = terms.Controller(rate, delay, gain)
+    ctl = Integrator(rate, delay, gain)
     s = terms.servo_psd(grid, w, dom, ctl, np.array([1.0]), np.array([v]), np.array([0.0]))
     var = grid.variance(s) * (2 * np.pi / 500e-9) ** 2
     if big_domain:   # beyond the grid 2(1 - cos(2 pi k v tau)) averages to 2
@@ -279,17 +280,16 @@ def test_dar_and_chromatism_physics():
     assert np.all(m0.wfe_terms_nm["dar"] == 0) and np.all(m0.wfe_terms_nm["servo_dar"] == 0)
     assert np.all(dar > 0)
     assert dar[0] > dar[-1]                # 620 nm is farther from both WFS bands than 840 nm
-    # issue 17: dar is the DAR of a perfect temporal response, servo_dar the lag x DAR cross-term;
+    # dar is the DAR of a perfect temporal response, servo_dar the lag x DAR cross-term;
     # together with servo_lag they are exactly the servo+DAR PSD (the total is unchanged)
     mod = FourierModel(_cfg("airmass=2.0"))
     t = mod.psd_terms()
     c, bd, rd = mod.domains()
     lay = mod.layers
-    from ristretto_grid.fourier import inputs
     both = np.zeros_like(t["dar"])
     for dom, wfs, ctl in ((rd, mod.wfs_r, mod.ctrl_r), (bd, mod.wfs_b, mod.ctrl_b)):
         for i, lam in enumerate(mod.wavelengths_m):
-            sh = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, mod.c)
+            sh = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, mod.c.atmosphere)
             both[i] += terms.servo_dar_psd(mod.grid, mod.open_loop_psd(), dom, ctl, lay.weights,
                                            lay.vx_mps, lay.vy_mps, sh)
     np.testing.assert_allclose((t["servo_lag"] + t["dar"] + t["servo_dar"]).sum(axis=(1, 2)),
@@ -382,22 +382,20 @@ def test_sensitivity_model_matches_e2e_sensors():
 
 # --------------------------------------------------------------------------- index chromatism
 def test_index_chromatism_scales_the_fitting_error_and_switches_with_the_e2e_key():
-    """atmosphere.index_chromatism (issue 17): the e2e scales every row's OPD, the uncontrolled
+    """atmosphere.index_chromatism: the e2e scales every row's OPD, the uncontrolled
     part included, by r = (n(lambda)-1)/(n(lambda_rwfs)-1). The Fourier model does the same: its
     fitting PSD at lambda is r^2 times the R-WFS's, its chromatism term lives in the controlled
     domain; with the switch off both are achromatic. (Before: the fitting was achromatic and the
     chromatism term always on, so the e2e 'chromatism' by removal, which carries the fitting's
     r^2 - 1, read ~2x the Fourier term.)"""
-    from ristretto_grid.fourier import inputs
-
     base = ["condition=p50", "airmass=1.25", "fidelity=quick"]
     on, off = _cfg(*base), _cfg(*base, "atmosphere.index_chromatism=false")
     m_on, m_off = FourierModel(on), FourierModel(off)
     t_on, t_off = m_on.psd_terms(), m_off.psd_terms()
     g = m_on.grid
-    n_r = inputs.refractivity(m_on.wfs_r.wavelength_m, on)
+    n_r = inputs.refractivity(m_on.wfs_r.wavelength_m, m_on.c.atmosphere)
     for i, lam in enumerate(m_on.wavelengths_m):
-        r = inputs.refractivity(lam, on) / n_r
+        r = inputs.refractivity(lam, m_on.c.atmosphere) / n_r
         assert g.variance(t_on["fitting"][i]) == pytest.approx(r ** 2 * g.variance(t_off["fitting"][i]), rel=1e-9)
         assert g.variance(t_off["chromatism"][i]) == 0.0
         assert g.variance(t_on["chromatism"][i]) > 0.0

@@ -1,11 +1,13 @@
-"""Fourier-model control laws of issue 12 (ristretto_grid.fourier.control) against theory."""
+"""Fourier-model control laws (ristretto_grid.fourier.control) against theory."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from scipy.signal import lfilter
+
 from ristretto_grid.config import compose, to_plain
-from ristretto_grid.control import modal_gains as mg
+from ristretto_grid import servo
 from ristretto_grid.fourier import control as fctl
 from ristretto_grid.fourier.model import FourierModel
 
@@ -26,18 +28,16 @@ def _sn(model):
 
 
 def test_delay_compensated_noise_gain_and_rejection():
-    from scipy.signal import lfilter
-
     for g, leak in ((0.3, 0.0), (2.0, 0.01), (50.0, 0.0)):
-        c = fctl.DelayCompensated(4000.0, g, leak)
+        c = servo.DelayCompensated(4000.0, g, leak)
         # H_0 = g / (1 + g - (1 - leak) z^-1): impulse response sum of squares
         h = lfilter([g / (1 + g)], [1.0, -(1 - leak) / (1 + g)], np.r_[1.0, np.zeros(5000)])
         assert c.noise_gain == pytest.approx(np.sum(h * h), rel=1e-9)
         # |E_0| <= |E_1| of the same gain at every frequency (the delay only hurts), leak 0
         f = np.linspace(1, 2000, 200)
         if leak == 0 and g < 2:
-            assert np.all(np.abs(c.rejection(f)) <= np.abs(mg.rejection(f / 4000.0, g, 1)) + 1e-12)
-    assert fctl.DelayCompensated(4000.0, 1e3).noise_gain == pytest.approx(1.0, rel=2e-3)   # g -> inf: no averaging
+            assert np.all(np.abs(c.rejection(f)) <= np.abs(servo.rejection(f / 4000.0, g, 1)) + 1e-12)
+    assert servo.DelayCompensated(4000.0, 1e3).noise_gain == pytest.approx(1.0, rel=2e-3)   # g -> inf: no averaging
 
 
 @pytest.mark.parametrize("xao", ["goal", "baseline"])
@@ -49,7 +49,7 @@ def test_optimized_gains_minimise_servo_plus_noise(xao):
     opt, _ = _sn(m)
     assert opt.sum() < fixed.sum()
     assert np.all(opt <= fixed * 1.02 + 1e-40)
-    cap = mg.max_stable_gain(int(m.c["xao"]["delay_frames"])) / 2.0
+    cap = servo.max_stable_gain(int(m.c.xao.delay_frames)) / 2.0
     for dom, gains in m.control_map:
         assert np.all(gains <= cap * (1 + 1e-12)) and np.all(gains > 0)
     assert m.stable()[0]
@@ -76,7 +76,7 @@ def test_fourier_gain_falls_with_snr():
     m_lo.psd_terms()
     g_hi = fctl.mode_gains(m_hi)["rwfs"]
     g_lo = fctl.mode_gains(m_lo)["rwfs"]
-    assert g_hi.shape == (int(m_hi.c["fidelity"]["n_modes"]),)
+    assert g_hi.shape == (int(m_hi.c.fidelity.n_modes),)
     ok = np.isfinite(g_hi) & np.isfinite(g_lo)
     assert ok.sum() > 0.9 * g_hi.size
     assert np.median(g_lo[ok]) < np.median(g_hi[ok])
@@ -91,6 +91,6 @@ def test_unstable_fixed_gain_diverges_optimized_does_not():
 
 def test_fixed_integrator_unchanged():
     m = _model("xao=goal")
-    assert not fctl.is_adaptive(m.c)
+    assert not fctl.is_adaptive(m.c.xao)
     groups = [(np.ones((2, 2), bool), None, m.ctrl_r)]
     assert fctl.expand_groups(m, groups, np.zeros((2, 2))) is groups

@@ -41,13 +41,13 @@ def _p3_config(model: FourierModel, modulation: float) -> dict:
     c = model.c
     lay = model.layers
     w = model.wfs_r
-    x = c["xao"]
-    n_act = int(c["fidelity"]["hodm_actuators"])
+    x = c.xao
+    n_act = int(c.fidelity.hodm_actuators)
     mas = SCI_WL / (2 * 8.0) / 4.84813681109536e-9          # Nyquist at 730 nm [mas]
     return {
         "telescope": {"TelescopeDiameter": 8.0, "ObscurationRatio": VLT_OBSTRUCTION_M / 8.0,
                       "Resolution": 240, "ZenithAngle": 0.0},
-        "atmosphere": {"Wavelength": 500e-9, "L0": lay.outer_scale_m, "Seeing": c["condition"]["seeing_arcsec"],
+        "atmosphere": {"Wavelength": 500e-9, "L0": lay.outer_scale_m, "Seeing": c.condition.seeing_arcsec,
                        "Cn2Weights": [float(v) for v in lay.weights], "Cn2Heights": [float(v) for v in lay.heights_m],
                        "WindSpeed": [float(v) for v in lay.speeds_mps],
                        "WindDirection": [float(v) for v in np.degrees(np.arctan2(lay.vy_mps, lay.vx_mps))]},
@@ -59,7 +59,7 @@ def _p3_config(model: FourierModel, modulation: float) -> dict:
                       "NumberPhotons": [w.photons_per_subap], "SigmaRON": w.read_noise_e,
                       "ExcessNoiseFactor": w.excess_noise_factor},
         "DM": {"NumberActuators": [n_act], "DmPitchs": [8.0 / (n_act - 1)], "DmHeights": [0.0], "AoArea": "square"},
-        "RTC": {"LoopGain_HO": x["gain"], "SensorFrameRate_HO": x["rate_hz"], "LoopDelaySteps_HO": x["delay_frames"]},
+        "RTC": {"LoopGain_HO": x.gain, "SensorFrameRate_HO": x.rate_hz, "LoopDelaySteps_HO": x.delay_frames},
     }
 
 

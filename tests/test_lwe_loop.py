@@ -1,4 +1,4 @@
-"""The low-wind effect and dead actuators inside the closed loop (issue 13, item 5), quick fidelity,
+"""The low-wind effect and dead actuators inside the closed loop, quick fidelity,
 no turbulence, no noise: what the disturbance costs and what the loop gives back."""
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ristretto_grid.config import compose
+from ristretto_grid.servo import Integrator
 from ristretto_grid.simulate import simulate
 
 PETAL_100NM_Q0 = "lwe.modes=[{kind:petal,amplitude_m:1e-7,static:true,quadrants:[0],terms:[piston]}]"
@@ -55,7 +56,7 @@ def test_dead_actuator_raises_the_residual_and_the_loop_stays_stable():
 
 
 def test_vibration_closed_loop_tip_tilt_residual_is_rejection_times_psd():
-    """Tip/tilt vibration through the end-to-end loop (issue 13 item 5): no turbulence, no noise, one
+    """Tip/tilt vibration through the end-to-end loop: no turbulence, no noise, one
     peak at 50 Hz (damping 0.3, 20 nm RMS on each of tip and tilt), 2 kHz, delay 2 frames, gain 0.4 on
     both sensors (the B-WFS takes modes 1-100 at 0.06 s). The tip/tilt residual (``mode_residual_var``
     of KL modes 1-2, divided by the fraction p of the Zernike tip/tilt they hold: 0.97 on this basis,
@@ -81,7 +82,6 @@ def _vibration_residuals(seed: int):
     """(measured tip/tilt residual, theory, same-realisation integrator, p, open-loop variance) [m^2]
     of the vibration test above."""
     from ristretto_grid.config import as_structured, duration_s
-    from ristretto_grid.fourier.terms import Controller
     from ristretto_grid.optics import vibration as V
     from ristretto_grid.optics.disturbances import build_disturbances
     from ristretto_grid.simulate import prepare_instrument
@@ -104,14 +104,14 @@ def _vibration_residuals(seed: int):
     assert 0.9 < p < 1.0
     meas = float(ds.mode_residual_var.values[:2].sum()) * 1e-18 / p   # [m^2], tip + tilt
 
-    ctrl = Controller(rate_hz=rate, delay_frames=d, gain=g)
+    ctrl = Integrator(rate_hz=rate, delay_frames=d, gain=g)
     f = np.linspace(0.0, rate / 2, 400001)[1:]
     theory = 2 * np.trapezoid(np.abs(ctrl.rejection(f)) ** 2 * V.peak_psd(f, f0, zeta, sigma), f)
 
     # the same integrator on the series the loop was given (its seeded stream, control/loop.py)
     sc = as_structured(cfg)
     rng = np.random.default_rng(np.random.SeedSequence(int(sc.seed), spawn_key=(7921,)))
-    (vib,) = build_disturbances(sc, inst.pupil, inst.hodm, duration_s(cfg), rng)
+    (vib,) = build_disturbances(sc.lwe, sc.vibration, sc.xao.rate_hz, inst.pupil, inst.hodm, duration_s(cfg), rng)
     n = int(round(2.0 * rate))
     x = vib.coefficients_m[:n]
     c = np.zeros((n + d, 2))

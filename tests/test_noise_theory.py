@@ -1,10 +1,10 @@
-"""Noise propagation through the closed loop against theory (issue 17, item 3; SPEC section 9).
+"""Noise propagation through the closed loop against theory (SPEC section 9).
 
 The end-to-end loop runs on a static flat wavefront (``atmosphere.enabled=false``) with photon,
 excess and read noise on; its residual per KL mode (sampled every 5 ms, the record's
 ``mode_residual_var``) is compared with :mod:`ristretto_grid.control.noise_theory`: the
 measurement-noise variance ``R C_s R^T`` of the calibrated sensor and detector times the
-integrator's noise gain ``sum h_k^2`` for the delay and gain. Tolerance 30 % (the issue's) per
+integrator's noise gain ``sum h_k^2`` for the delay and gain. Tolerance 30 % (the requirement's) per
 mode bin; the bins hold >= 500 samples (statistical error <= 6 %).
 
 Switched off to isolate the noise propagation: optical-gain compensation (its gains are 1 on a
@@ -26,6 +26,7 @@ import math
 import numpy as np
 import pytest
 
+from ristretto_grid import servo
 from ristretto_grid.config import as_structured, compose
 from ristretto_grid.control import noise_theory as nt
 from ristretto_grid.control.loop import Loop
@@ -40,19 +41,35 @@ TOL = 0.30
 
 
 # ------------------------------------------------------------------------------ integrator
+def noise_gain_closed_form(gain: float, delay_frames: int) -> float:
+    """Oracle: ``sum h_k^2`` of the integrator's closed-loop noise transfer (no leak), d = 1 or 2,
+    from the variance of the AR(1) and AR(2) processes. Raises ValueError for other delays or an
+    unstable loop (``g`` outside (0, 2) for d = 1, outside (0, 1) for d = 2)."""
+    g, d = float(gain), int(delay_frames)
+    if d == 1:
+        if not 0 < g < 2:
+            raise ValueError(f"gain {g} with delay 1 is unstable (stable for 0 < g < 2)")
+        return g / (2.0 - g)
+    if d == 2:
+        if not 0 < g < 1:
+            raise ValueError(f"gain {g} with delay 2 is unstable (stable for 0 < g < 1)")
+        return g * (1.0 + g) / ((1.0 - g) * (2.0 + g))
+    raise ValueError(f"closed form only for delay 1 or 2, got {d}")
+
+
 @pytest.mark.parametrize("d,g", [(1, 0.2), (1, 0.5), (1, 1.0), (1, 1.5), (2, 0.2), (2, 0.4), (2, 0.5), (2, 0.8)])
 def test_noise_gain_closed_form(d, g):
-    assert nt.noise_gain_closed_form(g, d) == pytest.approx(nt.noise_gain(g, d), rel=1e-9)
+    assert noise_gain_closed_form(g, d) == pytest.approx(servo.noise_gain(g, d), rel=1e-9)
 
 
 def test_noise_gain_values_and_errors():
-    assert nt.noise_gain_closed_form(1.0, 1) == 1.0           # residual = last measurement
-    assert nt.noise_gain_closed_form(0.4, 2) == pytest.approx(0.56 / 1.44)
+    assert noise_gain_closed_form(1.0, 1) == 1.0           # residual = last measurement
+    assert noise_gain_closed_form(0.4, 2) == pytest.approx(0.56 / 1.44)
     with pytest.raises(ValueError):
-        nt.noise_gain_closed_form(1.0, 2)                       # unstable
+        noise_gain_closed_form(1.0, 2)                       # unstable
     with pytest.raises(ValueError):
-        nt.noise_gain_closed_form(0.5, 3)
-    assert math.isinf(nt.noise_gain(1.0, 2))
+        noise_gain_closed_form(0.5, 3)
+    assert math.isinf(servo.noise_gain(1.0, 2))
 
 
 def test_noise_gain_with_offload():
@@ -60,7 +77,7 @@ def test_noise_gain_with_offload():
     # a second integrator that raises the noise gain most at 2 kHz / delay 2 (0.60 -> 0.84 at g 0.5)
     for rate, d, g in ((2000, 2, 0.5), (4000, 1, 1.0)):
         every = rate // 500
-        assert nt.noise_gain_with_offload(g, d, rate, every, 0.0, 1e-3) == pytest.approx(nt.noise_gain(g, d), rel=1e-9)
+        assert nt.noise_gain_with_offload(g, d, rate, every, 0.0, 1e-3) == pytest.approx(servo.noise_gain(g, d), rel=1e-9)
     assert nt.noise_gain_with_offload(0.5, 2, 2000, 4, 0.3, 1e-3) == pytest.approx(0.84, abs=0.01)
     assert nt.noise_gain_with_offload(1.0, 1, 4000, 8, 0.3, 1e-3) == pytest.approx(1.022, abs=0.005)
 
@@ -149,7 +166,7 @@ def test_closed_loop_noise_residual_per_mode(case, monkeypatch):
 
 
 def test_bwfs_noise_dominates_low_orders_at_proxima_flux():
-    """Issue 17: with noise on, the pi/8 B-WFS makes modes 1-100 worse than the pyramid would.
+    """With noise on, the pi/8 B-WFS makes modes 1-100 worse than the pyramid would.
     Per-mode noise residual at 2 kHz / delay 2, flat wavefront (theory, checked above): pi/8
     Zernike (gain 0.5) 1.6 nm against 0.37 nm for the pyramid on the same modes (gain 0.4); the
     sensitivities s^2: pi/8 0.08-0.13, pyramid 1.05-1.5."""
@@ -184,4 +201,4 @@ def test_spec9_anchor_unmodulated_pyramid():
     # F multiplies the photon variance (the read noise adds a few %); without read noise the
     # photon count scales as the noise gain (1 / 0.389 from delay 2 / gain 0.4 to delay 1 / gain 1)
     assert n_det / n_ideal == pytest.approx(1.3, rel=0.15)
-    assert n_goal / n_ideal == pytest.approx(1.0 / nt.noise_gain_closed_form(0.4, 2), rel=1e-4)
+    assert n_goal / n_ideal == pytest.approx(1.0 / noise_gain_closed_form(0.4, 2), rel=1e-4)

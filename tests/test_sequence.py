@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from ristretto_grid.control.controllers import ModalIntegrator, make_controller
+from ristretto_grid.control.controllers import ModalIntegrator
+from ristretto_grid.control.laws import make_law
 from ristretto_grid.control.sequence import AcquisitionSequencer, FrameEvent, SequenceTiming
 
 
@@ -162,7 +163,7 @@ def test_controller_from_config():
     from ristretto_grid.config import as_structured, compose
 
     cfg = as_structured(compose(["xao=baseline"]))
-    c = make_controller(cfg, 50, slice(0, 20))
+    c = make_law(cfg.xao, 50, slice(0, 20))
     assert c.delay_frames == 2 and np.all(c.gains == 0.4) and np.all(c.gains_b == 0.5)
     with pytest.raises(ValueError):
         ModalIntegrator(3, 0, np.ones(3))
