@@ -44,8 +44,10 @@ def _noise_gain_lyapunov(gain, delay_frames, leak=0.0):
     """Oracle: ``<|H|^2> = C W C^T``, ``W`` the solution of the discrete Lyapunov equation
     ``W = A W A^T + B B^T`` of the controllable canonical form of ``H`` (exact, any delay)."""
     d = int(delay_frames)
-    a = np.zeros(d + 1)
-    a[0], a[1], a[d] = 1.0, a[1] - (1.0 - leak), a[d] + gain
+    a = np.zeros(d + 1)                      # 1 + a_1 z^-1 + ... + a_d z^-d
+    a[0] = 1.0
+    a[1] -= 1.0 - leak
+    a[d] += gain
     A = np.zeros((d, d))
     A[0] = -a[1:]
     A[1:, :-1] = np.eye(d - 1)
@@ -103,8 +105,8 @@ def _ar1_optimum(a, q, r, rate, d, grid):
     f = np.concatenate([np.linspace(0, 50, 5001), np.linspace(50.05, rate / 2, 4000)])
     s = 2 * q / (rate * np.abs(1 - a * np.exp(-2j * np.pi * f / rate)) ** 2)
     e2 = np.abs(servo.rejection(f[:, None] / rate, grid[None, :], d)) ** 2
-    servo = np.trapezoid(s[:, None] * e2, f, axis=0)
-    return servo + r * np.array([servo.noise_gain(g, d) for g in grid])
+    lag = np.trapezoid(s[:, None] * e2, f, axis=0)
+    return lag + r * np.array([servo.noise_gain(g, d) for g in grid])
 
 
 @pytest.mark.parametrize("d,method", [(1, "replay"), (2, "replay"), (1, "psd"), (2, "psd")])
