@@ -88,7 +88,7 @@ def test_prediction_with_the_pyramid_beats_the_integrator(runs):
     assert wp < wi, {"integrator_nm": wi, "predictive_nm": wp, "lag_free_floor_nm": wf}
 
 
-@pytest.mark.xfail(strict=True, reason="finding: with the pyramid the controlled-mode residual "
+@pytest.mark.xfail(strict=True, reason="with the pyramid the controlled-mode residual "
                    "is floored by the sensor's aliasing (previous test); the 2x of the theory holds "
                    "with the ideal sensor only")
 def test_prediction_with_the_pyramid_halves_the_residual(runs):

@@ -385,9 +385,7 @@ def test_index_chromatism_scales_the_fitting_error_and_switches_with_the_e2e_key
     """atmosphere.index_chromatism: the e2e scales every row's OPD, the uncontrolled
     part included, by r = (n(lambda)-1)/(n(lambda_rwfs)-1). The Fourier model does the same: its
     fitting PSD at lambda is r^2 times the R-WFS's, its chromatism term lives in the controlled
-    domain; with the switch off both are achromatic. (Before: the fitting was achromatic and the
-    chromatism term always on, so the e2e 'chromatism' by removal, which carries the fitting's
-    r^2 - 1, read ~2x the Fourier term.)"""
+    domain; with the switch off both are achromatic (docs/findings/control-fourier.md)."""
     base = ["condition=p50", "airmass=1.25", "fidelity=quick"]
     on, off = _cfg(*base), _cfg(*base, "atmosphere.index_chromatism=false")
     m_on, m_off = FourierModel(on), FourierModel(off)

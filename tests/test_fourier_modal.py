@@ -1,4 +1,4 @@
-"""The Fourier model against the end-to-end instrument mode by mode (issue 17, items 3 and 4).
+"""The Fourier model against the end-to-end instrument mode by mode.
 
 * Mode <-> spatial-frequency correspondence (:func:`terms.mode_radius`): a pupil of area ``A``
   has ``A`` degrees of freedom per unit frequency area, so ``n`` KL modes fill the disc

@@ -1,4 +1,4 @@
-"""Term-by-term agreement of the Fourier model with TIPTOP's P3 ``fourierModel`` (issue 6).
+"""Term-by-term agreement of the Fourier model with TIPTOP's P3 ``fourierModel``.
 
 P3 is the optional extra ``fourier-check`` (PyPI ``astro-p3``, module ``p3``); without it these
 tests are skipped. Both models get the same single-conjugate system: an 8 m pupil with the VLT
@@ -85,7 +85,7 @@ def test_terms_agree_with_p3(case, monkeypatch, tmp_path):
 
 
 def test_dar_alone_agrees_with_p3(monkeypatch, tmp_path):
-    """DAR error of a perfect temporal response against P3's ``differentialRefractionPSD`` (issue 17).
+    """DAR error of a perfect temporal response against P3's ``differentialRefractionPSD``.
 
     The issue's case: 40x40 unmodulated pyramid at 925 nm, 2 kHz, 2 frames, gain 0.5, airmass
     1.27, science at 730 nm. P3 evaluates the refractive index at its default conditions (sea

@@ -1,4 +1,4 @@
-"""Pseudo-open-loop (POL) telemetry buffer of the adaptive control laws (issue 12).
+"""Pseudo-open-loop (POL) telemetry buffer of the adaptive control laws.
 
 The POL of frame k is ``measurement_m(k) + applied_m(k)`` (turbulence plus measurement noise,
 whatever the loop does), per mode [m OPD RMS]. :class:`PolTelemetry` keeps the latest

@@ -14,6 +14,7 @@ from typing import Any, Dict
 import numpy as np
 
 from .. import record
+from ..config import compose
 from .model import TERMS, FourierModel, FourierResult
 
 
@@ -91,8 +92,6 @@ def format_result(d: Dict[str, Any]) -> str:
 
 def fourier_main(args: Any) -> int:
     """Entry point of ``ristretto-grid fourier``: ``args.overrides`` (Hydra), ``args.json``."""
-    from ..config import compose
-
     cfg = compose(list(getattr(args, "overrides", []) or []))
     model = FourierModel(cfg)
     ok, why = model.stable()

@@ -22,6 +22,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import xarray as xr
+import yaml
 
 from .. import record
 from .model import TERMS, simulate_fourier
@@ -31,8 +32,6 @@ SPECTRAL = ("strehl", "rho_star_outer", "rho_planet_outer")
 
 
 def _configs_of(ds: xr.Dataset) -> List[Dict[str, Any]]:
-    import yaml
-
     if "config_yaml" not in ds:
         raise ValueError("the dataset has no config_yaml: pass configs= (one config per run)")
     vals = np.atleast_1d(np.asarray(ds["config_yaml"].values))

@@ -1,4 +1,4 @@
-"""Projection of the Fourier model's residual PSD onto KL-mode bins (issue 17, item 4).
+"""Projection of the Fourier model's residual PSD onto KL-mode bins.
 
 KL modes of the HODM are ordered by spatial frequency: mode ``n`` sits near the radius
 ``k_n = sqrt(n / (pi A))`` that encloses ``n`` degrees of freedom of a pupil of area ``A``
