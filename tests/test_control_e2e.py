@@ -22,6 +22,8 @@ import pytest
 import control_acceptance as acc
 
 from ristretto_grid import servo
+from ristretto_grid.config import compose
+from ristretto_grid.simulate import simulate
 
 BASE = ("fidelity=quick", "xao.bwfs.enabled=false", "piaan.enabled=false")
 LATE_S = 0.2
@@ -176,9 +178,6 @@ def test_same_seed_same_record_e2e():
     """Predictive controller with optimized fall-back gains (both adaptive laws acting: first
     update at ~0.16 s of 0.2 s), the PIAAN on: the same seed gives a bit-identical record
     (every variable; wall times excepted), another seed another one."""
-    from ristretto_grid.config import compose
-    from ristretto_grid.simulate import simulate
-
     ov = list(BASE[:2]) + ["piaan.decimation=4", "duration_s=0.2", "xao.controller=predictive",
                            "xao.gain_mode=optimized"]
     a = simulate(compose(ov + ["seed=3"]))

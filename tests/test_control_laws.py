@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 import control_acceptance as acc
-from scipy import linalg
+from scipy import linalg, signal
+from scipy.signal import lfilter
+from threadpoolctl import threadpool_limits
 
 from ristretto_grid import servo
 from ristretto_grid.config import ConfigError, as_structured, compose
@@ -88,8 +90,6 @@ def test_integrator_delay_convention(d, g):
 
 
 def test_welch_matches_scipy():
-    from scipy import signal
-
     x = np.random.default_rng(3).standard_normal((400, 7))
     for nps in (200, 128, 77):
         f, p = mg.pol_psd(x, 4000.0, nps)
@@ -116,7 +116,6 @@ def test_optimal_gain_matches_theory(d, method):
     # to 10 %, and its predicted residual is the closed-loop residual to 5 %.
     rate, a, n, m = 4000.0, 0.995, 8000, 4
     q, r = 1.0, 9.0
-    from scipy.signal import lfilter
 
     rng = np.random.default_rng(5)
     phi = lfilter([1.0], [1.0, -a], rng.standard_normal((n, m)) * np.sqrt(q), axis=0)
@@ -360,8 +359,6 @@ def test_predictor_cost():
     # matvec of 1200 x 5400 (the size of the R-WFS reconstruction at paper) timed in the same run
     # (this machine's speed varies ~3x): median frame (no fit) < 0.1 x, mean (fits amortised)
     # < 0.6 x the matvec (measured ~0.02 x and ~0.3 x on the loaded 2-core machine).
-    from threadpoolctl import threadpool_limits
-
     m, rate, n = 1200, 4000.0, 2000
     rng = np.random.default_rng(0)
     R = rng.standard_normal((m, 5400)).astype(np.float32)

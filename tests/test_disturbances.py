@@ -13,6 +13,7 @@ import scipy.signal
 
 from ristretto_grid.config import (ConfigError, VibrationConfig, VibrationPeakConfig, as_structured, compose,
                                    physics_dict, run_id, to_plain)
+from ristretto_grid.grid.expand import expand
 from ristretto_grid.optics import lwe as L
 from ristretto_grid.optics import vibration as V
 from ristretto_grid.optics.disturbances import Disturbance, ModalSeries, build_disturbances
@@ -382,8 +383,6 @@ def test_lwe_group_options_build(pupil64):
 def test_lwe_grid_expands_and_off_points_keep_their_run_ids():
     """conf/grid/lwe.yaml: 3 LWE modes x (p10, p50, p50 without atmosphere) x 2 rates x 3 B-WFS = 54;
     an LWE-off point is the plain config's run; the no-atmosphere points are the LWE-only ones."""
-    from ristretto_grid.grid.expand import expand
-
     plan = expand(["grid=lwe"])
     assert len(plan.points) == 54 and len({p.run_id for p in plan.points}) == 54
     off = [p for p in plan.points if "lwe=disabled" in p.label]
@@ -406,8 +405,6 @@ def test_lwe_grid_expands_and_off_points_keep_their_run_ids():
 def test_lwe_bwfs_grid_expands_the_bwfs_variants():
     """conf/grid/lwe_bwfs.yaml: petal, p50, 2 kHz x 3 B-WFS x (modes 1-50, 1-100) x (gate 0.3, off) = 12;
     its 100-mode gate-on points are the lwe grid's (same run ids)."""
-    from ristretto_grid.grid.expand import expand
-
     plan = expand(["grid=lwe_bwfs"])
     assert len(plan.points) == 12 and len({p.run_id for p in plan.points}) == 12
     cfgs = [p.config for p in plan.points]

@@ -7,14 +7,22 @@ import types
 
 import numpy as np
 import pytest
+import yaml
 from scipy import integrate
+from scipy.special import j0
 
 from ristretto_grid import record
 from ristretto_grid.config import compose, to_plain
 from ristretto_grid.fourier import coupling as fc
 from ristretto_grid.fourier import inputs, psd, terms
+from ristretto_grid.fourier.commands import fourier_main
+from ristretto_grid.fourier.compare import compare_with_fourier
 from ristretto_grid.fourier.model import TERMS, FourierModel, simulate_fourier
+from ristretto_grid.optics.pupil import make_circular_pupil, make_pupil
+from ristretto_grid.piaan import PiaanIFU
 from ristretto_grid.servo import Integrator
+from ristretto_grid.wfs.pyramid import PyramidWFS
+from ristretto_grid.wfs.zernike import ZernikeWFS
 
 
 @pytest.fixture(autouse=True)
@@ -29,8 +37,6 @@ def _cfg(*overrides):
 # --------------------------------------------------------------------------- spectrum
 def _radial_structure_function(r, r0, l0, lam):
     """D(r) = 2 int W(k) (1 - J0(2 pi k r)) 2 pi k dk [rad^2] (Hankel form, log-k quadrature)."""
-    from scipy.special import j0
-
     k = np.logspace(-7, 4, 40001)
     w = psd.von_karman_opd(k, r0, l0) * (2 * np.pi / lam) ** 2
     f = 2 * w * (1 - j0(2 * np.pi * k * r)) * 2 * np.pi * k * k
@@ -179,8 +185,6 @@ def test_zernike_sensitivity():
     # Clear pupil, tiny dot b0 -> 0: s -> 0; pi/2 with b0 = 1 everywhere is the optimum s = 2
     # (Chambouleyron et al. 2023). For the pi/8 B-WFS on a clear pupil with the 1.06 lambda/D dot,
     # b0(0) = 1 - J0(pi 1.06 / 2) = 0.61 so s^2 ~ (2 * 0.6 * sin(pi/8))^2 = 0.2 (0.1-0.3).
-    from ristretto_grid.optics.pupil import make_circular_pupil
-
     p = make_circular_pupil(64, supersampling=1).transmission.reshape(64, 64)
     s2 = terms.zernike_sensitivity2(p, np.pi / 8, 1.06)
     assert 0.1 < s2 < 0.3
@@ -193,8 +197,6 @@ def test_zernike_sensitivity():
 def test_airy_into_gaussian_fiber():
     # SPEC 9: clear circular pupil into a Gaussian fiber: 0.8145 at the best width w = 0.8947 R,
     # eta = 2 (1 - exp(-b^2))^2 / b^2, b = R / w. Binary 64 px pupil, no turbulence (Gamma = 1).
-    from ristretto_grid.optics.pupil import make_circular_pupil
-
     n = 64
     p = make_circular_pupil(n, supersampling=1).transmission.reshape(n, n)
     etas = []
@@ -220,9 +222,6 @@ def _random_screens(w_opd, grid, lam, n_px, n_screens, rng):
 def test_coherence_coupling_matches_monte_carlo():
     # <eta> from the coherence equals the average instantaneous coupling of Gaussian screens with
     # the same PSD (exact for the periodic screens; 4 sigma of the Monte-Carlo mean + 2 %).
-    from ristretto_grid.optics.pupil import make_pupil
-    from ristretto_grid.piaan import PiaanIFU
-
     n = 32
     pupil = make_pupil(n)
     lam = 730e-9
@@ -314,24 +313,18 @@ def test_unstable_loop_is_diverged():
 
 
 def test_compare_with_fourier_identity():
-    from ristretto_grid.fourier.compare import compare_with_fourier
-
     cfg = _cfg("condition=p90")
     rec = simulate_fourier(cfg)
     cmp = compare_with_fourier(rec, configs=[cfg])
     for q in ("wfe_nm_ratio", "rho_star_mean_ratio", "rho_planet_mean_ratio", "strehl_ratio"):
         assert np.allclose(cmp[q].values, 1.0)
     # a store-like dataset with a run dimension and config_yaml
-    import yaml
-
     ds = rec.expand_dims(run=["a"]).assign(config_yaml=("run", [yaml.safe_dump(cfg)]))
     cmp2 = compare_with_fourier(ds)
     assert cmp2.sizes["run"] == 1 and np.allclose(cmp2["wfe_nm_ratio"].values, 1.0)
 
 
 def test_cli_fourier(capsys):
-    from ristretto_grid.fourier.commands import fourier_main
-
     assert fourier_main(types.SimpleNamespace(overrides=["condition=p25"], json=True)) == 0
     d = json.loads(capsys.readouterr().out)
     assert set(d["wfe_terms_nm"]) == set(TERMS)
@@ -362,10 +355,6 @@ def test_sensitivity_model_matches_e2e_sensors():
     # (ristretto_grid.wfs): pi/8 Zernike (1.06 lambda/D dot) and the unmodulated 3-sided pyramid,
     # pixel integration included, at 3 and 8 cycles per pupil. Tolerance 25 % (measured at 120 px:
     # ZWFS 0.11-0.14 vs 0.125, pyramid 1.5-1.9 vs 2 Av^2).
-    from ristretto_grid.optics.pupil import make_pupil
-    from ristretto_grid.wfs.pyramid import PyramidWFS
-    from ristretto_grid.wfs.zernike import ZernikeWFS
-
     n, ns = 48, 24
     pupil = make_pupil(n)
     zw = ZernikeWFS(pupil, 925e-9, ns)

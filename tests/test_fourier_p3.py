@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import pytest
 
-pytest.importorskip("p3.aoSystem.fourierModel")
+fourierModel = pytest.importorskip("p3.aoSystem.fourierModel").fourierModel
 
 from ristretto_grid.config import compose, to_plain  # noqa: E402
 from ristretto_grid.fourier.model import FourierModel  # noqa: E402
@@ -65,8 +65,6 @@ def _p3_config(model: FourierModel, modulation: float) -> dict:
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_terms_agree_with_p3(case, monkeypatch, tmp_path):
-    from p3.aoSystem.fourierModel import fourierModel
-
     monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
     overrides, modulation = CASES[case]
     cfg = to_plain(compose(overrides + ["piaan.enabled=false"]))
@@ -96,8 +94,6 @@ def test_dar_alone_agrees_with_p3(monkeypatch, tmp_path):
     with the density-weighted heights (the default) 3.0 nm. The old ``dar`` term (servo+DAR minus
     servo, clipped at 0) was 0 here: the lag x DAR cross-term is -6 to -8 nm.
     """
-    from p3.aoSystem.fourierModel import fourierModel
-
     monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
     base = ["fidelity=paper", "xao=baseline", "xao.bwfs.enabled=false", "fidelity.n_subap=40",
             "xao.rwfs.wavelength_m=925e-9", "xao.gain=0.5", "airmass=1.27", "piaan.enabled=false",

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ristretto_grid.config import compose
+from ristretto_grid.config import as_structured, compose, duration_s
+from ristretto_grid.optics import vibration as V
+from ristretto_grid.optics.disturbances import build_disturbances
 from ristretto_grid.servo import Integrator
-from ristretto_grid.simulate import simulate
+from ristretto_grid.simulate import prepare_instrument, simulate
 
 PETAL_100NM_Q0 = "lwe.modes=[{kind:petal,amplitude_m:1e-7,static:true,quadrants:[0],terms:[piston]}]"
 CALM = ["atmosphere.enabled=false", "noise.enabled=false", "dm.lodm_enabled=false", "duration_s=0.12",
@@ -81,11 +83,6 @@ def test_vibration_closed_loop_tip_tilt_residual_is_rejection_times_psd():
 def _vibration_residuals(seed: int):
     """(measured tip/tilt residual, theory, same-realisation integrator, p, open-loop variance) [m^2]
     of the vibration test above."""
-    from ristretto_grid.config import as_structured, duration_s
-    from ristretto_grid.optics import vibration as V
-    from ristretto_grid.optics.disturbances import build_disturbances
-    from ristretto_grid.simulate import prepare_instrument
-
     rate, d, g = 2000.0, 2, 0.4
     f0, zeta, sigma = 50.0, 0.3, 20e-9
     cfg = compose(["atmosphere.enabled=false", "noise.enabled=false", "dm.lodm_enabled=false",
