@@ -138,7 +138,7 @@ def noise_gains(delay_frames: int, leak: float, gains: Any) -> np.ndarray:
     return _noise_gains(int(delay_frames), float(leak), tuple(float(g) for g in np.ravel(gains)))
 
 
-def gain_grid(delay_frames: int, leak: float = 0.0, gain_margin: float = 2.0, n_grid: int = 96,
+def gain_grid(delay_frames: int, leak: float, gain_margin: float, n_grid: int,
               min_fraction: float = 1e-3) -> np.ndarray:
     """Geometric grid of candidate gains from ``min_fraction g_cap`` to ``g_cap = g_max / gain_margin``."""
     if gain_margin < 1.0:

@@ -51,6 +51,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from ..config import XaoConfig
 from ..servo import gain_grid, max_stable_gain, noise_gain, noise_gains, rejection, rejection2
 from .controllers import ModalIntegrator
 from .telemetry import PolTelemetry
@@ -238,7 +239,7 @@ def replay_cost(pol_m: np.ndarray, gains: np.ndarray, delay_frames: int, leak: f
 
 
 def optimize_gains(pol_m: np.ndarray, rate_hz: float, delay_frames: int, leak: float = 0.0,
-                   gain_margin: float = 2.0, n_grid: int = 96, noise_band: float = 0.3,
+                   gain_margin: float = XaoConfig.gain_margin, n_grid: int = 96, noise_band: float = 0.3,
                    nperseg: Optional[int] = None, method: str = "replay") -> GainOptimization:
     """Per-mode gains minimising the residual variance, from a POL series (n_frames, n_modes) [m].
 
@@ -295,7 +296,8 @@ class GainOptimizer:
     """
 
     def __init__(self, n_modes: int, rate_hz: float, delay_frames: int, leak: float = 0.0,
-                 update_s: float = 0.1, window_s: float = 0.1, settle_s: float = 0.02, gain_margin: float = 2.0,
+                 update_s: float = XaoConfig.gain_update_s, window_s: float = XaoConfig.gain_window_s,
+                 settle_s: float = XaoConfig.control_settle_s, gain_margin: float = XaoConfig.gain_margin,
                  n_grid: int = 96):
         self.rate_hz = float(rate_hz)
         self.delay_frames = int(delay_frames)
@@ -352,7 +354,8 @@ class OptimizedGainController(ModalIntegrator):
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
-                 update_s: float = 0.1, window_s: float = 0.1, settle_s: float = 0.02, gain_margin: float = 2.0):
+                 update_s: float = XaoConfig.gain_update_s, window_s: float = XaoConfig.gain_window_s,
+                 settle_s: float = XaoConfig.control_settle_s, gain_margin: float = XaoConfig.gain_margin):
         super().__init__(n_modes, delay_frames, gains, gains_b, b_range, leak)
         self.optimizer = GainOptimizer(n_modes, rate_hz, delay_frames, leak, update_s, window_s, settle_s,
                                        gain_margin)

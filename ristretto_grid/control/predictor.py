@@ -71,6 +71,7 @@ from typing import Any, Optional, Tuple
 
 import numpy as np
 
+from ..config import XaoConfig
 from ..servo import max_stable_gain, rejection2
 from .controllers import Controller
 from .modal_gains import GainOptimizer, _plateau_variance, _tapered_periodogram, apply_optimized_gains
@@ -119,7 +120,8 @@ def prediction_error2(S: np.ndarray, w: np.ndarray, n_pairs: int) -> np.ndarray:
     return (yy - 2 * np.einsum("mi,mi->m", w, b) + quad) / max(1, n_pairs)
 
 
-def fit_predictor(pol_m: np.ndarray, order: int, delay_frames: int, regularisation: float = 1e-6) -> np.ndarray:
+def fit_predictor(pol_m: np.ndarray, order: int, delay_frames: int,
+                  regularisation: float = XaoConfig.predictor_regularisation) -> np.ndarray:
     """Ridge least-squares ``delay_frames``-step predictor of each mode's POL series
     ``pol_m`` (n_frames, n_modes). Returns weights (order, n_modes): row j multiplies
     ``pol_{k-j}``."""
@@ -164,10 +166,13 @@ class PredictiveController(Controller):
 
     def __init__(self, n_modes: int, delay_frames: int, gains: Any, gains_b: Any,
                  b_range: Tuple[int, int] = (0, 0), leak: float = 0.0, *, rate_hz: float,
-                 order: int = 6, window_s: float = 0.1, update_s: float = 0.1, settle_s: float = 0.02,
-                 regularisation: float = 1e-6, guard_ratio: float = 1.2, guard_tau_s: float = 0.01,
-                 optimize_fallback_gains: bool = False, gain_update_s: float = 0.1, gain_window_s: float = 0.1,
-                 gain_margin: float = 2.0):
+                 order: int = XaoConfig.predictor_order, window_s: float = XaoConfig.predictor_window_s,
+                 update_s: float = XaoConfig.predictor_update_s, settle_s: float = XaoConfig.control_settle_s,
+                 regularisation: float = XaoConfig.predictor_regularisation,
+                 guard_ratio: float = XaoConfig.predictor_guard_ratio,
+                 guard_tau_s: float = XaoConfig.predictor_guard_tau_s, optimize_fallback_gains: bool = False,
+                 gain_update_s: float = XaoConfig.gain_update_s, gain_window_s: float = XaoConfig.gain_window_s,
+                 gain_margin: float = XaoConfig.gain_margin):
         # Self-contained state (only the Controller ABC's names are shared with
         # control/controllers.py, so this class does not depend on its base's internals).
         if int(delay_frames) < 1:
