@@ -39,10 +39,9 @@ against):
     d = 1:  g / (2 - g)                      (1 at g = 1: the residual is the last measurement)
     d = 2:  g (1 + g) / ((1 - g) (2 + g))    (0.389 at g = 0.4, 0.6 at g = 0.5)
 
-With optical-gain compensation the modal
-gain is ``g / og_i`` and the loop gain ``g`` (on a flat wavefront og = 1); in turbulence the
-noise is amplified by ``1 / og_i^2`` at fixed loop gain (:func:`noise_residual_per_mode`'s
-``compensation``).
+With optical-gain compensation the modal gain is ``g / og_i`` and the loop gain ``g`` (on a
+flat wavefront og = 1); in turbulence the noise is amplified by ``1 / og_i^2`` at fixed loop
+gain (:func:`noise_residual_per_mode`'s ``compensation``).
 """
 from __future__ import annotations
 

@@ -14,9 +14,9 @@ PSD of the Fourier mode ``k`` is a sum of lines at ``f = k . v_l`` with powers `
 the temporal integral is closed-form); ``N(k)`` is the per-frame noise PSD before the noise gain
 (``terms.noise_psd`` at unit noise gain). The minimum is taken over a geometric grid of
 ``N_GRID`` gains up to the e2e bound ``g_max(d) / xao.gain_margin``
-(:func:`ristretto_grid.servo.gain_grid`), exactly the bound of the end-to-end optimiser. Aliasing and differential refraction are then computed with the gain chosen at each
-``k`` (they are not part of the optimisation, as in the e2e optimiser, which sees aliasing as
-signal). This is the Fourier-domain counterpart of Gendron & Lena (1994) per Fourier mode.
+(:func:`ristretto_grid.servo.gain_grid`), exactly the bound of the end-to-end optimiser.
+Aliasing and differential refraction are then computed with the gain chosen at each ``k`` (they
+are not part of the optimisation, as in the e2e optimiser, which sees aliasing as signal). This is the Fourier-domain counterpart of Gendron & Lena (1994) per Fourier mode.
 
 Ideal-predictor bound (``controller=predictive``)
 -------------------------------------------------
