@@ -7,13 +7,22 @@ import types
 
 import numpy as np
 import pytest
+import yaml
 from scipy import integrate
+from scipy.special import j0
 
 from ristretto_grid import record
 from ristretto_grid.config import compose, to_plain
 from ristretto_grid.fourier import coupling as fc
-from ristretto_grid.fourier import psd, terms
+from ristretto_grid.fourier import inputs, psd, terms
+from ristretto_grid.fourier.commands import fourier_main
+from ristretto_grid.fourier.compare import compare_with_fourier
 from ristretto_grid.fourier.model import TERMS, FourierModel, simulate_fourier
+from ristretto_grid.optics.pupil import make_circular_pupil, make_pupil
+from ristretto_grid.piaan import PiaanIFU
+from ristretto_grid.servo import Integrator
+from ristretto_grid.wfs.pyramid import PyramidWFS
+from ristretto_grid.wfs.zernike import ZernikeWFS
 
 
 @pytest.fixture(autouse=True)
@@ -28,8 +37,6 @@ def _cfg(*overrides):
 # --------------------------------------------------------------------------- spectrum
 def _radial_structure_function(r, r0, l0, lam):
     """D(r) = 2 int W(k) (1 - J0(2 pi k r)) 2 pi k dk [rad^2] (Hankel form, log-k quadrature)."""
-    from scipy.special import j0
-
     k = np.logspace(-7, 4, 40001)
     w = psd.von_karman_opd(k, r0, l0) * (2 * np.pi / lam) ** 2
     f = 2 * w * (1 - j0(2 * np.pi * k * r)) * 2 * np.pi * k * k
@@ -89,20 +96,20 @@ def test_fitting_coefficient(n_act, n_modes):
 # --------------------------------------------------------------------------- controller
 def test_controller_transfer_functions():
     # g = 1, d = 1: pure one-frame delay, |E|^2 = 4 sin^2(pi f T), noise gain 1.
-    c = terms.Controller(1000.0, 1, 1.0)
+    c = Integrator(1000.0, 1, 1.0)
     f = np.linspace(1, 499, 50)
     assert np.allclose(np.abs(c.rejection(f)) ** 2, 4 * np.sin(np.pi * f / 1000) ** 2)
     assert c.noise_gain == pytest.approx(1.0)
     # g = 0.5, d = 1: H = g z^-1 / (1 - (1-g) z^-1), sum h^2 = g / (2 - g) = 1/3
-    assert terms.Controller(1000.0, 1, 0.5).noise_gain == pytest.approx(1 / 3, rel=1e-6)
+    assert Integrator(1000.0, 1, 0.5).noise_gain == pytest.approx(1 / 3, rel=1e-6)
     # noise gain = band average of |H|^2 (d = 2, g = 0.4)
-    c2 = terms.Controller(2000.0, 2, 0.4)
+    c2 = Integrator(2000.0, 2, 0.4)
     ff = (np.arange(20000) + 0.5) / 20000 * 2000 - 1000
     assert np.mean(np.abs(c2.closed_loop(ff)) ** 2) == pytest.approx(c2.noise_gain, rel=1e-4)
     # stability: d = 2 is stable for g < 1 (z^2 - z + g = 0)
-    assert terms.Controller(2000.0, 2, 0.95).is_stable
-    assert not terms.Controller(2000.0, 2, 1.05).is_stable
-    assert not terms.Controller(2000.0, 1, 2.1).is_stable
+    assert Integrator(2000.0, 2, 0.95).is_stable
+    assert not Integrator(2000.0, 2, 1.05).is_stable
+    assert not Integrator(2000.0, 1, 2.1).is_stable
     assert abs(c.rejection(np.array([0.0]))[0]) == 0.0
 
 
@@ -110,7 +117,7 @@ def _one_layer_servo(rate, delay, gain, grid, l0=1e5, v=10.0, r0=0.2, big_domain
     D = 8.0
     w = psd.von_karman_opd(grid.k, r0, l0)
     dom = np.ones(grid.k.shape, bool) if big_domain else terms.controlled_domain(grid, D, 41, 1200, [60])
-    ctl = terms.Controller(rate, delay, gain)
+    ctl = Integrator(rate, delay, gain)
     s = terms.servo_psd(grid, w, dom, ctl, np.array([1.0]), np.array([v]), np.array([0.0]))
     var = grid.variance(s) * (2 * np.pi / 500e-9) ** 2
     if big_domain:   # beyond the grid 2(1 - cos(2 pi k v tau)) averages to 2
@@ -178,8 +185,6 @@ def test_zernike_sensitivity():
     # Clear pupil, tiny dot b0 -> 0: s -> 0; pi/2 with b0 = 1 everywhere is the optimum s = 2
     # (Chambouleyron et al. 2023). For the pi/8 B-WFS on a clear pupil with the 1.06 lambda/D dot,
     # b0(0) = 1 - J0(pi 1.06 / 2) = 0.61 so s^2 ~ (2 * 0.6 * sin(pi/8))^2 = 0.2 (0.1-0.3).
-    from ristretto_grid.optics.pupil import make_circular_pupil
-
     p = make_circular_pupil(64, supersampling=1).transmission.reshape(64, 64)
     s2 = terms.zernike_sensitivity2(p, np.pi / 8, 1.06)
     assert 0.1 < s2 < 0.3
@@ -192,8 +197,6 @@ def test_zernike_sensitivity():
 def test_airy_into_gaussian_fiber():
     # SPEC 9: clear circular pupil into a Gaussian fiber: 0.8145 at the best width w = 0.8947 R,
     # eta = 2 (1 - exp(-b^2))^2 / b^2, b = R / w. Binary 64 px pupil, no turbulence (Gamma = 1).
-    from ristretto_grid.optics.pupil import make_circular_pupil
-
     n = 64
     p = make_circular_pupil(n, supersampling=1).transmission.reshape(n, n)
     etas = []
@@ -219,9 +222,6 @@ def _random_screens(w_opd, grid, lam, n_px, n_screens, rng):
 def test_coherence_coupling_matches_monte_carlo():
     # <eta> from the coherence equals the average instantaneous coupling of Gaussian screens with
     # the same PSD (exact for the periodic screens; 4 sigma of the Monte-Carlo mean + 2 %).
-    from ristretto_grid.optics.pupil import make_pupil
-    from ristretto_grid.piaan import PiaanIFU
-
     n = 32
     pupil = make_pupil(n)
     lam = 730e-9
@@ -279,17 +279,16 @@ def test_dar_and_chromatism_physics():
     assert np.all(m0.wfe_terms_nm["dar"] == 0) and np.all(m0.wfe_terms_nm["servo_dar"] == 0)
     assert np.all(dar > 0)
     assert dar[0] > dar[-1]                # 620 nm is farther from both WFS bands than 840 nm
-    # issue 17: dar is the DAR of a perfect temporal response, servo_dar the lag x DAR cross-term;
+    # dar is the DAR of a perfect temporal response, servo_dar the lag x DAR cross-term;
     # together with servo_lag they are exactly the servo+DAR PSD (the total is unchanged)
     mod = FourierModel(_cfg("airmass=2.0"))
     t = mod.psd_terms()
     c, bd, rd = mod.domains()
     lay = mod.layers
-    from ristretto_grid.fourier import inputs
     both = np.zeros_like(t["dar"])
     for dom, wfs, ctl in ((rd, mod.wfs_r, mod.ctrl_r), (bd, mod.wfs_b, mod.ctrl_b)):
         for i, lam in enumerate(mod.wavelengths_m):
-            sh = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, mod.c)
+            sh = inputs.dar_shifts_m(lay, wfs.wavelength_m, lam, mod.c.atmosphere)
             both[i] += terms.servo_dar_psd(mod.grid, mod.open_loop_psd(), dom, ctl, lay.weights,
                                            lay.vx_mps, lay.vy_mps, sh)
     np.testing.assert_allclose((t["servo_lag"] + t["dar"] + t["servo_dar"]).sum(axis=(1, 2)),
@@ -314,24 +313,18 @@ def test_unstable_loop_is_diverged():
 
 
 def test_compare_with_fourier_identity():
-    from ristretto_grid.fourier.compare import compare_with_fourier
-
     cfg = _cfg("condition=p90")
     rec = simulate_fourier(cfg)
     cmp = compare_with_fourier(rec, configs=[cfg])
     for q in ("wfe_nm_ratio", "rho_star_mean_ratio", "rho_planet_mean_ratio", "strehl_ratio"):
         assert np.allclose(cmp[q].values, 1.0)
     # a store-like dataset with a run dimension and config_yaml
-    import yaml
-
     ds = rec.expand_dims(run=["a"]).assign(config_yaml=("run", [yaml.safe_dump(cfg)]))
     cmp2 = compare_with_fourier(ds)
     assert cmp2.sizes["run"] == 1 and np.allclose(cmp2["wfe_nm_ratio"].values, 1.0)
 
 
 def test_cli_fourier(capsys):
-    from ristretto_grid.fourier.commands import fourier_main
-
     assert fourier_main(types.SimpleNamespace(overrides=["condition=p25"], json=True)) == 0
     d = json.loads(capsys.readouterr().out)
     assert set(d["wfe_terms_nm"]) == set(TERMS)
@@ -362,10 +355,6 @@ def test_sensitivity_model_matches_e2e_sensors():
     # (ristretto_grid.wfs): pi/8 Zernike (1.06 lambda/D dot) and the unmodulated 3-sided pyramid,
     # pixel integration included, at 3 and 8 cycles per pupil. Tolerance 25 % (measured at 120 px:
     # ZWFS 0.11-0.14 vs 0.125, pyramid 1.5-1.9 vs 2 Av^2).
-    from ristretto_grid.optics.pupil import make_pupil
-    from ristretto_grid.wfs.pyramid import PyramidWFS
-    from ristretto_grid.wfs.zernike import ZernikeWFS
-
     n, ns = 48, 24
     pupil = make_pupil(n)
     zw = ZernikeWFS(pupil, 925e-9, ns)
@@ -382,22 +371,18 @@ def test_sensitivity_model_matches_e2e_sensors():
 
 # --------------------------------------------------------------------------- index chromatism
 def test_index_chromatism_scales_the_fitting_error_and_switches_with_the_e2e_key():
-    """atmosphere.index_chromatism (issue 17): the e2e scales every row's OPD, the uncontrolled
+    """atmosphere.index_chromatism: the e2e scales every row's OPD, the uncontrolled
     part included, by r = (n(lambda)-1)/(n(lambda_rwfs)-1). The Fourier model does the same: its
     fitting PSD at lambda is r^2 times the R-WFS's, its chromatism term lives in the controlled
-    domain; with the switch off both are achromatic. (Before: the fitting was achromatic and the
-    chromatism term always on, so the e2e 'chromatism' by removal, which carries the fitting's
-    r^2 - 1, read ~2x the Fourier term.)"""
-    from ristretto_grid.fourier import inputs
-
+    domain; with the switch off both are achromatic (docs/findings/control-fourier.md)."""
     base = ["condition=p50", "airmass=1.25", "fidelity=quick"]
     on, off = _cfg(*base), _cfg(*base, "atmosphere.index_chromatism=false")
     m_on, m_off = FourierModel(on), FourierModel(off)
     t_on, t_off = m_on.psd_terms(), m_off.psd_terms()
     g = m_on.grid
-    n_r = inputs.refractivity(m_on.wfs_r.wavelength_m, on)
+    n_r = inputs.refractivity(m_on.wfs_r.wavelength_m, m_on.c.atmosphere)
     for i, lam in enumerate(m_on.wavelengths_m):
-        r = inputs.refractivity(lam, on) / n_r
+        r = inputs.refractivity(lam, m_on.c.atmosphere) / n_r
         assert g.variance(t_on["fitting"][i]) == pytest.approx(r ** 2 * g.variance(t_off["fitting"][i]), rel=1e-9)
         assert g.variance(t_off["chromatism"][i]) == 0.0
         assert g.variance(t_on["chromatism"][i]) > 0.0

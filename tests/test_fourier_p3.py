@@ -1,4 +1,4 @@
-"""Term-by-term agreement of the Fourier model with TIPTOP's P3 ``fourierModel`` (issue 6).
+"""Term-by-term agreement of the Fourier model with TIPTOP's P3 ``fourierModel``.
 
 P3 is the optional extra ``fourier-check`` (PyPI ``astro-p3``, module ``p3``); without it these
 tests are skipped. Both models get the same single-conjugate system: an 8 m pupil with the VLT
@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import pytest
 
-pytest.importorskip("p3.aoSystem.fourierModel")
+fourierModel = pytest.importorskip("p3.aoSystem.fourierModel").fourierModel
 
 from ristretto_grid.config import compose, to_plain  # noqa: E402
 from ristretto_grid.fourier.model import FourierModel  # noqa: E402
@@ -41,13 +41,13 @@ def _p3_config(model: FourierModel, modulation: float) -> dict:
     c = model.c
     lay = model.layers
     w = model.wfs_r
-    x = c["xao"]
-    n_act = int(c["fidelity"]["hodm_actuators"])
+    x = c.xao
+    n_act = int(c.fidelity.hodm_actuators)
     mas = SCI_WL / (2 * 8.0) / 4.84813681109536e-9          # Nyquist at 730 nm [mas]
     return {
         "telescope": {"TelescopeDiameter": 8.0, "ObscurationRatio": VLT_OBSTRUCTION_M / 8.0,
                       "Resolution": 240, "ZenithAngle": 0.0},
-        "atmosphere": {"Wavelength": 500e-9, "L0": lay.outer_scale_m, "Seeing": c["condition"]["seeing_arcsec"],
+        "atmosphere": {"Wavelength": 500e-9, "L0": lay.outer_scale_m, "Seeing": c.condition.seeing_arcsec,
                        "Cn2Weights": [float(v) for v in lay.weights], "Cn2Heights": [float(v) for v in lay.heights_m],
                        "WindSpeed": [float(v) for v in lay.speeds_mps],
                        "WindDirection": [float(v) for v in np.degrees(np.arctan2(lay.vy_mps, lay.vx_mps))]},
@@ -59,14 +59,12 @@ def _p3_config(model: FourierModel, modulation: float) -> dict:
                       "NumberPhotons": [w.photons_per_subap], "SigmaRON": w.read_noise_e,
                       "ExcessNoiseFactor": w.excess_noise_factor},
         "DM": {"NumberActuators": [n_act], "DmPitchs": [8.0 / (n_act - 1)], "DmHeights": [0.0], "AoArea": "square"},
-        "RTC": {"LoopGain_HO": x["gain"], "SensorFrameRate_HO": x["rate_hz"], "LoopDelaySteps_HO": x["delay_frames"]},
+        "RTC": {"LoopGain_HO": x.gain, "SensorFrameRate_HO": x.rate_hz, "LoopDelaySteps_HO": x.delay_frames},
     }
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_terms_agree_with_p3(case, monkeypatch, tmp_path):
-    from p3.aoSystem.fourierModel import fourierModel
-
     monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
     overrides, modulation = CASES[case]
     cfg = to_plain(compose(overrides + ["piaan.enabled=false"]))
@@ -85,7 +83,7 @@ def test_terms_agree_with_p3(case, monkeypatch, tmp_path):
 
 
 def test_dar_alone_agrees_with_p3(monkeypatch, tmp_path):
-    """DAR error of a perfect temporal response against P3's ``differentialRefractionPSD`` (issue 17).
+    """DAR error of a perfect temporal response against P3's ``differentialRefractionPSD``.
 
     The issue's case: 40x40 unmodulated pyramid at 925 nm, 2 kHz, 2 frames, gain 0.5, airmass
     1.27, science at 730 nm. P3 evaluates the refractive index at its default conditions (sea
@@ -96,8 +94,6 @@ def test_dar_alone_agrees_with_p3(monkeypatch, tmp_path):
     with the density-weighted heights (the default) 3.0 nm. The old ``dar`` term (servo+DAR minus
     servo, clipped at 0) was 0 here: the lag x DAR cross-term is -6 to -8 nm.
     """
-    from p3.aoSystem.fourierModel import fourierModel
-
     monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
     base = ["fidelity=paper", "xao=baseline", "xao.bwfs.enabled=false", "fidelity.n_subap=40",
             "xao.rwfs.wavelength_m=925e-9", "xao.gain=0.5", "airmass=1.27", "piaan.enabled=false",

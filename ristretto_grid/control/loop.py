@@ -40,10 +40,13 @@ import numpy as np
 
 from ..config import ConfigLike, RunConfig, resolve
 from ..optics.atmosphere import Atmosphere
+from ..optics.disturbances import build_disturbances
 from ..wfs.detector import Detector
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
 from .calibration import push_pull_amplitude_m
-from .controllers import Controller, make_controller
+from .controllers import Controller
+from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
+from .laws import make_law
 from .optical_gain import OpticalGainTracker
 from .sequence import AcquisitionSequencer, FrameEvent, SequenceTiming, averaging_start_s  # noqa: F401
 from .telemetry import LodmModalShape
@@ -187,7 +190,6 @@ def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
 
 def ideal_sensors(cfg: RunConfig, inst: Any, detectors: "Detectors") -> Dict[str, Any]:
     """The ideal sensors of ``ablation.ideal_sensor`` by channel name (empty when off)."""
-    from ..wfs.ideal import IdealSensor, calibrated_noise_rms_m
 
     if not cfg.ablation.ideal_sensor:
         return {}
@@ -214,7 +216,7 @@ class Loop:
     ``opd_m(t_s) -> (N,) or None``, an achromatic OPD added to every row). ``run()`` returns a
     dict of record values (see :mod:`ristretto_grid.record`). ``observers``: callables
     ``observer(frame)`` given every frame's :class:`~.accumulators.Frame` after the accumulators
-    (diagnostics and tests, e.g. control/acceptance.py; they must not modify it).
+    (diagnostics and tests, e.g. tests/control_acceptance.py; they must not modify it).
     """
 
     def __init__(self, inst: Any, settings: LoopSettings, sequencer: AcquisitionSequencer, atmosphere: Any,
@@ -246,7 +248,6 @@ class Loop:
         Default disturbances: the low-wind effect and vibrations of ``lwe`` / ``vibration``
         (optics/disturbances.py), from their own seeded stream (the turbulence and noise streams
         do not depend on them)."""
-        from ..optics.disturbances import build_disturbances
 
         spec = resolve(spec)
         cfg = spec.config
@@ -262,10 +263,10 @@ class Loop:
         if detectors is None:
             detectors = Detectors.from_config(cfg, inst, 1.0 / settings.rate_hz)
         if controller is None:
-            controller = make_controller(cfg, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
+            controller = make_law(cfg.xao, inst.n_modes, inst.bwfs.modes if inst.bwfs is not None else None)
         if disturbances is None:
             rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(7921,)))
-            disturbances = build_disturbances(cfg, inst.pupil, inst.hodm, duration_s, rng)
+            disturbances = build_disturbances(cfg.lwe, cfg.vibration, cfg.xao.rate_hz, inst.pupil, inst.hodm, duration_s, rng)
         return cls(inst, settings, AcquisitionSequencer(timing), atmosphere, detectors, controller,
                    OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors))
 
