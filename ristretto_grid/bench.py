@@ -42,7 +42,7 @@ from .config import as_structured, compose, duration_s
 from .control.loop import FrameTimer, Loop
 from .control.sequence import averaging_start_s
 from .instrument import Instrument
-from .simulate import _threads_one
+from .threads import one_blas_thread
 
 
 def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dict[str, Any]:
@@ -53,7 +53,7 @@ def run_bench(overrides: Optional[List[str]] = None, n_frames: int = 200) -> Dic
     t_steady = averaging_start_s(cfg.xao, float("inf"))
     t_clock, span = adaptive_steady_state(cfg, t_steady, n_frames / rate)
     duration = max(2.0 * t_steady, t_clock + span)
-    with _threads_one():
+    with one_blas_thread():
         t0 = time.perf_counter()
         inst = Instrument.build(cfg)
         load_s = time.perf_counter() - t0
@@ -182,7 +182,7 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
     cfg_dc = compose(list(overrides or []))
     cfg = as_structured(cfg_dc)
     dur = duration_s(cfg_dc)
-    with _threads_one():
+    with one_blas_thread():
         t0 = time.perf_counter()
         inst = Instrument.build(cfg)
         t1 = time.perf_counter()

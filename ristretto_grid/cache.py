@@ -21,6 +21,8 @@ from typing import Any, Callable, Dict
 
 import numpy as np
 
+from .threads import one_blas_thread
+
 CACHE_VERSION = 1
 
 
@@ -51,7 +53,8 @@ def cached_arrays(kind: str, inputs: Dict[str, Any], build: Callable[[], Dict[st
                   enabled: bool = True) -> Dict[str, np.ndarray]:
     """Load the arrays of artefact ``kind`` for ``inputs``, building and saving them if absent."""
     if not enabled or os.environ.get("RISTRETTO_NO_CACHE"):
-        return build()
+        with one_blas_thread():
+            return build()
     path = cache_dir() / (key_of(kind, inputs) + ".npz")
     if path.exists():
         try:
@@ -61,7 +64,8 @@ def cached_arrays(kind: str, inputs: Dict[str, Any], build: Callable[[], Dict[st
             logging.getLogger(__name__).warning("calibration cache file %s is unreadable (%s: %s): rebuilt",
                                                 path, type(exc).__name__, exc)
             path.unlink(missing_ok=True)
-    arrays = build()
+    with one_blas_thread():   # the entry does not depend on the thread count of its writer
+        arrays = build()
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem + ".", suffix=".tmp.npz")
     try:
         with os.fdopen(fd, "wb") as f:

@@ -32,6 +32,7 @@ from .optics.dm import HODM, LODM
 from .optics.modes import kl_basis, low_order_filter
 from .optics.pupil import make_pupil
 from .piaan import PiaanIFU
+from .threads import one_blas_thread
 from .wfs.base import pupil_field
 from .wfs.factory import make_wfs, optics_dict
 
@@ -239,7 +240,8 @@ class Instrument:
         if use_memo and key in _MEMO:
             _MEMO.move_to_end(key)
             return _MEMO[key]
-        inst = cls._build(spec)
+        with one_blas_thread():   # the same bits whoever builds it (ristretto_grid/threads.py)
+            inst = cls._build(spec)
         inst.cache_key = key
         if use_memo:
             _MEMO[key] = inst

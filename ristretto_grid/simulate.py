@@ -13,7 +13,6 @@ import os
 import socket
 import time
 import traceback
-from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, Dict
 
@@ -24,20 +23,12 @@ from . import record
 from .config import ConfigLike, RunSpec, resolve
 from .control.loop import Divergence, FrameTimer, Loop
 from .instrument import Instrument
-
-
-def _threads_one():
-    try:
-        from threadpoolctl import threadpool_limits   # local: optional dependency
-
-        return threadpool_limits(limits=1)
-    except Exception:  # pragma: no cover
-        return nullcontext()
+from .threads import one_blas_thread
 
 
 def prepare_instrument(config: ConfigLike) -> Instrument:
     """Build (or load from the cache) the instrument of ``config``; returns it."""
-    with _threads_one():
+    with one_blas_thread():
         return Instrument.build(resolve(config))
 
 
@@ -56,7 +47,8 @@ def simulate(config: ConfigLike, *, progress: Any = None) -> xr.Dataset:
     if cfg.model == "fourier":
         from .fourier.model import simulate_fourier   # local: the Fourier model is a separate, heavier import
 
-        return simulate_fourier(spec, progress=progress)
+        with one_blas_thread():
+            return simulate_fourier(spec, progress=progress)
     wl_sci = list(cfg.piaan.wavelengths_m)
     attrs = {"run_id": spec.run_id, "instrument_id": spec.instrument_id,
              "seed": int(cfg.seed), "host": socket.gethostname(), "pid": os.getpid(),
@@ -73,7 +65,7 @@ def simulate(config: ConfigLike, *, progress: Any = None) -> xr.Dataset:
 
 def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: float,
                   progress: Any) -> xr.Dataset:
-    with _threads_one():
+    with one_blas_thread():
         tc = time.perf_counter()
         inst = Instrument.build(spec)
         calib_s = time.perf_counter() - tc

@@ -1,4 +1,4 @@
-"""The error-budget switches of the end-to-end model (issue 17, item 1), each against what it
+"""The error-budget switches of the end-to-end model, each against what it
 must remove, with numbers from the model's own definitions (fidelity=quick)."""
 from __future__ import annotations
 

@@ -41,6 +41,7 @@ import numpy as np
 from ..config import ConfigLike, RunConfig, resolve
 from ..optics.atmosphere import Atmosphere
 from ..optics.disturbances import build_disturbances
+from ..threads import one_blas_thread
 from ..wfs.detector import Detector
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
 from .calibration import push_pull_amplitude_m
@@ -331,6 +332,11 @@ class Loop:
 
     # ------------------------------------------------------------------ the frame sequence
     def run(self, progress: Optional[Callable[[int, int], None]] = None) -> Dict[str, Any]:
+        """Run every frame and return the record's variables (one BLAS thread: ristretto_grid/threads.py)."""
+        with one_blas_thread():
+            return self._run(progress)
+
+    def _run(self, progress: Optional[Callable[[int, int], None]]) -> Dict[str, Any]:
         inst, rows, seq, ctrl, s = self.inst, self.inst.rows, self.seq, self.ctrl, self.settings
         pc = time.perf_counter
         N = inst.pupil.n_px ** 2
