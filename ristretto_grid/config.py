@@ -400,7 +400,7 @@ class ClusterConfig(_Schema):
     runner: str = "ristretto_grid.simulate:simulate"   # module:function(config dict) -> record
     prepare: str = "auto"                # auto: <runner module>:prepare_instrument if it exists | none | module:function
     # each run in a child process: forkserver | spawn | none (in the worker, with the nanny's
-    # allocator setting: grid/executor.py)
+    # allocator setting: grid/isolation.py)
     isolation: str = "forkserver"
     max_attempts: int = 3                # tries of a run whose process died, then stored failed
     run_timeout_s: Optional[float] = None   # a run taking longer is killed and stored failed

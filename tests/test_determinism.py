@@ -3,7 +3,6 @@ state, or of the caller's BLAS thread count."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from threadpoolctl import threadpool_limits
 
 from ristretto_grid.config import compose, resolve

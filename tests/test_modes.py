@@ -1,8 +1,6 @@
 """Tests of the modal bases (ristretto_grid.optics.modes): KL basis, petal modes, low-order filter."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import scipy.special

@@ -52,7 +52,7 @@ import xarray as xr
 
 from .. import record
 from ..cache import cached_arrays
-from ..config import (ConfigError, PiaanConfig, RunConfig, WFSConfig, as_structured, instrument_id, run_id,
+from ..config import (ConfigError, ConfigLike, PiaanConfig, RunConfig, WFSConfig, as_structured, resolve,
                       to_plain, validate)
 from ..optics.pupil import VLT_DIAMETER_M, VLT_OBSTRUCTION_M, make_pupil
 from ..piaan import PiaanIFU
@@ -351,7 +351,7 @@ def prepare_instrument(config: Any) -> CoherenceCoupling:
 
 
 # ---------------------------------------------------------------------- run function
-def simulate_fourier(config: Any, *, progress: Any = None) -> xr.Dataset:
+def simulate_fourier(config: ConfigLike, *, progress: Any = None) -> xr.Dataset:
     """Fourier model of one run config -> record Dataset (same schema as the e2e record).
 
     The run function of ``model=fourier`` sweeps: ``ristretto_grid.fourier.model:simulate_fourier``.
@@ -359,11 +359,10 @@ def simulate_fourier(config: Any, *, progress: Any = None) -> xr.Dataset:
     model ``status='failed'`` (configuration errors still raise). Extra variable:
     ``wfe_term_nm`` (term, wavelength). ``progress`` is accepted and ignored.
     """
-    c = as_structured(config)
-    validate(c)
-    plain = to_plain(c)                       # the identities hash the plain form
+    spec = resolve(config)                    # validated once, with its identities
+    c = spec.config
     wl = list(c.piaan.wavelengths_m)
-    attrs = {"run_id": run_id(plain), "instrument_id": instrument_id(plain), "model": "fourier",
+    attrs = {"run_id": spec.run_id, "instrument_id": spec.instrument_id, "model": "fourier",
              "seed": int(c.seed), "host": socket.gethostname(), "pid": os.getpid()}
     t_start = time.time()
     tc = time.perf_counter()

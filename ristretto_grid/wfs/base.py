@@ -155,7 +155,7 @@ class IntensityWFS:
         return n
 
     def _init_signals(self, valid_threshold: float) -> None:
-        n_sub, b = self.n_subap, self.bin
+        b = self.bin
         t2 = np.asarray(self.pupil.transmission, dtype=np.float64).reshape(self.n_px, self.n_px) ** 2
         #: Fraction of a fully illuminated subaperture's intensity transmission, (n_subap, n_subap).
         self.subaperture_illumination = bin_sum(t2, b) / (b * b)
