@@ -23,7 +23,7 @@ from ristretto_grid.config import as_structured, compose
 from ristretto_grid.control.accumulators import CouplingAccumulator
 from ristretto_grid.control.loop import Loop
 from ristretto_grid.instrument import Instrument
-from ristretto_grid.simulate import _threads_one
+from ristretto_grid.threads import one_blas_thread
 
 
 def record_couplings(duration_s: float, overrides: list) -> tuple:
@@ -31,7 +31,7 @@ def record_couplings(duration_s: float, overrides: list) -> tuple:
     a loop observer couples every averaged frame with its own :class:`CouplingAccumulator`."""
     cfg = as_structured(compose(list(overrides) + ["fidelity.science_sample_s=0"]))
     rows = []
-    with _threads_one():
+    with one_blas_thread():
         inst = Instrument.build(cfg)
         loop = Loop.from_config(inst, cfg, duration_s)
         one = CouplingAccumulator(inst, 1)

@@ -34,7 +34,8 @@ from ristretto_grid.control.loop import Divergence, Loop
 from ristretto_grid.control.modal_sim import frozen_flow_modes, run_modal_loop
 from ristretto_grid.instrument import Instrument
 from ristretto_grid.servo import max_stable_gain
-from ristretto_grid.simulate import _threads_one, simulate
+from ristretto_grid.simulate import simulate
+from ristretto_grid.threads import one_blas_thread
 
 Runner = Callable[[Dict[str, Any]], Mapping[str, Any]]
 
@@ -271,7 +272,7 @@ def e2e_runner(base_overrides: Any = ("fidelity=quick",), gains_variable: str = 
         dur = run_duration_s(cfg_dc)
         if not 0 < late_from_s < dur:
             raise ValueError(f"late_from_s={late_from_s} s: must lie inside the run (0, {dur} s)")
-        with _threads_one():
+        with one_blas_thread():
             inst = Instrument.build(cfg_dc)
             obs = LateResidual(inst, float(cfg.xao.rate_hz), late_from_s)
             loop = Loop.from_config(inst, cfg, dur)
