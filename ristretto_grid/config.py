@@ -945,8 +945,17 @@ def instrument_id(cfg: ConfigLike) -> str:
 
 
 def duration_s(cfg: ConfigLike) -> float:
-    """Simulated time of a run [s] (the fidelity's default when ``duration_s`` is null)."""
-    return cfg.duration_s if isinstance(cfg, RunSpec) else _duration(as_structured(cfg))
+    """Simulated time of a run [s] (the fidelity's default when ``duration_s`` is null).
+
+    A plain or DictConfig is read as it is, not through the schema: a config stored by an older
+    version may hold keys the schema no longer has."""
+    if isinstance(cfg, RunSpec):
+        return cfg.duration_s
+    if isinstance(cfg, RunConfig):
+        return _duration(cfg)
+    c = to_plain(cfg)
+    d = c["duration_s"] if "duration_s" in c else None
+    return float(d if d is not None else c["fidelity"]["duration_s"])
 
 
 #: Blocks that enter the run identity only when enabled (a disabled one changes no run id).
