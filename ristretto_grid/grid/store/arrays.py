@@ -8,6 +8,7 @@ killed writer left half done.
 """
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import zarr
 
-from .layout import (META_WIDTH, RUN, STR_MIN_WIDTH, _compressors, _encode, _fill, _quiet, _str_list,
+from .layout import (META_WIDTH, RUN, STR_MIN_WIDTH, _compressors, _encode, _fill, _fill_value, _quiet, _str_list,
                      _width_for, _width_of, consolidate)
 
 
@@ -142,25 +143,41 @@ class _ArrayIO:
     def _read_rows(self, arr: Any) -> Tuple[np.ndarray, np.ndarray]:
         """(values, damaged) of an array along run: a chunk that cannot be read (checksum
         error, truncated shard) gives fill values and ``damaged`` True for its runs."""
-        n = arr.shape[0]
+        return self._read_span(arr, 0, int(arr.shape[0]))
+
+    def _read_span(self, arr: Any, lo: int, hi: int, raw: bool = False) -> Tuple[np.ndarray, np.ndarray]:
+        """(values, damaged) of the rows ``[lo, hi)`` of an array along run, read whole or,
+        where that fails, chunk by chunk: an unreadable chunk gives fill values and
+        ``damaged`` True for its runs.  Strings come as ``str`` objects, or (``raw``) as
+        stored (fixed-width bytes), ready to be written back."""
+        n = hi - lo
+        is_str = arr.dtype.kind in "SOUT"
         try:
             with _quiet():
-                return arr[...], np.zeros(n, dtype=bool)
+                v = arr[lo:hi]
+            if is_str and not raw:
+                v = np.asarray(_str_list(v), dtype=object).reshape(v.shape)
+            return v, np.zeros(n, dtype=bool)
         except Exception:
             pass
         step = max(1, int(arr.chunks[0]))
-        is_str = arr.dtype.kind in "SOUT"
-        out = np.empty(arr.shape, dtype=object if is_str else arr.dtype)
+        if is_str:
+            out = np.empty((n,) + tuple(arr.shape[1:]), dtype=arr.dtype if raw else object)
+        else:
+            out = np.empty((n,) + tuple(arr.shape[1:]), dtype=arr.dtype)
         bad = np.zeros(n, dtype=bool)
-        for lo in range(0, n, step):
-            hi = min(n, lo + step)
+        a = lo // step * step            # chunk boundaries along run
+        while a < hi:
+            b = min(hi, a + step)
+            c, d = max(a, lo), b
             try:
                 with _quiet():
-                    v = arr[lo:hi]
-                out[lo:hi] = np.asarray(_str_list(v), dtype=object).reshape(v.shape) if is_str else v
+                    v = arr[c:d]
+                out[c - lo:d - lo] = v if raw or not is_str else np.asarray(_str_list(v), dtype=object).reshape(v.shape)
             except Exception:
-                out[lo:hi] = "" if is_str else (np.nan if arr.dtype.kind == "f" else 0)
-                bad[lo:hi] = True
+                out[c - lo:d - lo] = _fill_of(arr, raw)
+                bad[c - lo:d - lo] = True
+            a = b
         return out, bad
 
     def _write_rows(self, name: str, idx: Sequence[int], rows: Any) -> None:
@@ -171,6 +188,18 @@ class _ArrayIO:
             arr, data = self._encode_rows(name, arr, rows)
         else:
             data = np.asarray(rows, dtype=arr.dtype)
+        try:
+            self._write_ranges(arr, idx, data)
+        except OSError:
+            raise
+        except Exception:
+            # A chunk the write has to read (a checksum error, a truncated shard): rewrite
+            # every shard the rows touch from what is still readable.
+            if arr.shards is None:
+                raise
+            self._rewrite_shards(name, arr, idx, data)
+
+    def _write_ranges(self, arr: Any, idx: Sequence[int], data: Any) -> None:
         ranges = _ranges(idx)
         with _quiet():
             if len(ranges) > 1:
@@ -189,6 +218,46 @@ class _ArrayIO:
             for lo, hi in ranges:
                 arr[lo:hi] = data[k:k + hi - lo]
                 k += hi - lo
+
+    def _rewrite_shards(self, name: str, arr: Any, idx: Sequence[int], data: Any) -> None:
+        """Write rows ``idx`` of the sharded array ``name`` by rewriting every shard file
+        they touch: what is readable of the shards is kept, an unreadable chunk becomes fill
+        values (an unreadable ``status``: the statuses its runs' checksums prove, else not
+        done).  The shards are written into a copy of the array beside the store
+        (``.<store>.rewrite-<name>``, same metadata) and each renamed over the old file, so
+        that a writer killed meanwhile leaves every shard either old or new."""
+        grid = tuple(int(g) for g in arr.metadata.chunk_grid.chunk_shape)    # shard shape
+        n = int(arr.shape[0])
+        lo = int(idx[0]) // grid[0] * grid[0]
+        hi = min(n, (int(idx[-1]) // grid[0] + 1) * grid[0])
+        cur, bad = self._read_span(arr, lo, hi, raw=True)
+        if name == "status" and bad.any():
+            lost = [int(i) for i in np.flatnonzero(bad) + lo]
+            found = self._recover_statuses(lost)
+            if found:
+                keys = sorted(found)
+                cur[np.asarray(keys) - lo] = _encode([found[i] for i in keys], arr.dtype.itemsize)
+        cur[np.asarray(idx) - lo] = data
+        side = self.path.parent / f".{self.path.name}.rewrite-{name}"
+        shutil.rmtree(side, ignore_errors=True)
+        try:
+            side.mkdir()
+            shutil.copyfile(self.path / name / "zarr.json", side / "zarr.json")
+            with _quiet():
+                new = zarr.open_array(str(side), mode="r+")
+                new[lo:hi] = cur
+            ranges = [range(lo // grid[0], -(-hi // grid[0]))]
+            ranges += [range(-(-int(s) // g)) for s, g in zip(arr.shape[1:], grid[1:])]
+            for coords in itertools.product(*ranges):
+                key = arr.metadata.encode_chunk_key(tuple(coords))
+                src, dst = side / key, self.path / name / key
+                if src.exists():
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(src, dst)
+                elif dst.exists():       # all fill values: Zarr stores no shard
+                    dst.unlink()
+        finally:
+            shutil.rmtree(side, ignore_errors=True)
 
     def _encode_rows(self, name: str, arr: Any, rows: Any) -> Tuple[Any, Any]:
         """(array, data) to write string ``rows`` into ``arr``: fixed-width bytes (the array
@@ -216,8 +285,16 @@ def _ranges(idx: Sequence[int]) -> List[Tuple[int, int]]:
     return out
 
 
+def _fill_of(arr: Any, raw: bool) -> Any:
+    """The fill value of ``arr`` as :meth:`_ArrayIO._read_span` hands it out."""
+    if arr.dtype.kind in "SOUT":
+        return b"" if raw and arr.dtype.kind == "S" else ""
+    return _fill_value(arr)
+
+
 def _finish_swaps(path: Path) -> None:
-    """Complete or undo the array swaps of :meth:`_ArrayIO._widen` a killed writer left."""
+    """Complete or undo the array swaps of :meth:`_ArrayIO._widen` a killed writer left, and
+    remove the side copies of shard rewrites (:meth:`_ArrayIO._rewrite_shards`) it left."""
     path = Path(path)
     for trash in path.parent.glob(f".{path.name}.trash-*"):
         name = trash.name.split(".trash-", 1)[1]
@@ -231,3 +308,5 @@ def _finish_swaps(path: Path) -> None:
         shutil.rmtree(trash, ignore_errors=True)
     for side in path.parent.glob(f".{path.name}.widen-*"):
         shutil.rmtree(side, ignore_errors=True)     # killed while building: the old array stands
+    for side in path.parent.glob(f".{path.name}.rewrite-*"):
+        shutil.rmtree(side, ignore_errors=True)     # each shard is the old one or the new one

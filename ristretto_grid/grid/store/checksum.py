@@ -80,10 +80,22 @@ def _finish(total: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Verification:
-    """What :meth:`Store.verify` found: ``damaged`` maps a run index to why."""
+    """What :meth:`Store.verify` found.
+
+    ``damaged`` maps a done run's index to why it is damaged (recomputed by the next sweep);
+    ``unreadable`` maps an array to the runs of its chunks that cannot be read (done or
+    not); ``recovered`` maps a run whose ``status`` chunk cannot be read to the status its
+    checksum proves (kept, and written again by the next sweep)."""
     checked: int = 0
     unverified: int = 0
     damaged: Dict[int, str] = field(default_factory=dict)
+    unreadable: Dict[str, List[int]] = field(default_factory=dict)
+    recovered: Dict[int, str] = field(default_factory=dict)
+
+    @property
+    def clean(self) -> bool:
+        """No damaged run and no unreadable chunk."""
+        return not self.damaged and not self.unreadable
 
 
 class _Integrity:
@@ -98,29 +110,78 @@ class _Integrity:
         skip = set(SKELETON) | {RUN, CHECKSUM} | set(self._run_coords())
         return sorted(n for n, a in self.arrays().items() if self._dims(a)[:1] == (RUN,) and n not in skip)
 
-    def verify(self) -> Verification:
-        """Recompute every done run's checksum; the runs that fail (or whose chunks cannot
-        be read) are ``damaged``. Runs of a format-1 store (no checksums) are unverified."""
+    def _digests_but_status(self, names: List[str]) -> Tuple[np.ndarray, np.ndarray, Dict[str, np.ndarray]]:
+        """(sum of the digests of every covered array but ``status``, runs with an
+        unreadable chunk in one of them, name -> unreadable runs) over the store's runs."""
         arrays = self.arrays()
         n = len(self)
-        status = np.asarray(self.statuses(), dtype=object)
-        done = np.isin(status, list(DONE_STATUSES))
+        total = np.zeros(n, dtype=np.uint64)
+        any_bad = np.zeros(n, dtype=bool)
+        bad_by: Dict[str, np.ndarray] = {}
+        with np.errstate(over="ignore"):
+            for name in names:
+                if name == "status":
+                    continue
+                values, bad = self._read_rows(arrays[name])
+                bad_by[name] = bad[:n]
+                any_bad |= bad[:n]
+                total += _digest(name, values[:n])
+        return total, any_bad, bad_by
+
+    def _recover_statuses(self, indices: Iterable[int]) -> Dict[int, str]:
+        """The statuses of runs whose ``status`` chunk cannot be read, where the run's
+        checksum (which covers its status) proves one: index -> status."""
+        idx = [int(i) for i in indices]
+        arrays = self.arrays()
+        if not idx or CHECKSUM not in arrays:
+            return {}
+        stored, bad_ck = self._read_rows(arrays[CHECKSUM])
+        stored = np.asarray(stored, dtype=np.uint64)
+        total, any_bad, _ = self._digests_but_status(self._written_names())
+        found: Dict[int, str] = {}
+        with np.errstate(over="ignore"):
+            for i in idx:
+                if i >= len(total) or bad_ck[i] or any_bad[i] or stored[i] == 0:
+                    continue
+                for s in DONE_STATUSES:
+                    if _finish(total[i:i + 1] + _digest("status", [s]))[0] == stored[i]:
+                        found[i] = s
+                        break
+        return found
+
+    def verify(self) -> Verification:
+        """Recompute every done run's checksum; the runs that fail (or whose chunks cannot
+        be read) are ``damaged``, and every unreadable chunk is listed in ``unreadable``.
+        Runs of a format-1 store (no checksums) are unverified."""
+        arrays = self.arrays()
+        n = len(self)
         res = Verification()
+        for name, arr in arrays.items():          # unreadable chunks of every array along run
+            if self._dims(arr)[:1] == (RUN,):
+                _, bad = self._read_rows(arr)
+                if bad.any():
+                    res.unreadable[name] = [int(i) for i in np.flatnonzero(bad[:n])]
+        status_bad = set(res.unreadable.get("status", []))
+        status = np.asarray(self.statuses(), dtype=object)
+        res.recovered = {i: str(status[i]) for i in sorted(status_bad) if status[i] in DONE_STATUSES}
+        done = np.isin(status, list(DONE_STATUSES))
         if CHECKSUM not in arrays:
             res.unverified = int(done.sum())
             return res
         stored, bad_ck = self._read_rows(arrays[CHECKSUM])
         stored = np.asarray(stored, dtype=np.uint64)
-        total = np.zeros(n, dtype=np.uint64)
         why: Dict[int, str] = {}
+        for i in sorted(status_bad):               # written (a checksum) but no status proven
+            if i not in res.recovered and (bad_ck[i] or stored[i] != 0):
+                why[i] = "unreadable chunk of status (its status cannot be proven from its checksum)"
+        names = self._written_names()
+        total, _, bad_by = self._digests_but_status(names)
         with np.errstate(over="ignore"):
-            for name in self._written_names():
-                values, bad = self._read_rows(arrays[name])
-                if name == "status":
-                    values = np.asarray(status, dtype=object)
-                for i in np.flatnonzero(bad & done):
-                    why.setdefault(int(i), f"unreadable chunk of {name} (checksum error or damaged file)")
-                total += _digest(name, values[:n])
+            if "status" in names:
+                total += _digest("status", status[:n])
+        for name, bad in bad_by.items():
+            for i in np.flatnonzero(bad & done):
+                why.setdefault(int(i), f"unreadable chunk of {name} (checksum error or damaged file)")
         expect = _finish(total)
         for i in np.flatnonzero(done):
             i = int(i)

@@ -18,7 +18,7 @@ import zarr
 from .arrays import _ArrayIO, _finish_swaps
 from .checksum import _Integrity
 from .dimcoords import _DimCoords
-from .layout import RUN, _is_store, _quiet, _str_list, consolidate
+from .layout import PENDING, RUN, _is_store, _quiet, consolidate
 from .planning import _PlannedRuns
 from .reader import _StoreReading
 from .writer import _RunWriting
@@ -69,7 +69,7 @@ class Store(_PlannedRuns, _RunWriting, _DimCoords, _Integrity, _StoreReading, _A
         along another dimension (an interrupted growth) are grown. True if it changed anything."""
         self._remove_partial_files()
         arrays = self.arrays()
-        ids = _str_list(arrays[RUN][:])
+        ids = self.run_ids
         n = len(ids)
         while n and ids[n - 1] == "":     # grown but its identities never written
             n -= 1
@@ -91,7 +91,18 @@ class Store(_PlannedRuns, _RunWriting, _DimCoords, _Integrity, _StoreReading, _A
                 changed = True
         if changed or n != len(ids):
             self._changed()
-        return changed or n != len(ids)
+        return self._rewrite_unreadable_status() or changed or n != len(ids)
+
+    def _rewrite_unreadable_status(self) -> bool:
+        """Write the unreadable chunks of ``status`` again: each run the status its checksum
+        proves, the others not done (recomputed). True if there were any."""
+        _, bad = self._read_rows(self.arrays()["status"])
+        if not bad.any():
+            return False
+        idx = [int(i) for i in np.flatnonzero(bad)]
+        found = self._recover_statuses(idx)
+        self._write_rows("status", idx, [found.get(i, PENDING) for i in idx])
+        return True
 
     def _remove_partial_files(self) -> None:
         """Delete the temporary files (``*.partial``) of writes that were killed."""
@@ -134,10 +145,11 @@ class Store(_PlannedRuns, _RunWriting, _DimCoords, _Integrity, _StoreReading, _A
 # --------------------------------------------------------------------------- sweep hooks
 def stored_attempts(store: Store) -> List[int]:
     """Times each run of ``store`` was started so far, across sweeps (0: never)."""
-    return [int(a) for a in np.asarray(store.arrays()["attempts"][:]).reshape(-1)]
+    values, _ = store._read_rows(store.arrays()["attempts"])    # an unreadable chunk: 0
+    return [int(a) for a in np.asarray(values).reshape(-1)]
 
 
 def note_attempt(store: Store, index: int, attempts: int) -> None:
     """Record, when run ``index`` starts, that it has now been started ``attempts`` times, so
     that a run computed again after its client was killed counts both starts."""
-    store.arrays()["attempts"][index] = int(attempts)
+    store._write_rows("attempts", [int(index)], [int(attempts)])

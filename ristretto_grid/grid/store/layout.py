@@ -108,6 +108,11 @@ def _quiet():
         yield
 
 
+class StoreUnreadable(ConfigError):
+    """A store a command cannot use at all (e.g. its run identities cannot be read); the
+    message names the store and says why."""
+
+
 def _is_store(path: Any) -> bool:
     """Whether ``path`` holds a Zarr group (the test behind :meth:`Store.exists`)."""
     return (Path(path) / "zarr.json").exists()

@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from .layout import DONE_STATUSES, PENDING, RUN, _is_store, _quiet, _str_list, load_config_yaml
+from .layout import DONE_STATUSES, PENDING, RUN, StoreUnreadable, _is_store, _quiet, _str_list, load_config_yaml
 
 
 class _StoreReading:
@@ -28,17 +28,30 @@ class _StoreReading:
 
     @property
     def run_ids(self) -> List[str]:
-        return _str_list(self.group[RUN][:])
+        """The runs' identities; StoreUnreadable when a chunk of them cannot be read (the
+        store cannot be matched with a plan then)."""
+        values, bad = self._read_rows(self.arrays()[RUN])
+        if bad.any():
+            lost = np.flatnonzero(bad)
+            raise StoreUnreadable(f"{self.path}: the identities of {len(lost)} runs (indices {lost[0]}-{lost[-1]}) "
+                                  f"cannot be read (damaged chunk of {self.path / RUN}); the store cannot be "
+                                  "resumed or listed: sweep into a new store")
+        return _str_list(values)
 
     def strings(self, name: str) -> List[str]:
-        """A string variable along ``run`` as a list of ``str``."""
-        return _str_list(self.group[name][:])
+        """A string variable along ``run`` as a list of ``str`` ("" in an unreadable chunk)."""
+        return _str_list(self._read_rows(self.arrays()[name])[0])
 
     def statuses(self) -> List[str]:
-        """Status of every run ("" = not done); an unreadable chunk counts as not done."""
+        """Status of every run ("" = not done).  A run in an unreadable chunk of ``status``
+        has the status its checksum proves (the checksum covers the status), else it is
+        not done."""
         values, bad = self._read_rows(self.arrays()["status"])
         out = _str_list(values)
-        return [PENDING if b else s for s, b in zip(out, bad)]
+        if bad.any():
+            found = self._recover_statuses(np.flatnonzero(bad))
+            out = [found.get(i, PENDING) if b else s for i, (s, b) in enumerate(zip(out, bad))]
+        return out
 
     def done(self) -> Dict[str, str]:
         """run_id -> status of the runs that are done."""
