@@ -1,7 +1,8 @@
 """``ristretto-grid plot | compare | bless``: thin command-line front ends of the analysis package.
 
-Exit codes: 0 success (compare: no regression), 1 compare found a regression, 2 bad input
-(no such store, bad tolerance file, bad selection, a store that cannot be blessed).
+Exit codes: 0 success (compare: no regression), 1 compare found a regression (plot: the store
+has unreadable chunks, whose runs the figures leave out), 2 bad input (no such store, bad
+tolerance file, bad selection, a store that cannot be blessed, a folder that cannot be written).
 """
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import sys
 from pathlib import Path
 from typing import Any
 import json
+import os
 import shlex
+import tempfile
 
 import numpy as np
 
@@ -74,8 +77,27 @@ def add_parsers(sub: Any) -> None:
     sd.set_defaults(func=study_main)
 
 
+def _unwritable(folder: Path) -> str:
+    """Why figures cannot be written into ``folder`` (created if missing), or ""."""
+    anc = folder
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        return f"{anc} is a file, not a folder"
+    try:
+        fd, name = tempfile.mkstemp(prefix=".ristretto-probe-", dir=str(anc))
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return ""
+
+
 def plot_main(args: argparse.Namespace) -> int:
-    from ..grid.store import open_store  # local: keeps the CLI start fast
+    """``plot STORE``: the figures of a store.  Runs in unreadable chunks are left out (one
+    line per damaged array, exit 1); a folder that cannot be written is one line, exit 2."""
+    from ..grid.commands import damage_note, unreadable_lines  # local: keeps the CLI start fast
+    from ..grid.store import DONE_STATUSES, Store, open_readable  # local: keeps the CLI start fast
     from .figures import make_figures  # local: keeps the CLI start fast
     from .tables import parse_sel  # local: keeps the CLI start fast
 
@@ -83,17 +105,31 @@ def plot_main(args: argparse.Namespace) -> int:
     if args.dpi < 10:
         return _err(f"--dpi {args.dpi}: must be >= 10")
     try:
-        ds = open_store(check_readable(store))
-    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        ds, unreadable = open_readable(Store.open(check_readable(store), mode="r"))
+    except (ConfigError, FileNotFoundError) as exc:
         return _err(str(exc))
+    except Exception as exc:     # metadata or run identities unreadable: the store cannot be read
+        return _err(f"{store} cannot be read ({type(exc).__name__}: {exc}): a file of the store it cannot be "
+                    "read without (metadata, run identities) is damaged")
     out = Path(args.out) if args.out else store.with_name(store.name.removesuffix(".zarr") + "-figures")
+    why = _unwritable(out)
+    if why:
+        return _err(f"cannot write the figures to {out}: {why}; pass --out DIR (a folder that can be written)")
     try:
         sel = parse_sel(args.sel)
         written = make_figures(ds, out, run=args.run, sel=sel, fourier=not args.no_fourier, dpi=args.dpi)
     except ValueError as exc:
         return _err(str(exc))
+    except OSError as exc:
+        return _err(f"cannot write the figures to {out}: {exc.strerror or exc}; pass --out DIR "
+                    "(a folder that can be written)")
     for name, where in written.items():
         print(f"{name:22s} {where}")
+    if unreadable:
+        status = [str(s) for s in np.asarray(ds["status"].values).reshape(-1)]
+        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(status) if s in DONE_STATUSES})))
+        print(damage_note(store, unreadable), file=sys.stderr)
+        return 1
     return 0
 
 

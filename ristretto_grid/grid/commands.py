@@ -16,7 +16,7 @@ from .lock import StoreLocked, describe, is_stale, read_lock
 from .executor import ClusterStartError
 from .expand import coord_name
 from .paths import check_readable
-from .store import DONE_STATUSES, Store, _str_list, open_store
+from .store import DONE_STATUSES, Store, StoreUnreadable, _str_list, open_readable, open_store
 from .sweeper import StoreWriteError, Sweep
 
 
@@ -146,24 +146,55 @@ def _format(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+def _span(idx: Sequence[int]) -> str:
+    """Run indices as ``a-b`` ranges: ``0-99, 200-299``."""
+    out: List[List[int]] = []
+    for i in idx:
+        if out and out[-1][1] == i - 1:
+            out[-1][1] = i
+        else:
+            out.append([i, i])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
+
+
+def unreadable_lines(unreadable: Dict[str, List[int]], recovered: Dict[int, str] = None) -> List[str]:
+    """One line per array with unreadable chunks: which runs, and what becomes of them."""
+    lines = []
+    for name, idx in sorted(unreadable.items()):
+        if name == "status":
+            kept = len([i for i in idx if i in (recovered or {})])
+            fate = (f"{kept} done runs' statuses proven by their checksums, the rest not done; "
+                    "the next sweep writes it again")
+        else:
+            fate = "their values read as missing; the next sweep recomputes the done ones"
+        lines.append(f"damaged  {name}: unreadable chunk (checksum error or damaged file) of {len(idx)} runs "
+                     f"(indices {_span(idx)}): {fate}")
+    return lines
+
+
 def verify_text(path: Any) -> tuple:
-    """(text, number of damaged runs) of :meth:`Store.verify` on the store at ``path``."""
+    """(text, number of damaged runs and unreadable arrays) of :meth:`Store.verify` on the
+    store at ``path``: one line per array with unreadable chunks, one per damaged run."""
     st = Store.open(path, mode="r")
     check = st.verify()
     ids = st.run_ids
     labels = st.strings("label")
     lines = [f"verify   {check.checked} done runs checked: {len(check.damaged)} damaged"
              + (f", {check.unverified} without checksum (store format {st.format})" if check.unverified else "")]
+    lines += unreadable_lines(check.unreadable, check.recovered)
     if check.damaged:
         lines.append("damaged (recomputed by the next sweep on the store):")
         lines += [f"  {ids[i]}  {labels[i]}  {why}" for i, why in list(check.damaged.items())[:50]]
         if len(check.damaged) > 50:
             lines.append(f"  ... and {len(check.damaged) - 50} more")
-    return "\n".join(lines), len(check.damaged)
+    return "\n".join(lines), len(check.damaged) + len(check.unreadable)
 
 
-def status_text(path: Any) -> str:
-    ds = open_store(path)
+def status_text(path: Any, damage: bool = True) -> str:
+    """What ``status`` prints: counts, the sweep running, failed and not-done runs and
+    (``damage``) one line per array with unreadable chunks."""
+    st = Store.open(path, mode="r")
+    ds, unreadable = open_readable(st, names=("status", "label", "reason"))
     status = _str_list(ds["status"].values)
     n = len(status)
     counts = {s: status.count(s) for s in ("ok", "diverged", "failed")}
@@ -185,6 +216,9 @@ def status_text(path: Any) -> str:
         lines.append(f"sweep    none running (stale lock of a dead sweep: {describe(info)})")
     else:
         lines.append(f"sweep    running: {describe(info)}")
+    recovered = {i: s for i, s in enumerate(status) if s in DONE_STATUSES}
+    if damage:
+        lines += unreadable_lines(unreadable, recovered)
     labels = _str_list(ds["label"].values)
     reason = _str_list(ds["reason"].values)
     rid = _str_list(ds["run"].values)
@@ -199,6 +233,22 @@ def status_text(path: Any) -> str:
         if len(todo) > 50:
             lines.append(f"  ... and {len(todo) - 50} more")
     return "\n".join(lines)
+
+
+def open_for_reading(path: Any, names: Any = None) -> tuple:
+    """``(store, dataset, unreadable)`` of a results store for ``status``/``show``/``plot``:
+    :func:`~.store.open_readable`.  A store that cannot be read at all (garbled metadata,
+    unreadable run identities) raises :class:`StoreUnreadable`, one line naming the store."""
+    p = check_readable(path)
+    try:
+        st = Store.open(p, mode="r")
+        ds, unreadable = open_readable(st, names=names)
+    except StoreUnreadable:
+        raise
+    except Exception as exc:
+        raise StoreUnreadable(f"{p} cannot be read ({type(exc).__name__}: {exc}): a file of the store "
+                              "it cannot be read without (metadata, run identities) is damaged") from exc
+    return st, ds, unreadable
 
 
 # --------------------------------------------------------------------------- commands
@@ -287,16 +337,24 @@ def _quiet_shutdown() -> None:
 
 
 def status_main(args: argparse.Namespace) -> int:
-    """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs."""
+    """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs or
+    unreadable chunks; 2 (one line) when the store cannot be read at all."""
+    path = check_readable(args.store)
     try:
-        text = status_text(check_readable(args.store))
-    except Exception as exc:   # an unreadable chunk of the bookkeeping itself
-        if not getattr(args, "verify", False):
-            raise
-        text = f"store    {args.store}: cannot be read whole ({type(exc).__name__}: {exc})"
+        text = status_text(path, damage=not getattr(args, "verify", False))
+    except StoreUnreadable:
+        raise
+    except Exception as exc:   # a file outside the runs' chunks: say which, never a traceback
+        raise StoreUnreadable(f"{path} cannot be read ({type(exc).__name__}: {exc}): a file of the store "
+                              "it cannot be read without (metadata, run identities) is damaged") from exc
     damaged = 0
     if getattr(args, "verify", False):
-        vtext, damaged = verify_text(args.store)
+        try:
+            vtext, damaged = verify_text(path)
+        except StoreUnreadable:
+            raise
+        except Exception as exc:
+            raise StoreUnreadable(f"{path}: cannot be verified ({type(exc).__name__}: {exc})") from exc
         text += "\n" + vtext
     print(text)
     return 1 if damaged else 0
@@ -311,16 +369,31 @@ def _fourier_compare():
     return compare_with_fourier
 
 
+#: The variables :func:`results_table` reads (besides the axis coordinates).
+_TABLE_VARS = ("status", "reason", "label", "rho_star_mean", "rho_planet_mean", "strehl",
+               "relative_integration_time")
+
+
+def damage_note(path: Any, unreadable: Dict[str, List[int]]) -> str:
+    """The one line (stderr) of a command that read a store with unreadable chunks."""
+    names = ", ".join(f"{n} ({len(i)} runs)" for n, i in sorted(unreadable.items()))
+    return (f"ristretto-grid: {path} is damaged: unreadable chunks of {names} (runs whose values cannot "
+            "be read are shown as not done); "
+            f"`ristretto-grid status --verify {path}` lists the damaged runs and the next sweep on the "
+            "store recomputes them")
+
+
 def show_main(args: argparse.Namespace) -> int:
-    ds = open_store(check_readable(args.store))
-    try:
-        table = results_table(ds)
-    except Exception as exc:   # a chunk failing its CRC-32C: never print garbage numbers
-        print(f"ristretto-grid: {args.store} is damaged ({type(exc).__name__}: {exc}); "
-              f"`ristretto-grid status --verify {args.store}` lists the damaged runs and the next "
-              "sweep on the store recomputes them", file=sys.stderr)
-        return 1
+    """``show STORE``: the results table; runs in unreadable chunks are not done there, one
+    line per damaged array follows the table, and the exit status is 1."""
+    st, ds, unreadable = open_for_reading(args.store, names=_TABLE_VARS)
+    table = results_table(ds)
     print(table)
+    if unreadable:
+        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(_str_list(ds["status"].values))
+                                                       if s in DONE_STATUSES})))
+        print(damage_note(args.store, unreadable), file=sys.stderr)
+        return 1
     if getattr(args, "vs_fourier", False):
         compare = _fourier_compare()
         if compare is None:

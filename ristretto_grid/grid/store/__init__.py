@@ -92,12 +92,12 @@ from .checksum import Verification, _digest, _finish
 from .core import Store, note_attempt, stored_attempts
 from .layout import (CHECKSUM, DONE_STATUSES, META, META_WIDTH, PENDING, RUN, RUN_CHUNK, RUN_COORD_ATTRS,
                      RUN_SHARD_MAX, SHARED_DIMS, SKELETON, STORE_FORMAT, STR_MIN_WIDTH, ZSTD_LEVEL,
-                     _quiet, _str_list, config_yaml, consolidate, coord_attrs, load_config_yaml)
+                     StoreUnreadable, _quiet, _str_list, config_yaml, consolidate, coord_attrs, load_config_yaml)
 from .migrate import migrate
-from .reader import cube, open_store
+from .reader import cube, open_readable, open_store
 
 __all__ = [
-    "Store", "Verification", "open_store", "cube", "migrate", "note_attempt", "stored_attempts",
+    "Store", "Verification", "StoreUnreadable", "open_store", "open_readable", "cube", "migrate", "note_attempt", "stored_attempts",
     "config_yaml", "load_config_yaml", "consolidate", "coord_attrs",
     "STORE_FORMAT", "RUN", "PENDING", "DONE_STATUSES", "SHARED_DIMS", "RUN_CHUNK", "RUN_SHARD_MAX",
     "CHECKSUM", "STR_MIN_WIDTH", "ZSTD_LEVEL", "META", "SKELETON", "META_WIDTH", "RUN_COORD_ATTRS",

@@ -7,7 +7,7 @@ statuses, identities and configs of the runs.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 import numpy as np
 import pandas as pd
@@ -70,6 +70,11 @@ def open_store(path: Any, chunks: Any = None) -> xr.Dataset:
     Run coordinates (swept parameters) are coordinates; a per-run coordinate ``run_time``
     etc. becomes the 1-D coordinate ``time`` when all done runs share it.
     """
+    return _finish_dataset(_raw_dataset(path, chunks))
+
+
+def _raw_dataset(path: Any, chunks: Any = None) -> xr.Dataset:
+    """The store as xarray opens it (variables lazy, nothing set as coordinate yet)."""
     path = Path(path)
     if not _is_store(path):
         raise FileNotFoundError(f"no results store at {path}")
@@ -80,12 +85,52 @@ def open_store(path: Any, chunks: Any = None) -> xr.Dataset:
             ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks)
     if "ristretto_store" not in ds.attrs:
         raise ValueError(f"{path} is not a ristretto_grid results store")
+    return ds
+
+
+def _finish_dataset(ds: xr.Dataset) -> xr.Dataset:
+    """Run and shared coordinates set, strings plain, per-run coordinates collapsed."""
     names = [n for n in list(ds.attrs.get("run_coords", [])) + list(ds.attrs.get("shared_coords", []))
              if n in ds.data_vars]
     ds = ds.set_coords(names)
     ds = _plain_strings(ds)
     return _collapse_run_coords(ds)
 
+
+def open_readable(store: Any, names: Optional[Iterable[str]] = None) -> Tuple[xr.Dataset, Dict[str, List[int]]]:
+    """The :class:`~.core.Store` ``store`` as :func:`open_store` gives it, past damage:
+    ``(dataset, unreadable)``.
+
+    The arrays along run named in ``names`` (default: all of them), the run coordinates and
+    every per-run coordinate are read now; an unreadable chunk of one gives fill values (NaN, "", 0) and
+    its runs are listed in ``unreadable`` (array name -> run indices).  Those runs are not
+    done in the dataset (``status`` empty), so that no table or figure shows numbers
+    that cannot be trusted.  ``status`` has the statuses the runs' checksums prove where
+    its own chunk cannot be read.  Raises where the store cannot be read at all (its run
+    identities or metadata)."""
+    ds = _raw_dataset(store.path)
+    arrays = store.arrays()
+    want = set(arrays) if names is None else set(names) | {"status"}
+    want |= {n for n in arrays if n.startswith("run_")} | set(store._run_coords())
+    n_runs = len(store)
+    unreadable: Dict[str, List[int]] = {}
+    lost = np.zeros(n_runs, dtype=bool)
+    for name in sorted(want):
+        arr = arrays.get(name)
+        if arr is None or name not in ds.variables or store._dims(arr)[:1] != (RUN,) or name == RUN:
+            continue
+        values, bad = store._read_rows(arr)
+        if not bad.any():
+            continue
+        unreadable[name] = [int(i) for i in np.flatnonzero(bad[:n_runs])]
+        if name != "status":
+            lost[:n_runs] |= bad[:n_runs]
+        var = ds[name].variable
+        ds[name] = xr.Variable(var.dims, values, var.attrs)
+    status = np.asarray(store.statuses(), dtype=object)
+    status[lost] = PENDING
+    ds["status"] = xr.Variable(ds["status"].dims, status, ds["status"].attrs)
+    return _finish_dataset(ds), unreadable
 
 def _plain_strings(ds: xr.Dataset) -> xr.Dataset:
     """Variable-length strings come back as numpy StringDType; hand out plain object arrays
