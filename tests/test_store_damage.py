@@ -66,9 +66,10 @@ def _run(argv, capsys):
 
 
 def _resume(path, plan):
-    """What a sweep does on an existing store, without Dask: open (repair), verify,
-    invalidate the damaged runs, write the runs not done."""
+    """What a sweep does on an existing store, without Dask: open (repair), write the
+    planned arrays again, verify, invalidate the damaged runs, write the runs not done."""
     st = Store.open(path)
+    st.restore_planned(plan)
     check = st.verify()
     st.invalidate(check.damaged)
     status = st.statuses()
@@ -190,6 +191,28 @@ def test_a_resume_keeps_what_is_readable_of_a_rewritten_shard(plan, tmp_path):
     check = st.verify()
     assert sorted(check.damaged) == [0, 1, 2, 3, 4, 6, 7]          # their attempts are lost: recomputed
     _assert_values(path, plan, range(8))                           # the other arrays untouched
+
+
+def test_unreadable_planned_arrays_are_written_again_from_the_plan(plan, tmp_path, capsys):
+    # run coordinates, label, config: written when the runs are planned, not by a resume
+    path = tmp_path / "s.zarr"
+    _store(path, plan)
+    want = open_store(path)
+    for name in ("condition", "seeing_arcsec", "label", "config_yaml"):
+        _overwrite(path, name)
+    check = Store.open(path, mode="r").verify()
+    assert sorted(check.unreadable) == ["condition", "config_yaml", "label", "seeing_arcsec"]
+    assert check.damaged == {}                  # the runs' own values are intact
+    rc, out, err = _run(["status", path], capsys)
+    assert rc == 0 and sum(ln.startswith("damaged  ") for ln in out.splitlines()) == 3   # status reads 3 of them
+    rc, out, err = _run(["status", "--verify", path], capsys)
+    assert rc == 1 and sum(ln.startswith("damaged  ") for ln in out.splitlines()) == 4 and "Traceback" not in err
+    st = Store.open(path)
+    assert st.restore_planned(plan) == ["label", "config_yaml", "condition", "seeing_arcsec"]
+    assert Store.open(path, mode="r").verify().clean
+    got = open_store(path)
+    for name in ("condition", "seeing_arcsec", "label", "config_yaml", "status"):
+        assert list(got[name].values) == list(want[name].values), name
 
 
 def test_no_side_copy_of_a_rewrite_is_left(plan, tmp_path):

@@ -293,6 +293,9 @@ class Sweep:
         new = [p for p in plan.points if p.run_id not in stored]
         if new and not self.extend:
             raise GridMismatch(describe_difference(store, plan, new))
+        restored = store.restore_planned(plan)
+        if restored:
+            log(f"wrote the unreadable chunks of {', '.join(restored)} again from the plan")
         check = store.verify()
         if check.damaged:
             ids = store.run_ids

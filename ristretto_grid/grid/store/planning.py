@@ -17,7 +17,7 @@ import zarr
 from ... import record as rrec
 from ...config import ConfigError
 from ..expand import coord_value
-from .layout import (META, RUN, RUN_CHUNK, SKELETON, STORE_FORMAT, _coord_array, _kind_of, _quiet,
+from .layout import (META, RUN, RUN_CHUNK, SKELETON, STORE_FORMAT, _coord_array, _fill_value, _kind_of, _quiet,
                      _run_shard, _wavelengths, config_yaml, coord_attrs)
 
 _RUN_LONG_NAME = "run identity (hash of the resolved physics configuration)"
@@ -139,6 +139,40 @@ class _PlannedRuns:
         self._set_coordinates_attr()
         self._changed()
 
+    def restore_planned(self, plan: Any) -> List[str]:
+        """Write again, from ``plan``, the unreadable chunks of what was written for every
+        run when it was planned (run coordinates, label, config, instrument identity): the
+        rows of the plan's runs get their planned values, those of other runs (of a grid
+        added with ``--extend`` and not in ``plan``) stay empty.  A resume does this before
+        anything else; the checksums do not cover these arrays.  Returns the names rewritten."""
+        arrays = self.arrays()
+        ids = self.run_ids
+        by_id = {p.run_id: p for p in plan.points}
+        paths = dict(self.group.attrs.get("coord_paths", {}))
+        planned = {"label": lambda p: p.label, "config_yaml": lambda p: config_yaml(p.config),
+                   "instrument_id": lambda p: p.instrument_id}
+        for name in self._run_coords():
+            if name in paths:
+                planned[name] = lambda p, n=name: p.coords[n] if n in p.coords else coord_value(p.config, paths[n])
+        fixed: List[str] = []
+        for name, value in planned.items():
+            arr = arrays.get(name)
+            if arr is None:
+                continue
+            _, bad = self._read_rows(arr)
+            if not bad.any():
+                continue
+            rows = [int(i) for i in np.flatnonzero(bad) if ids[i] in by_id]
+            is_str = arr.dtype.kind in "SOUT"
+            if rows:
+                vals = [value(by_id[ids[i]]) for i in rows]
+                self._write_rows(name, rows, [str(v) for v in vals] if is_str else np.asarray(vals, dtype=arr.dtype))
+            else:        # none of the plan's runs: the chunk becomes fill values
+                first = int(np.flatnonzero(bad)[0])
+                self._write_rows(name, [first], [""] if is_str else np.asarray([_fill_value(arr)], dtype=arr.dtype))
+            fixed.append(name)
+        return fixed
+
     def _check_extension(self, points: Sequence[Any], plan: Any) -> None:
         """Refuse new runs the store cannot hold, before changing anything."""
         wl = _wavelengths(points)
@@ -167,7 +201,7 @@ class _PlannedRuns:
             if arr.dtype.kind in "SOUT":
                 self._write_rows(name, list(range(n_old, n_new)), [str(v) for v in new_vals])
             else:
-                arr[n_old:n_new] = np.asarray(new_vals, dtype=arr.dtype)
+                self._write_rows(name, list(range(n_old, n_new)), np.asarray(new_vals, dtype=arr.dtype))
             return False
         vals = [coord_value(c, cpath) for c in old_configs] + new_vals
         values = _coord_array(vals)
