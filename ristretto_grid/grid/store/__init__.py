@@ -65,6 +65,24 @@ by the next sweep); the runs stored before are in the old shards and untouched. 
 finished but were not yet written (at most one batch: 64 runs, or those of the last second)
 are recomputed.  Resume stays run by run: the status of each run decides.
 
+Damage: what a resume rewrites, what readers show
+------------------------------------------------
+A chunk that fails its CRC-32C, a truncated shard (its index fails its own CRC) or a
+deleted one is found by :meth:`Store.verify` (``unreadable``: the array and its runs;
+``damaged``: the done runs to recompute).  Zarr reads a chunk before writing part of it,
+so a write into an unreadable chunk instead rewrites every shard it touches from what is
+still readable (:meth:`~.arrays._ArrayIO._rewrite_shards`: built in a copy of the array
+beside the store, each shard renamed over the old one); the unreadable chunk's runs
+become fill values there, and the damaged ones among them were already marked not done.
+A run in an unreadable chunk of ``status`` has the status its checksum proves (the
+checksum covers the status: one of ok/diverged/failed matches), else it is not done;
+a writer's open writes that chunk again.  The arrays planned with the runs (run
+coordinates, ``label``, ``config_yaml``, ``instrument_id``; not under the checksum) are
+written again from the plan by a resume (:meth:`Store.restore_planned`).  Unreadable run
+identities (``run``) make the store unusable: :class:`StoreUnreadable`, one line.
+:func:`open_readable` is the store as a Dataset past damage (``status``, ``show``,
+``plot``): the runs of unreadable chunks are not done there.
+
 Store attributes: ``grid`` (the definition of the sweep that created it), ``grids`` (every
 definition added with ``--extend``), ``cube_dims``, ``run_coords``, ``coord_paths``,
 ``code_version``, ``code_dirty``, ``package_versions``, ``threadpools`` (BLAS/LAPACK/OpenMP

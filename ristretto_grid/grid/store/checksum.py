@@ -156,8 +156,12 @@ class _Integrity:
         arrays = self.arrays()
         n = len(self)
         res = Verification()
-        for name, arr in arrays.items():          # unreadable chunks of every array along run
-            if self._dims(arr)[:1] == (RUN,):
+        names = self._written_names()
+        # unreadable chunks of every array along run; those the checksum covers are read
+        # (once) below, with their digests
+        later = set(names) - {"status"} if CHECKSUM in arrays else set()
+        for name, arr in arrays.items():
+            if self._dims(arr)[:1] == (RUN,) and name not in later:
                 _, bad = self._read_rows(arr)
                 if bad.any():
                     res.unreadable[name] = [int(i) for i in np.flatnonzero(bad[:n])]
@@ -174,8 +178,11 @@ class _Integrity:
         for i in sorted(status_bad):               # written (a checksum) but no status proven
             if i not in res.recovered and (bad_ck[i] or stored[i] != 0):
                 why[i] = "unreadable chunk of status (its status cannot be proven from its checksum)"
-        names = self._written_names()
         total, _, bad_by = self._digests_but_status(names)
+        for name, bad in bad_by.items():
+            if bad.any():
+                res.unreadable[name] = [int(i) for i in np.flatnonzero(bad)]
+        res.unreadable = dict(sorted(res.unreadable.items()))
         with np.errstate(over="ignore"):
             if "status" in names:
                 total += _digest("status", status[:n])
