@@ -15,7 +15,7 @@ from ristretto_grid import record as rrec
 from ristretto_grid.config import ConfigError
 from ristretto_grid.grid.expand import expand
 from ristretto_grid.grid.provenance import provenance
-from ristretto_grid.grid.store import RUN_CHUNK, Store, open_store
+from ristretto_grid.grid.store import RUN, RUN_CHUNK, Store, open_store
 from ristretto_grid.grid.sweeper import Sweep
 from ristretto_grid.grid.testing import fake_record
 
@@ -215,6 +215,20 @@ def test_unreadable_planned_arrays_are_written_again_from_the_plan(plan, tmp_pat
         assert list(got[name].values) == list(want[name].values), name
 
 
+def test_unreadable_run_identities_come_from_the_runs_configs(plan, tmp_path, capsys):
+    path = tmp_path / "s.zarr"
+    _store(path, plan)
+    _overwrite(path, "run")
+    assert Store.open(path, mode="r").run_ids == [p.run_id for p in plan.points]
+    rc, out, err = _run(["status", "--verify", path], capsys)
+    assert rc == 1 and "0 damaged" in out and "damaged  run: " in out and "Traceback" not in err
+    rc, out, err = _run(["show", path], capsys)
+    assert rc == 1 and "8/8 done" not in out and "2/2" in out       # every point computed, shown
+    st = Store.open(path)                                            # a writer's open writes them again
+    assert not st._read_rows(st.arrays()[RUN])[1].any() and st.verify().clean
+    assert list(open_store(path)[RUN].values) == [p.run_id for p in plan.points]
+
+
 def test_no_side_copy_of_a_rewrite_is_left(plan, tmp_path):
     path = tmp_path / "s.zarr"
     _store(path, plan, skip=(0,))
@@ -232,7 +246,8 @@ def test_a_store_that_cannot_be_read_at_all_is_one_line_and_exit_2(plan, tmp_pat
     _store(path, plan)
     ids = tmp_path / "ids.zarr"
     _store(ids, plan)
-    _overwrite(ids, "run")                        # the run identities
+    _overwrite(ids, "run")                        # the run identities, and the configs they hash
+    _overwrite(ids, "config_yaml")
     (path / "zarr.json").write_text("{garbled")   # the root metadata
     for store in (path, ids):
         for argv in (["status", store], ["status", "--verify", store], ["show", store],
@@ -240,7 +255,7 @@ def test_a_store_that_cannot_be_read_at_all_is_one_line_and_exit_2(plan, tmp_pat
             rc, out, err = _run(argv, capsys)
             assert rc == 2 and out == "" and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
             assert str(store) in err
-    with pytest.raises(ConfigError, match="identities"):     # a sweep: one line, exit 2
+    with pytest.raises(ConfigError, match="identities"):     # a sweep: one line (ConfigError), exit 2
         Store.open(ids)
 
 

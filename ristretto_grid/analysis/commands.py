@@ -96,7 +96,7 @@ def _unwritable(folder: Path) -> str:
 def plot_main(args: argparse.Namespace) -> int:
     """``plot STORE``: the figures of a store.  Runs in unreadable chunks are left out (one
     line per damaged array, exit 1); a folder that cannot be written is one line, exit 2."""
-    from ..grid.commands import damage_note, unreadable_lines  # local: keeps the CLI start fast
+    from ..grid.commands import damage_note, planned_names, unreadable_lines  # local: keeps the CLI start fast
     from ..grid.store import DONE_STATUSES, Store, open_readable  # local: keeps the CLI start fast
     from .figures import make_figures  # local: keeps the CLI start fast
     from .tables import parse_sel  # local: keeps the CLI start fast
@@ -127,7 +127,8 @@ def plot_main(args: argparse.Namespace) -> int:
         print(f"{name:22s} {where}")
     if unreadable:
         status = [str(s) for s in np.asarray(ds["status"].values).reshape(-1)]
-        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(status) if s in DONE_STATUSES})))
+        recovered = {i: s for i, s in enumerate(status) if s in DONE_STATUSES}
+        print("\n".join(unreadable_lines(unreadable, recovered, planned_names(ds.attrs))))
         print(damage_note(store, unreadable), file=sys.stderr)
         return 1
     return 0

@@ -5,7 +5,7 @@ import argparse
 import math
 import signal
 import sys
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 import logging
 import warnings
 
@@ -16,7 +16,7 @@ from .lock import StoreLocked, describe, is_stale, read_lock
 from .executor import ClusterStartError
 from .expand import coord_name
 from .paths import check_readable
-from .store import DONE_STATUSES, Store, StoreUnreadable, _str_list, open_readable, open_store
+from .store import DONE_STATUSES, SKELETON, Store, StoreUnreadable, _str_list, open_readable
 from .sweeper import StoreWriteError, Sweep
 
 
@@ -157,7 +157,13 @@ def _span(idx: Sequence[int]) -> str:
     return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
 
 
-def unreadable_lines(unreadable: Dict[str, List[int]], recovered: Dict[int, str] = None) -> List[str]:
+def planned_names(attrs: Dict[str, Any]) -> List[str]:
+    """The arrays written when the runs are planned (a resume writes them again from its plan)."""
+    return list(attrs.get("run_coords", [])) + list(SKELETON)
+
+
+def unreadable_lines(unreadable: Dict[str, List[int]], recovered: Optional[Dict[int, str]] = None,
+                     planned: Sequence[str] = ()) -> List[str]:
     """One line per array with unreadable chunks: which runs, and what becomes of them."""
     lines = []
     for name, idx in sorted(unreadable.items()):
@@ -165,6 +171,10 @@ def unreadable_lines(unreadable: Dict[str, List[int]], recovered: Dict[int, str]
             kept = len([i for i in idx if i in (recovered or {})])
             fate = (f"{kept} done runs' statuses proven by their checksums, the rest not done; "
                     "the next sweep writes it again")
+        elif name == "run":
+            fate = "identities from the runs' configs; the next sweep writes it again"
+        elif name in planned:
+            fate = "planned values: the next sweep writes them again from its grid"
         else:
             fate = "their values read as missing; the next sweep recomputes the done ones"
         lines.append(f"damaged  {name}: unreadable chunk (checksum error or damaged file) of {len(idx)} runs "
@@ -181,7 +191,7 @@ def verify_text(path: Any) -> tuple:
     labels = st.strings("label")
     lines = [f"verify   {check.checked} done runs checked: {len(check.damaged)} damaged"
              + (f", {check.unverified} without checksum (store format {st.format})" if check.unverified else "")]
-    lines += unreadable_lines(check.unreadable, check.recovered)
+    lines += unreadable_lines(check.unreadable, check.recovered, planned_names(st.attrs))
     if check.damaged:
         lines.append("damaged (recomputed by the next sweep on the store):")
         lines += [f"  {ids[i]}  {labels[i]}  {why}" for i, why in list(check.damaged.items())[:50]]
@@ -218,7 +228,7 @@ def status_text(path: Any, damage: bool = True) -> str:
         lines.append(f"sweep    running: {describe(info)}")
     recovered = {i: s for i, s in enumerate(status) if s in DONE_STATUSES}
     if damage:
-        lines += unreadable_lines(unreadable, recovered)
+        lines += unreadable_lines(unreadable, recovered, planned_names(a))
     labels = _str_list(ds["label"].values)
     reason = _str_list(ds["reason"].values)
     rid = _str_list(ds["run"].values)
@@ -316,7 +326,7 @@ def sweep_main(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
 
-    ds = open_store(res.store)
+    _, ds, _ = open_for_reading(res.store, names=_TABLE_VARS)
     print(results_table(ds))
     st = _str_list(ds["status"].values)
     mine = [s for r, s in zip(_str_list(ds["run"].values), st) if r in ids]
@@ -386,19 +396,22 @@ def damage_note(path: Any, unreadable: Dict[str, List[int]]) -> str:
 def show_main(args: argparse.Namespace) -> int:
     """``show STORE``: the results table; runs in unreadable chunks are not done there, one
     line per damaged array follows the table, and the exit status is 1."""
-    st, ds, unreadable = open_for_reading(args.store, names=_TABLE_VARS)
+    vs_fourier = getattr(args, "vs_fourier", False)      # the Fourier comparison reads every array
+    _, ds, unreadable = open_for_reading(args.store, names=None if vs_fourier else _TABLE_VARS)
     table = results_table(ds)
     print(table)
+    rc = 0
     if unreadable:
-        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(_str_list(ds["status"].values))
-                                                       if s in DONE_STATUSES})))
+        status = _str_list(ds["status"].values)
+        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(status) if s in DONE_STATUSES},
+                                          planned_names(ds.attrs))))
         print(damage_note(args.store, unreadable), file=sys.stderr)
-        return 1
-    if getattr(args, "vs_fourier", False):
+        rc = 1
+    if vs_fourier:
         compare = _fourier_compare()
         if compare is None:
             print("--vs-fourier: the Fourier model is not available yet")
-            return 0
+            return rc
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -420,4 +433,4 @@ def show_main(args: argparse.Namespace) -> int:
                         [ratio("rho_star_mean_ratio"), ratio("strehl_ratio"), ratio("wfe_nm_ratio")])
         print()
         print(_format(header, rows))
-    return 0
+    return rc

@@ -66,10 +66,16 @@ class Store(_PlannedRuns, _RunWriting, _DimCoords, _Integrity, _StoreReading, _A
         """Make array sizes consistent after a writer was killed during a change of
         structure: arrays along ``run`` longer than the ``run`` coordinate (an interrupted
         ``--extend``, which resizes ``run`` last) are cut back; arrays shorter than others
-        along another dimension (an interrupted growth) are grown. True if it changed anything."""
+        along another dimension (an interrupted growth) are grown.  Unreadable chunks of
+        ``run`` (identities from the configs) and of ``status`` (statuses from the
+        checksums) are written again. True if it changed anything."""
         self._remove_partial_files()
         arrays = self.arrays()
         ids = self.run_ids
+        _, lost = self._read_rows(arrays[RUN])
+        if lost.any():           # identities recovered from the configs: written again
+            idx = [int(i) for i in np.flatnonzero(lost)]
+            self._write_rows(RUN, idx, [ids[i] for i in idx])
         n = len(ids)
         while n and ids[n - 1] == "":     # grown but its identities never written
             n -= 1

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from ...config import run_id
 from .layout import DONE_STATUSES, PENDING, RUN, StoreUnreadable, _is_store, _quiet, _str_list, load_config_yaml
 
 
@@ -28,15 +29,35 @@ class _StoreReading:
 
     @property
     def run_ids(self) -> List[str]:
-        """The runs' identities; StoreUnreadable when a chunk of them cannot be read (the
-        store cannot be matched with a plan then)."""
+        """The runs' identities.  A run in an unreadable chunk of ``run`` gets the identity
+        of its stored config (the identity is a hash of the config); StoreUnreadable when
+        that cannot be done (the store cannot be matched with a plan then)."""
         values, bad = self._read_rows(self.arrays()[RUN])
+        ids = _str_list(values)
         if bad.any():
-            lost = np.flatnonzero(bad)
-            raise StoreUnreadable(f"{self.path}: the identities of {len(lost)} runs (indices {lost[0]}-{lost[-1]}) "
-                                  f"cannot be read (damaged chunk of {self.path / RUN}); the store cannot be "
-                                  "resumed or listed: sweep into a new store")
-        return _str_list(values)
+            found = self._recover_run_ids(ids, bad)
+            lost = [int(i) for i in np.flatnonzero(bad) if int(i) not in found]
+            if lost:
+                raise StoreUnreadable(f"{self.path}: the identities of {len(lost)} runs (indices {lost[0]}-{lost[-1]}) "
+                                      f"cannot be read (damaged chunk of {self.path / RUN}, and of their configs); "
+                                      "the store cannot be resumed or listed: sweep into a new store")
+            ids = [found.get(i, r) for i, r in enumerate(ids)]
+        return ids
+
+    def _recover_run_ids(self, ids: List[str], bad: np.ndarray) -> Dict[int, str]:
+        """Identities of the runs ``bad`` from their stored configs: index -> identity.  None
+        where the configs of up to 20 readable runs do not give their stored identities back
+        (a config that no longer hashes to its identity)."""
+        texts, cfg_bad = self._read_rows(self.arrays()["config_yaml"])
+        texts = _str_list(texts)
+        try:
+            sample = [int(i) for i in np.flatnonzero(~bad & ~cfg_bad)][:20]
+            if any(ids[i] and run_id(load_config_yaml(texts[i])) != ids[i] for i in sample):
+                return {}
+            return {int(i): run_id(load_config_yaml(texts[i])) for i in np.flatnonzero(bad)
+                    if not cfg_bad[i] and texts[i]}
+        except Exception:     # a config that does not load: no identity from it
+            return {}
 
     def strings(self, name: str) -> List[str]:
         """A string variable along ``run`` as a list of ``str`` ("" in an unreadable chunk)."""
@@ -73,16 +94,18 @@ def open_store(path: Any, chunks: Any = None) -> xr.Dataset:
     return _finish_dataset(_raw_dataset(path, chunks))
 
 
-def _raw_dataset(path: Any, chunks: Any = None) -> xr.Dataset:
-    """The store as xarray opens it (variables lazy, nothing set as coordinate yet)."""
+def _raw_dataset(path: Any, chunks: Any = None, drop: Iterable[str] = ()) -> xr.Dataset:
+    """The store as xarray opens it (variables lazy, nothing set as coordinate yet), but
+    the variables ``drop``."""
     path = Path(path)
     if not _is_store(path):
         raise FileNotFoundError(f"no results store at {path}")
+    drop = list(drop) or None
     with _quiet():
         try:
-            ds = xr.open_zarr(str(path), consolidated=True, chunks=chunks)
+            ds = xr.open_zarr(str(path), consolidated=True, chunks=chunks, drop_variables=drop)
         except (KeyError, ValueError, FileNotFoundError):
-            ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks)
+            ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks, drop_variables=drop)
     if "ristretto_store" not in ds.attrs:
         raise ValueError(f"{path} is not a ristretto_grid results store")
     return ds
@@ -108,12 +131,17 @@ def open_readable(store: Any, names: Optional[Iterable[str]] = None) -> Tuple[xr
     that cannot be trusted.  ``status`` has the statuses the runs' checksums prove where
     its own chunk cannot be read.  Raises where the store cannot be read at all (its run
     identities or metadata)."""
-    ds = _raw_dataset(store.path)
+    ids = store.run_ids                 # StoreUnreadable (one line) when they cannot be read
     arrays = store.arrays()
+    _, run_bad = store._read_rows(arrays[RUN])
+    ds = _raw_dataset(store.path, drop=[RUN] if run_bad.any() else [])
+    if run_bad.any():                   # identities from the runs' configs
+        attrs = {k: v for k, v in arrays[RUN].attrs.items() if not k.startswith("_")}
+        ds = ds.assign_coords({RUN: (RUN, np.asarray(ids, dtype=object), attrs)})
     want = set(arrays) if names is None else set(names) | {"status"}
     want |= {n for n in arrays if n.startswith("run_")} | set(store._run_coords())
     n_runs = len(store)
-    unreadable: Dict[str, List[int]] = {}
+    unreadable: Dict[str, List[int]] = {RUN: [int(i) for i in np.flatnonzero(run_bad)]} if run_bad.any() else {}
     lost = np.zeros(n_runs, dtype=bool)
     for name in sorted(want):
         arr = arrays.get(name)
