@@ -5,7 +5,7 @@ import argparse
 import math
 import signal
 import sys
-from typing import Any, Dict, List, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 import logging
 import warnings
 
@@ -16,7 +16,7 @@ from .lock import StoreLocked, describe, is_stale, read_lock
 from .executor import ClusterStartError
 from .expand import coord_name
 from .paths import check_readable
-from .store import DONE_STATUSES, Store, _str_list, open_store
+from .store import DONE_STATUSES, SKELETON, Store, StoreUnreadable, _str_list, open_readable
 from .sweeper import StoreWriteError, Sweep
 
 
@@ -146,24 +146,65 @@ def _format(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
 
 
+def _span(idx: Sequence[int]) -> str:
+    """Run indices as ``a-b`` ranges: ``0-99, 200-299``."""
+    out: List[List[int]] = []
+    for i in idx:
+        if out and out[-1][1] == i - 1:
+            out[-1][1] = i
+        else:
+            out.append([i, i])
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in out)
+
+
+def planned_names(attrs: Dict[str, Any]) -> List[str]:
+    """The arrays written when the runs are planned (a resume writes them again from its plan)."""
+    return list(attrs.get("run_coords", [])) + list(SKELETON)
+
+
+def unreadable_lines(unreadable: Dict[str, List[int]], recovered: Optional[Dict[int, str]] = None,
+                     planned: Sequence[str] = ()) -> List[str]:
+    """One line per array with unreadable chunks: which runs, and what becomes of them."""
+    lines = []
+    for name, idx in sorted(unreadable.items()):
+        if name == "status":
+            kept = len([i for i in idx if i in (recovered or {})])
+            fate = (f"{kept} done runs' statuses proven by their checksums, the rest not done; "
+                    "the next sweep writes it again")
+        elif name == "run":
+            fate = "identities from the runs' configs; the next sweep writes it again"
+        elif name in planned:
+            fate = "planned values: the next sweep writes them again from its grid"
+        else:
+            fate = "their values read as missing; the next sweep recomputes the done ones"
+        lines.append(f"damaged  {name}: unreadable chunk (checksum error or damaged file) of {len(idx)} runs "
+                     f"(indices {_span(idx)}): {fate}")
+    return lines
+
+
 def verify_text(path: Any) -> tuple:
-    """(text, number of damaged runs) of :meth:`Store.verify` on the store at ``path``."""
+    """(text, number of damaged runs and unreadable arrays) of :meth:`Store.verify` on the
+    store at ``path``: one line per array with unreadable chunks, one per damaged run."""
     st = Store.open(path, mode="r")
     check = st.verify()
     ids = st.run_ids
     labels = st.strings("label")
     lines = [f"verify   {check.checked} done runs checked: {len(check.damaged)} damaged"
              + (f", {check.unverified} without checksum (store format {st.format})" if check.unverified else "")]
+    lines += unreadable_lines(check.unreadable, check.recovered, planned_names(st.attrs))
     if check.damaged:
         lines.append("damaged (recomputed by the next sweep on the store):")
         lines += [f"  {ids[i]}  {labels[i]}  {why}" for i, why in list(check.damaged.items())[:50]]
         if len(check.damaged) > 50:
             lines.append(f"  ... and {len(check.damaged) - 50} more")
-    return "\n".join(lines), len(check.damaged)
+    return "\n".join(lines), len(check.damaged) + len(check.unreadable)
 
 
-def status_text(path: Any) -> str:
-    ds = open_store(path)
+def status_text(path: Any, damage: bool = True) -> str:
+    """What ``status`` prints: counts, the sweep running, failed and not-done runs and
+    (``damage``) one line per array with unreadable chunks."""
+    st = Store.open(path, mode="r")
+    ds, unreadable = open_readable(st, names=("status", "label", "reason"))
     status = _str_list(ds["status"].values)
     n = len(status)
     counts = {s: status.count(s) for s in ("ok", "diverged", "failed")}
@@ -185,6 +226,9 @@ def status_text(path: Any) -> str:
         lines.append(f"sweep    none running (stale lock of a dead sweep: {describe(info)})")
     else:
         lines.append(f"sweep    running: {describe(info)}")
+    recovered = {i: s for i, s in enumerate(status) if s in DONE_STATUSES}
+    if damage:
+        lines += unreadable_lines(unreadable, recovered, planned_names(a))
     labels = _str_list(ds["label"].values)
     reason = _str_list(ds["reason"].values)
     rid = _str_list(ds["run"].values)
@@ -199,6 +243,22 @@ def status_text(path: Any) -> str:
         if len(todo) > 50:
             lines.append(f"  ... and {len(todo) - 50} more")
     return "\n".join(lines)
+
+
+def open_for_reading(path: Any, names: Any = None) -> tuple:
+    """``(store, dataset, unreadable)`` of a results store for ``status``/``show``/``plot``:
+    :func:`~.store.open_readable`.  A store that cannot be read at all (garbled metadata,
+    unreadable run identities) raises :class:`StoreUnreadable`, one line naming the store."""
+    p = check_readable(path)
+    try:
+        st = Store.open(p, mode="r")
+        ds, unreadable = open_readable(st, names=names)
+    except StoreUnreadable:
+        raise
+    except Exception as exc:
+        raise StoreUnreadable(f"{p} cannot be read ({type(exc).__name__}: {exc}): a file of the store "
+                              "it cannot be read without (metadata, run identities) is damaged") from exc
+    return st, ds, unreadable
 
 
 # --------------------------------------------------------------------------- commands
@@ -266,7 +326,7 @@ def sweep_main(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
 
-    ds = open_store(res.store)
+    _, ds, _ = open_for_reading(res.store, names=_TABLE_VARS)
     print(results_table(ds))
     st = _str_list(ds["status"].values)
     mine = [s for r, s in zip(_str_list(ds["run"].values), st) if r in ids]
@@ -287,16 +347,24 @@ def _quiet_shutdown() -> None:
 
 
 def status_main(args: argparse.Namespace) -> int:
-    """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs."""
+    """``status STORE [--verify]``: exit 0, or 1 when ``--verify`` finds damaged runs or
+    unreadable chunks; 2 (one line) when the store cannot be read at all."""
+    path = check_readable(args.store)
     try:
-        text = status_text(check_readable(args.store))
-    except Exception as exc:   # an unreadable chunk of the bookkeeping itself
-        if not getattr(args, "verify", False):
-            raise
-        text = f"store    {args.store}: cannot be read whole ({type(exc).__name__}: {exc})"
+        text = status_text(path, damage=not getattr(args, "verify", False))
+    except StoreUnreadable:
+        raise
+    except Exception as exc:   # a file outside the runs' chunks: say which, never a traceback
+        raise StoreUnreadable(f"{path} cannot be read ({type(exc).__name__}: {exc}): a file of the store "
+                              "it cannot be read without (metadata, run identities) is damaged") from exc
     damaged = 0
     if getattr(args, "verify", False):
-        vtext, damaged = verify_text(args.store)
+        try:
+            vtext, damaged = verify_text(path)
+        except StoreUnreadable:
+            raise
+        except Exception as exc:
+            raise StoreUnreadable(f"{path}: cannot be verified ({type(exc).__name__}: {exc})") from exc
         text += "\n" + vtext
     print(text)
     return 1 if damaged else 0
@@ -311,21 +379,39 @@ def _fourier_compare():
     return compare_with_fourier
 
 
+#: The variables :func:`results_table` reads (besides the axis coordinates).
+_TABLE_VARS = ("status", "reason", "label", "rho_star_mean", "rho_planet_mean", "strehl",
+               "relative_integration_time")
+
+
+def damage_note(path: Any, unreadable: Dict[str, List[int]]) -> str:
+    """The one line (stderr) of a command that read a store with unreadable chunks."""
+    names = ", ".join(f"{n} ({len(i)} runs)" for n, i in sorted(unreadable.items()))
+    return (f"ristretto-grid: {path} is damaged: unreadable chunks of {names} (runs whose values cannot "
+            "be read are shown as not done); "
+            f"`ristretto-grid status --verify {path}` lists the damaged runs and the next sweep on the "
+            "store recomputes them")
+
+
 def show_main(args: argparse.Namespace) -> int:
-    ds = open_store(check_readable(args.store))
-    try:
-        table = results_table(ds)
-    except Exception as exc:   # a chunk failing its CRC-32C: never print garbage numbers
-        print(f"ristretto-grid: {args.store} is damaged ({type(exc).__name__}: {exc}); "
-              f"`ristretto-grid status --verify {args.store}` lists the damaged runs and the next "
-              "sweep on the store recomputes them", file=sys.stderr)
-        return 1
+    """``show STORE``: the results table; runs in unreadable chunks are not done there, one
+    line per damaged array follows the table, and the exit status is 1."""
+    vs_fourier = getattr(args, "vs_fourier", False)      # the Fourier comparison reads every array
+    _, ds, unreadable = open_for_reading(args.store, names=None if vs_fourier else _TABLE_VARS)
+    table = results_table(ds)
     print(table)
-    if getattr(args, "vs_fourier", False):
+    rc = 0
+    if unreadable:
+        status = _str_list(ds["status"].values)
+        print("\n".join(unreadable_lines(unreadable, {i: s for i, s in enumerate(status) if s in DONE_STATUSES},
+                                          planned_names(ds.attrs))))
+        print(damage_note(args.store, unreadable), file=sys.stderr)
+        rc = 1
+    if vs_fourier:
         compare = _fourier_compare()
         if compare is None:
             print("--vs-fourier: the Fourier model is not available yet")
-            return 0
+            return rc
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -347,4 +433,4 @@ def show_main(args: argparse.Namespace) -> int:
                         [ratio("rho_star_mean_ratio"), ratio("strehl_ratio"), ratio("wfe_nm_ratio")])
         print()
         print(_format(header, rows))
-    return 0
+    return rc

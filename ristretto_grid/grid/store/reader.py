@@ -7,13 +7,14 @@ statuses, identities and configs of the runs.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 import numpy as np
 import pandas as pd
 import xarray as xr
 
-from .layout import DONE_STATUSES, PENDING, RUN, _is_store, _quiet, _str_list, load_config_yaml
+from ...config import run_id
+from .layout import DONE_STATUSES, PENDING, RUN, StoreUnreadable, _is_store, _quiet, _str_list, load_config_yaml
 
 
 class _StoreReading:
@@ -28,17 +29,50 @@ class _StoreReading:
 
     @property
     def run_ids(self) -> List[str]:
-        return _str_list(self.group[RUN][:])
+        """The runs' identities.  A run in an unreadable chunk of ``run`` gets the identity
+        of its stored config (the identity is a hash of the config); StoreUnreadable when
+        that cannot be done (the store cannot be matched with a plan then)."""
+        values, bad = self._read_rows(self.arrays()[RUN])
+        ids = _str_list(values)
+        if bad.any():
+            found = self._recover_run_ids(ids, bad)
+            lost = [int(i) for i in np.flatnonzero(bad) if int(i) not in found]
+            if lost:
+                raise StoreUnreadable(f"{self.path}: the identities of {len(lost)} runs (indices {lost[0]}-{lost[-1]}) "
+                                      f"cannot be read (damaged chunk of {self.path / RUN}, and of their configs); "
+                                      "the store cannot be resumed or listed: sweep into a new store")
+            ids = [found.get(i, r) for i, r in enumerate(ids)]
+        return ids
+
+    def _recover_run_ids(self, ids: List[str], bad: np.ndarray) -> Dict[int, str]:
+        """Identities of the runs ``bad`` from their stored configs: index -> identity.  None
+        where the configs of up to 20 readable runs do not give their stored identities back
+        (a config that no longer hashes to its identity)."""
+        texts, cfg_bad = self._read_rows(self.arrays()["config_yaml"])
+        texts = _str_list(texts)
+        try:
+            sample = [int(i) for i in np.flatnonzero(~bad & ~cfg_bad)][:20]
+            if any(ids[i] and run_id(load_config_yaml(texts[i])) != ids[i] for i in sample):
+                return {}
+            return {int(i): run_id(load_config_yaml(texts[i])) for i in np.flatnonzero(bad)
+                    if not cfg_bad[i] and texts[i]}
+        except Exception:     # a config that does not load: no identity from it
+            return {}
 
     def strings(self, name: str) -> List[str]:
-        """A string variable along ``run`` as a list of ``str``."""
-        return _str_list(self.group[name][:])
+        """A string variable along ``run`` as a list of ``str`` ("" in an unreadable chunk)."""
+        return _str_list(self._read_rows(self.arrays()[name])[0])
 
     def statuses(self) -> List[str]:
-        """Status of every run ("" = not done); an unreadable chunk counts as not done."""
+        """Status of every run ("" = not done).  A run in an unreadable chunk of ``status``
+        has the status its checksum proves (the checksum covers the status), else it is
+        not done."""
         values, bad = self._read_rows(self.arrays()["status"])
         out = _str_list(values)
-        return [PENDING if b else s for s, b in zip(out, bad)]
+        if bad.any():
+            found = self._recover_statuses(np.flatnonzero(bad))
+            out = [found.get(i, PENDING) if b else s for i, (s, b) in enumerate(zip(out, bad))]
+        return out
 
     def done(self) -> Dict[str, str]:
         """run_id -> status of the runs that are done."""
@@ -57,22 +91,74 @@ def open_store(path: Any, chunks: Any = None) -> xr.Dataset:
     Run coordinates (swept parameters) are coordinates; a per-run coordinate ``run_time``
     etc. becomes the 1-D coordinate ``time`` when all done runs share it.
     """
+    return _finish_dataset(_raw_dataset(path, chunks))
+
+
+def _raw_dataset(path: Any, chunks: Any = None, drop: Iterable[str] = ()) -> xr.Dataset:
+    """The store as xarray opens it (variables lazy, nothing set as coordinate yet), but
+    the variables ``drop``."""
     path = Path(path)
     if not _is_store(path):
         raise FileNotFoundError(f"no results store at {path}")
+    drop = list(drop) or None
     with _quiet():
         try:
-            ds = xr.open_zarr(str(path), consolidated=True, chunks=chunks)
+            ds = xr.open_zarr(str(path), consolidated=True, chunks=chunks, drop_variables=drop)
         except (KeyError, ValueError, FileNotFoundError):
-            ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks)
+            ds = xr.open_zarr(str(path), consolidated=False, chunks=chunks, drop_variables=drop)
     if "ristretto_store" not in ds.attrs:
         raise ValueError(f"{path} is not a ristretto_grid results store")
+    return ds
+
+
+def _finish_dataset(ds: xr.Dataset) -> xr.Dataset:
+    """Run and shared coordinates set, strings plain, per-run coordinates collapsed."""
     names = [n for n in list(ds.attrs.get("run_coords", [])) + list(ds.attrs.get("shared_coords", []))
              if n in ds.data_vars]
     ds = ds.set_coords(names)
     ds = _plain_strings(ds)
     return _collapse_run_coords(ds)
 
+
+def open_readable(store: Any, names: Optional[Iterable[str]] = None) -> Tuple[xr.Dataset, Dict[str, List[int]]]:
+    """The :class:`~.core.Store` ``store`` as :func:`open_store` gives it, past damage:
+    ``(dataset, unreadable)``.
+
+    The arrays along run named in ``names`` (default: all of them), the run coordinates and
+    every per-run coordinate are read now; an unreadable chunk of one gives fill values (NaN, "", 0) and
+    its runs are listed in ``unreadable`` (array name -> run indices).  Those runs are not
+    done in the dataset (``status`` empty), so that no table or figure shows numbers
+    that cannot be trusted.  ``status`` has the statuses the runs' checksums prove where
+    its own chunk cannot be read.  Raises where the store cannot be read at all (its run
+    identities or metadata)."""
+    ids = store.run_ids                 # StoreUnreadable (one line) when they cannot be read
+    arrays = store.arrays()
+    _, run_bad = store._read_rows(arrays[RUN])
+    ds = _raw_dataset(store.path, drop=[RUN] if run_bad.any() else [])
+    if run_bad.any():                   # identities from the runs' configs
+        attrs = {k: v for k, v in arrays[RUN].attrs.items() if not k.startswith("_")}
+        ds = ds.assign_coords({RUN: (RUN, np.asarray(ids, dtype=object), attrs)})
+    want = set(arrays) if names is None else set(names) | {"status"}
+    want |= {n for n in arrays if n.startswith("run_")} | set(store._run_coords())
+    n_runs = len(store)
+    unreadable: Dict[str, List[int]] = {RUN: [int(i) for i in np.flatnonzero(run_bad)]} if run_bad.any() else {}
+    lost = np.zeros(n_runs, dtype=bool)
+    for name in sorted(want):
+        arr = arrays.get(name)
+        if arr is None or name not in ds.variables or store._dims(arr)[:1] != (RUN,) or name == RUN:
+            continue
+        values, bad = store._read_rows(arr)
+        if not bad.any():
+            continue
+        unreadable[name] = [int(i) for i in np.flatnonzero(bad[:n_runs])]
+        if name != "status":
+            lost[:n_runs] |= bad[:n_runs]
+        var = ds[name].variable
+        ds[name] = xr.Variable(var.dims, values, var.attrs)
+    status = np.asarray(store.statuses(), dtype=object)
+    status[lost] = PENDING
+    ds["status"] = xr.Variable(ds["status"].dims, status, ds["status"].attrs)
+    return _finish_dataset(ds), unreadable
 
 def _plain_strings(ds: xr.Dataset) -> xr.Dataset:
     """Variable-length strings come back as numpy StringDType; hand out plain object arrays
