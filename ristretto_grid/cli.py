@@ -21,8 +21,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Callable, List, Optional
+from typing import Any, Callable, List, Optional
 import os
+import shutil
+import tempfile
 import threading
 import time
 from importlib import metadata
@@ -54,19 +56,66 @@ def config_text(cfg) -> str:
             f"\n# run_id {run_id(plain)}  instrument_id {instrument_id(plain)}")
 
 
-def check_out_path(out: Optional[str]) -> None:
-    """ConfigError (exit 2) for an ``--out`` the record could not be saved to, before running."""
+def is_zarr_store(p: Path) -> bool:
+    """A directory holding Zarr metadata (v3 ``zarr.json``, v2 ``.zgroup`` / ``.zarray``): a results store."""
+    return p.is_dir() and any((p / m).exists() for m in ("zarr.json", ".zgroup", ".zarray"))
+
+
+def check_out_path(out: Optional[str], force: bool = False) -> None:
+    """ConfigError (exit 2) for an ``--out`` the record could not be saved to, before running.
+
+    Refused: a suffix other than .zarr / .nc; a parent folder that does not exist or in which
+    nothing can be created (tried with a probe: ``os.access`` says yes to root even on /proc);
+    any existing directory (a Zarr store is someone's results, a plain folder would lose its
+    contents: never overwritten, even with ``force``); an existing file unless ``force``."""
     if not out:
         return
     p = Path(out)
     if p.suffix not in RECORD_SUFFIXES:
         raise ConfigError(f"--out {out}: use a .zarr or .nc suffix (the format is chosen by it)")
-    parent = p.resolve().parent
+    if p.is_dir():
+        what = "a results store (Zarr)" if is_zarr_store(p) else "an existing folder"
+        raise ConfigError(f"--out {out}: is {what}; simulate never overwrites a folder, even with --force: "
+                          "choose another path or remove it")
+    if p.exists() or p.is_symlink():
+        if not force:
+            raise ConfigError(f"--out {out}: the file exists; --force overwrites it")
+        if not os.access(p, os.W_OK) and not p.is_symlink():
+            raise ConfigError(f"--out {out}: the file exists and cannot be overwritten")
+    parent = p.absolute().parent
     if not parent.is_dir():
         raise ConfigError(f"--out {out}: the folder {parent} does not exist")
+    try:
+        probe = tempfile.mkdtemp(dir=parent, prefix=f".{p.name}.probe-")
+        os.rmdir(probe)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot create anything in {parent} ({exc.strerror or exc})") from None
 
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"--out {out}: cannot write in {parent}")
+
+def save_out(ds: Any, out: str, force: bool) -> Path:
+    """Save the record at ``out`` (:func:`ristretto_grid.simulate.save_record`): the path is checked
+    again (something may have appeared there during the run), the record written under a hidden
+    name beside it and renamed into place, so that a failed save leaves no half record and the
+    file replaced with ``--force`` survives a failure."""
+    from .simulate import save_record  # local: keeps the CLI start fast
+
+    check_out_path(out, force)
+    p = Path(out)
+    tmp = p.with_name(f".{p.stem}.tmp-{os.getpid()}{p.suffix}")
+    try:
+        save_record(ds, str(tmp))
+        if p.is_dir():                          # appeared since the check: never replaced
+            raise FileExistsError(f"{out} appeared during the run")
+        if tmp.is_dir() and (p.exists() or p.is_symlink()):
+            p.unlink()                          # a file, overwritten with --force
+        os.replace(tmp, p)
+    except (OSError, ValueError) as exc:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp.exists():
+            tmp.unlink()
+        raise ConfigError(f"--out {out}: the record could not be saved ({type(exc).__name__}: {exc})") from None
+    return p
 
 
 class BatchProgress:
@@ -110,9 +159,9 @@ class BatchProgress:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from .simulate import save_record, simulate, summary_dict, summary_text  # local: keeps the CLI start fast
+    from .simulate import simulate, summary_dict, summary_text  # local: keeps the CLI start fast
 
-    check_out_path(args.out)
+    check_out_path(args.out, args.force)
     cfg = compose(args.overrides)
     if args.cfg:
         print(config_text(cfg))
@@ -129,7 +178,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     else:
         print(summary_text(ds))
     if args.out:
-        path = save_record(ds, args.out)
+        path = save_out(ds, args.out, args.force)
         print(f"saved {path}")
     return 0 if str(ds["status"].values) == "ok" else 1
 
@@ -182,7 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="run one configuration and print its summary")
     s.add_argument("overrides", nargs="*", help=OVERRIDES_HELP)
-    s.add_argument("--out", help="save the record to this file (.zarr or .nc, by suffix; checked before the run)")
+    s.add_argument("--out", help="save the record to this file (.zarr or .nc, by suffix; checked before the run; "
+                                 "an existing file is refused unless --force, a folder or results store always)")
+    s.add_argument("--force", action="store_true", help="--out may overwrite an existing file (never a folder or store)")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--cfg", action="store_true", help=CFG_HELP)

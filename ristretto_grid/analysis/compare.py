@@ -18,15 +18,32 @@ regression; a run only in the new store is **new** (reported, not a regression).
 and new runs with the same grid point are reported as "identity changed" with the config
 keys that differ.
 
+**Sanity** (every ok run of the new store, whatever the baseline): an element that is
+infinite, outside the variable's physical bounds (``bounds`` of the tolerance file:
+couplings and Strehl in [0, 1], WFE and variances >= 0), or NaN where another ok run or the
+matched baseline run is finite (a structural NaN, such as the central fiber's planet
+coupling, is NaN in every run) is a regression.  The baseline's invalid values are noted.
+
 **Seed ensembles**: runs that differ only by their seed (same config otherwise), at least
-``ensemble.min_seeds`` of them ok in both stores.  Their members' differences are reported
-but do not regress; the ensemble means do, when ``|mean_new - mean_base|`` exceeds both
-``n_sigma`` combined standard errors ``sqrt(se_new^2 + se_base^2)`` (se = sample standard
-deviation / sqrt(n)) and the variable's tolerance.  Each run enters the ensemble test with
-one number per variable (per-fiber variables: the mean of the outer fibers and wavelengths;
-per-wavelength ones: the band mean), so that a few tests, not hundreds of elements at 3
-sigma, decide.  With few seeds the standard error is itself uncertain (Student t with
-~2n-2 degrees of freedom): use >= 5 seeds or raise ``n_sigma``.
+``ensemble.min_seeds`` of them ok in both stores.  Each run enters them with one number per
+variable (per-fiber variables: the mean of the outer fibers and wavelengths; per-wavelength
+ones: the band mean).  Their members' element-by-element differences are reported but do
+not regress (a closed loop amplifies rounding differences: single fibers move beyond
+tolerance between machines).  Two tests regress:
+
+* **seed by seed** (``ensemble.paired``, on by default): each member's run number against
+  the same seed's in the baseline (runs are matched by identity, the seed is part of it),
+  with the variable's tolerance.  The seed fixes the turbulence, so a member's number is
+  compared with its own realisation, not with its ensemble's scatter, and a single bad seed
+  (NaN, -1, x1000, x1.5) cannot hide in the standard error it inflates.  On an unchanged
+  rerun on another machine the largest run-number difference is 0.75 of the tolerance
+  (rho_star; results/baselines/nightly.zarr against a rerun); a deliberate change of the
+  random stream moves every seed and needs ``ensemble: {paired: false}`` and a bless.
+* **the ensemble mean**, when ``|mean_new - mean_base|`` exceeds both ``n_sigma`` combined
+  standard errors ``sqrt(se_new^2 + se_base^2)`` (se = sample standard deviation / sqrt(n))
+  and the variable's tolerance: a shift of the whole ensemble.  With few seeds the standard
+  error is itself uncertain (Student t with ~2n-2 degrees of freedom): use >= 5 seeds or
+  raise ``n_sigma``.
 
 ``exact=True`` (determinism check on one machine) also regresses on any difference at all,
 within tolerance or not.
@@ -34,7 +51,7 @@ within tolerance or not.
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 import warnings
 
 import numpy as np
@@ -44,13 +61,13 @@ from .. import record as rrec
 from ..config import ConfigError
 from .matching import MATCHES, Ensembles, _ensemble_label, _Side, match_runs, seed_ensembles
 from .report import figure, markdown, write_report
-from .results import (Comparison, Deviation, EnsembleChange, RunRef, StatusChange, VarChange, _fmt, _pct,
-                      _rel)
-from .tolerances import Tolerance, Tolerances, default_tolerances_path
+from .results import (Comparison, Deviation, EnsembleChange, InvalidValue, RunRef, SeedChange, StatusChange,
+                      VarChange, _fmt, _pct, _rel)
+from .tolerances import Tolerance, Tolerances, bounds_text, default_tolerances_path, out_of_bounds
 from .tables import outer_fibers
 
-__all__ = ["MATCHES", "Comparison", "Deviation", "EnsembleChange", "RunRef", "StatusChange", "Tolerance",
-           "Tolerances", "VarChange", "compare_stores", "default_tolerances_path", "figure", "markdown",
+__all__ = ["MATCHES", "Comparison", "Deviation", "EnsembleChange", "InvalidValue", "RunRef", "SeedChange",
+           "StatusChange", "Tolerance", "Tolerances", "VarChange", "invalid_values", "compare_stores", "default_tolerances_path", "figure", "markdown",
            "write_report"]
 
 
@@ -96,6 +113,7 @@ def compare_stores(new: Any, baseline: Any, tolerances: Optional[Tolerances] = N
     cmp.info = {"new": N.facts(), "base": B.facts()}
     _compared_variables(cmp, N, B, tol)
     match_runs(cmp, N, B, match)
+    _sanity(cmp, N, B, tol)
     ens = seed_ensembles(cmp, N, B, match, tol.min_seeds)
     _compare_pairs(cmp, N, B, tol, ens.members)
     _compare_ensembles(cmp, N, B, tol, ens)
@@ -127,6 +145,66 @@ def _compared_variables(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) ->
     skip = set(tol.never) | set(tol.variables) | {"status", "reason"}
     cmp.not_compared = sorted(n for n in set(N.ds.data_vars) & set(B.ds.data_vars)
                               if n not in skip and N.ds[n].dims[:1] == ("run",))
+
+
+def invalid_values(ds: xr.Dataset, ok: np.ndarray, tol: Tolerances, names: Any = (),
+                   reference: Optional[Dict[str, np.ndarray]] = None,
+                   values: Optional[Callable[[str], np.ndarray]] = None
+                   ) -> List[Tuple[int, str, int, float, str, int, int]]:
+    """Impossible values of the ok runs (mask ``ok``) of ``ds``: ``(run index, variable, first bad
+    flat element, its value, why, bad elements, elements)`` per run and variable.
+
+    A variable is checked when it has bounds or is in ``names``.  Bad: infinite, outside the
+    bounds, or NaN where another ok run of ``ds`` (or ``reference[name][run]``, the matched
+    baseline run, when given) is finite.  ``values(name)`` reads a variable (default: from ``ds``)."""
+    values = values or (lambda name: np.asarray(ds[name].values, dtype=float))
+    out = []
+    ok = np.asarray(ok, bool)
+    if not ok.any():
+        return out
+    for name in list(tol.bounds) + [n for n in names if n not in tol.bounds]:
+        if name not in ds.data_vars or ds[name].dims[:1] != ("run",) or ds[name].dtype.kind not in "fiu":
+            continue
+        v = np.asarray(values(name), dtype=float).reshape(ds.sizes["run"], -1)
+        bad = out_of_bounds(v, tol.bounds.get(name, (None, None)))
+        nan = np.isnan(v)
+        n_fin = (~nan[ok]).sum(axis=0)                          # finite runs per element
+        elsewhere = (n_fin[None, :] - (~nan).astype(int)) > 0   # finite in another ok run
+        if reference is not None and name in reference:
+            elsewhere = elsewhere | np.isfinite(reference[name].reshape(v.shape))
+        bad |= nan & elsewhere
+        bad &= ok[:, None]
+        for i in np.flatnonzero(bad.any(axis=1)):
+            k = int(np.argmax(bad[i]))
+            x = float(v[i, k])
+            why = ("NaN" if math.isnan(x) else "inf" if math.isinf(x)
+                   else f"outside {bounds_text(tol.bounds[name])}")
+            out.append((int(i), name, k, x, why, int(bad[i].sum()), int(v.shape[1])))
+    return out
+
+
+def _sanity(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) -> None:
+    """``cmp.invalid``: impossible values in the ok runs of the new store (regressions) and of the
+    baseline (notes).  A NaN counts where another ok run or the matched run of the other store
+    is finite."""
+    pos_n = {r: i for i, r in enumerate(N.ids)}
+    pos_b = {r: j for j, r in enumerate(B.ids)}
+    pairs = [(pos_n[rn], pos_b[rb]) for rn, rb in cmp.matched]
+    for side, other, baseline in ((N, B, False), (B, N, True)):
+        ok = np.asarray([str(s) == rrec.STATUS_OK for s in side.status])
+        ref: Dict[str, np.ndarray] = {}
+        for name in set(tol.bounds) | set(cmp.compared):
+            if name in side.ds.data_vars and name in other.ds.data_vars and \
+                    side.ds[name].shape[1:] == other.ds[name].shape[1:] and side.ds[name].dims[:1] == ("run",):
+                r = np.full(side.ds[name].shape, np.nan)
+                for i, j in pairs:
+                    a, b = (i, j) if not baseline else (j, i)
+                    if str(other.status[b]) == rrec.STATUS_OK:
+                        r[a] = other.values(name)[b]
+                ref[name] = r
+        for i, name, k, x, why, n_bad, n_el in invalid_values(side.ds, ok, tol, cmp.compared, ref, side.values):
+            el = _element_names(side.ds, name, k)
+            cmp.invalid.append(InvalidValue(side.ids[i], side.labels[i], name, el, x, why, n_bad, n_el, baseline))
 
 
 def _compare_pairs(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, member: set) -> None:
@@ -180,9 +258,15 @@ def _compare_ensembles(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, ens
     """Seed-ensemble means (one number per run and variable: few tests, few false alarms)."""
     ensembles, ens_n, ens_b = ens.keys, ens.new, ens.base
     cmp.n_ensembles = len(ensembles)
+    pos_n = {r: i for i, r in enumerate(N.ids)}
+    pos_b = {r: j for j, r in enumerate(B.ids)}
+    pair = {pos_n[rn]: pos_b[rb] for rn, rb in cmp.matched}
     for key in sorted(ensembles):
         idx_n, idx_b = ens_n[key], ens_b[key]
         label = _ensemble_label(N.labels[idx_n[0]])
+        if tol.paired:
+            _compare_seeds(cmp, N, B, tol, label, [(i, pair[i]) for i in idx_n
+                                                   if str(B.status[pair[i]]) == rrec.STATUS_OK])
         for name in cmp.compared:
             vn = np.array([_run_scalar(N.ds, name, N.values(name)[i]) for i in idx_n])
             vb = np.array([_run_scalar(B.ds, name, B.values(name)[j]) for j in idx_b])
@@ -195,6 +279,22 @@ def _compare_ensembles(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, ens
             regressed = bool((d > tol.n_sigma * se and d > limit) or (math.isnan(mn) != math.isnan(mb)))
             cmp.ensembles.append(EnsembleChange(key, label, name, _scalar_what(N.ds, name), len(idx_n),
                                                 len(idx_b), mn, mb, se, limit, regressed))
+
+
+def _compare_seeds(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, label: str,
+                   pairs: List[Tuple[int, int]]) -> None:
+    """Seed by seed: each member's run number against the same seed's in the baseline."""
+    cmp.n_paired += len(pairs)
+    for i, j in pairs:
+        for name in cmp.compared:
+            xn = _run_scalar(N.ds, name, N.values(name)[i])
+            xb = _run_scalar(B.ds, name, B.values(name)[j])
+            if xn == xb or (math.isnan(xn) and math.isnan(xb)):
+                continue
+            limit = float(tol.variables[name].limit(np.asarray(xb)))
+            if math.isnan(xn) or math.isnan(xb) or not abs(xn - xb) <= limit:
+                cmp.seed_changes.append(SeedChange(N.ids[i], N.labels[i], label, name, _scalar_what(N.ds, name),
+                                                   xb, xn, limit))
 
 
 def _run_scalar(ds: xr.Dataset, name: str, values: np.ndarray) -> float:

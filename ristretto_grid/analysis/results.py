@@ -77,6 +77,43 @@ class EnsembleChange:
 
 
 @dataclass
+class SeedChange:
+    """A seed-ensemble member whose run number (one per variable: :func:`analysis.compare._run_scalar`)
+    differs from the same seed's in the baseline beyond the variable's tolerance."""
+    run_id: str
+    label: str            # the member's grid point, seed included
+    ensemble: str         # the ensemble's grid point (seed left out)
+    variable: str
+    element: str          # what the run number is (" (mean of outer fibers, wavelengths)" ...)
+    base: float
+    new: float
+    limit: float
+
+    @property
+    def rel(self) -> float:
+        return _rel(self.new, self.base)
+
+
+@dataclass
+class InvalidValue:
+    """Values no ok run can have: NaN where other runs are finite, infinite, or outside the
+    variable's physical bounds (a regression whatever the baseline)."""
+    run_id: str
+    label: str
+    variable: str
+    element: str          # the first bad element ("" for a scalar)
+    value: float
+    why: str              # "NaN", "inf", "outside [0, 1]" ...
+    n_bad: int
+    n_elements: int
+    baseline: bool = False   # found in the baseline store (a note, not a regression)
+
+    def text(self) -> str:
+        n = f", {self.n_bad}/{self.n_elements} elements" if self.n_elements > 1 else ""
+        return f"{self.variable}{self.element} = {_fmt(self.value)} ({self.why}{n}) in ok run {self.run_id} ({self.label})"
+
+
+@dataclass
 class Comparison:
     new_path: str
     base_path: str
@@ -93,6 +130,9 @@ class Comparison:
     changes: List[VarChange] = field(default_factory=list)
     deviations: List[Deviation] = field(default_factory=list)
     ensembles: List[EnsembleChange] = field(default_factory=list)
+    seed_changes: List[SeedChange] = field(default_factory=list)    # members beyond tolerance, seed by seed
+    n_paired: int = 0                                                # members compared seed by seed
+    invalid: List[InvalidValue] = field(default_factory=list)        # impossible values (new store, baseline)
     n_ensembles: int = 0
     compared: List[str] = field(default_factory=list)
     not_compared: List[str] = field(default_factory=list)
@@ -105,6 +145,7 @@ class Comparison:
     @property
     def regressions(self) -> List[str]:
         out = list(self.store_problems)
+        out += [f"invalid value: {v.text()}" for v in self.invalid if not v.baseline]
         out += [f"missing run {r.run_id} ({r.label})" for r in self.missing]
         out += [f"status {s.base.status} -> {s.new.status}: {s.new.run_id} ({s.new.label})"
                 for s in self.status_changes]
@@ -113,6 +154,9 @@ class Comparison:
         out += [f"seed-ensemble mean {e.variable}{e.element} at {e.label}: {_fmt(e.mean_base)} -> "
                 f"{_fmt(e.mean_new)} ({_nse(e.n_se)} standard errors, tolerance {_fmt(e.limit)})"
                 for e in self.ensembles if e.regressed]
+        out += [f"seed-ensemble member {c.variable}{c.element} of {c.run_id} ({c.label}): {_fmt(c.base)} -> "
+                f"{_fmt(c.new)} ({_pct(c.rel)}, tolerance {_fmt(c.limit)}) against the same seed in the baseline"
+                for c in self.seed_changes]
         if self.exact:
             out += [f"not bit-identical (exact): {r}" for r in self.within]
             out += [f"not bit-identical (exact): {c.run_id} {c.variable}" for c in self.changes if not c.regressed]
@@ -133,8 +177,14 @@ class Comparison:
             f"missing {len(self.missing)} (in the baseline only), new {len(self.added)} (in the new store only)",
         ]
         if self.n_ensembles:
+            paired = (f"; {self.n_paired} members seed by seed, {len({c.run_id for c in self.seed_changes})} "
+                      "beyond tolerance" if self.tolerances.paired else "; seed by seed: off (ensemble.paired)")
             lines.append(f"seed ensembles: {self.n_ensembles} compared, "
-                         f"{len({e.key for e in self.ensembles if e.regressed})} regressed")
+                         f"{len({e.key for e in self.ensembles if e.regressed})} regressed (means){paired}")
+        n_inv = [v for v in self.invalid if not v.baseline]
+        lines.append(f"sanity: {len({v.run_id for v in n_inv})} ok runs with invalid values "
+                     "(NaN, inf, outside physical bounds)")
+        lines += [f"note: baseline has an invalid value: {v.text()}" for v in self.invalid if v.baseline]
         lines += [f"note: {n}" for n in self.notes]
         regs = self.regressions
         if regs:
@@ -156,7 +206,11 @@ class Comparison:
             "missing": [r.run_id for r in self.missing], "new_runs": [r.run_id for r in self.added],
             "status_changes": [{"run": s.new.run_id, "label": s.new.label, "baseline": s.base.status,
                                 "new": s.new.status} for s in self.status_changes],
-            "ensembles": self.n_ensembles, "compared": self.compared, "not_compared": self.not_compared,
+            "ensembles": self.n_ensembles, "paired_members": self.n_paired,
+            "seed_changes": sorted({c.run_id for c in self.seed_changes}),
+            "invalid": [{"run": v.run_id, "variable": v.variable, "why": v.why, "baseline": v.baseline}
+                        for v in self.invalid],
+            "compared": self.compared, "not_compared": self.not_compared,
             "tolerances": {k: {"rel": t.rel, "abs": t.abs} for k, t in self.tolerances.variables.items()},
             "stores": self.info,
         }

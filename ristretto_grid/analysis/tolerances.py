@@ -1,6 +1,8 @@
 """Tolerances of the regression check: ``conf/compare.yaml`` and a ``--tolerances`` file merged over it.
 
-A value passes when ``|new - base| <= max(abs, rel * |base|)`` (:class:`Tolerance`).
+A value passes when ``|new - base| <= max(abs, rel * |base|)`` (:class:`Tolerance`).  The
+physical bounds of the file (``bounds``: couplings and Strehl in [0, 1], WFE and variances
+>= 0) say which values no ok run can have, whatever the baseline (:func:`out_of_bounds`).
 """
 from __future__ import annotations
 
@@ -45,6 +47,9 @@ class Tolerance:
         return " or ".join(parts) if parts else "exact"
 
 
+Bounds = Tuple[Optional[float], Optional[float]]     # (lowest, highest) allowed; None: unbounded
+
+
 @dataclass
 class Tolerances:
     variables: Dict[str, Tolerance]
@@ -52,6 +57,8 @@ class Tolerances:
     n_sigma: float = 3.0
     min_seeds: int = 2
     source: str = ""
+    bounds: Dict[str, Bounds] = field(default_factory=dict)
+    paired: bool = True           # seed-ensemble members also judged seed by seed (same seed in the baseline)
 
     @classmethod
     def load(cls, path: Optional[Any] = None) -> "Tolerances":
@@ -66,9 +73,10 @@ class Tolerances:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "") -> "Tolerances":
-        unknown = set(d) - {"variables", "never", "ensemble"}
+        unknown = set(d) - {"variables", "never", "ensemble", "bounds"}
         if unknown:
-            raise ConfigError(f"tolerances: unknown keys {sorted(unknown)} (expected variables, never, ensemble)")
+            raise ConfigError(f"tolerances: unknown keys {sorted(unknown)} "
+                              "(expected variables, never, ensemble, bounds)")
         never = tuple(d.get("never") or ())
         vars_: Dict[str, Tolerance] = {}
         for name, spec in (d.get("variables") or {}).items():
@@ -86,13 +94,56 @@ class Tolerances:
                 raise ConfigError(f"tolerances: variable {name}: rel and abs must be finite and >= 0")
             vars_[name] = Tolerance(rel=rel, abs=ab)
         ens = d.get("ensemble") or {}
-        bad = set(ens) - {"n_sigma", "min_seeds"}
+        bad = set(ens) - {"n_sigma", "min_seeds", "paired"}
         if bad:
-            raise ConfigError(f"tolerances: ensemble: unknown keys {sorted(bad)} (n_sigma, min_seeds)")
+            raise ConfigError(f"tolerances: ensemble: unknown keys {sorted(bad)} (n_sigma, min_seeds, paired)")
         n_sigma, min_seeds = float(ens.get("n_sigma", 3.0)), int(ens.get("min_seeds", 2))
         if n_sigma <= 0 or min_seeds < 2:
             raise ConfigError("tolerances: ensemble.n_sigma must be > 0 and ensemble.min_seeds >= 2")
-        return cls(vars_, never, n_sigma, min_seeds, source)
+        paired = ens.get("paired", True)
+        if not isinstance(paired, bool):
+            raise ConfigError("tolerances: ensemble.paired must be true or false")
+        return cls(vars_, never, n_sigma, min_seeds, source, _bounds(d.get("bounds") or {}), paired)
+
+
+def _bounds(spec: Mapping[str, Any]) -> Dict[str, Bounds]:
+    """``{name: [lo, hi]}`` (``null`` = unbounded on that side) -> ``{name: (lo, hi)}``."""
+    if not isinstance(spec, Mapping):
+        raise ConfigError("tolerances: bounds must be a mapping of variable: [lowest, highest]")
+    out: Dict[str, Bounds] = {}
+    for name, b in spec.items():
+        if b is None:             # `name: null` in an override file drops the bound
+            continue
+        try:
+            lo, hi = (None if x is None else float(x) for x in b)
+        except (TypeError, ValueError):
+            raise ConfigError(f"tolerances: bounds of {name} must be [lowest, highest] (null: unbounded), "
+                              f"not {b!r}") from None
+        if lo is not None and hi is not None and lo > hi:
+            raise ConfigError(f"tolerances: bounds of {name}: {lo:g} > {hi:g}")
+        out[str(name)] = (lo, hi)
+    return out
+
+
+def out_of_bounds(values: Any, bounds: Bounds) -> np.ndarray:
+    """Mask of the elements of ``values`` that are infinite or outside ``bounds`` (NaN is not:
+    whether a NaN is a fault depends on the other runs, see analysis.compare)."""
+    v = np.asarray(values, dtype=float)
+    lo, hi = bounds
+    with np.errstate(invalid="ignore"):
+        bad = np.isinf(v)
+        if lo is not None:
+            bad |= v < lo
+        if hi is not None:
+            bad |= v > hi
+    return bad
+
+
+def bounds_text(bounds: Bounds) -> str:
+    lo, hi = bounds
+    if lo is not None and hi is not None:
+        return f"[{lo:g}, {hi:g}]"
+    return f">= {lo:g}" if lo is not None else (f"<= {hi:g}" if hi is not None else "any")
 
 
 def _read_yaml(path: Path) -> Dict[str, Any]:
@@ -110,7 +161,7 @@ def _read_yaml(path: Path) -> Dict[str, Any]:
 def _merge(a: Mapping[str, Any], b: Mapping[str, Any]) -> Dict[str, Any]:
     out = copy.deepcopy(dict(a))
     for k, v in b.items():
-        if k in ("variables", "ensemble") and isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+        if k in ("variables", "ensemble", "bounds") and isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
             merged = dict(out[k])
             merged.update(v)
             out[k] = merged

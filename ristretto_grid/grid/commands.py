@@ -81,13 +81,30 @@ def _pm(mean_text: str, se: float) -> str:
     return f"{mean_text} ± {se:.{dec}f}"
 
 
+def _invalid_runs(ds: Any, status: List[str]) -> Dict[int, str]:
+    """Ok runs holding values no run can have (NaN where the other runs are finite, inf,
+    outside the physical bounds of conf/compare.yaml): run index -> what, for the first one."""
+    # local: the comparison's sanity check, with the bounds it uses (analysis imports grid)
+    from ..analysis.compare import invalid_values
+    from ..analysis.tolerances import Tolerances
+    ok = np.array([s == "ok" for s in status], dtype=bool)
+    seeds = _str_list(ds["seed"].values) if "seed" in ds.coords else None
+    out: Dict[int, str] = {}
+    for i, name, _k, x, why, _nb, _ne in invalid_values(ds, ok, Tolerances.load()):
+        if i not in out:
+            out[i] = f"{name}={_num(x, '.1e') if math.isfinite(x) else x} {why}" + (
+                f" (seed={seeds[i]})" if seeds else "")
+    return out
+
+
 def results_table(ds: Any, max_reason: int = 60) -> str:
     """One line per grid point: mean rho_star, rho_planet, Strehl and relative integration
     time over the ok runs of that point (seeds averaged), failures marked.
 
     A point with >= 2 ok seeds prints each mean with its standard error (``mean ± s.e.``,
     sample standard deviation / sqrt(n), to the mean's last digit), and a footnote says so;
-    a store of one seed per point prints the means alone, without footnote."""
+    a store of one seed per point prints the means alone, without footnote.  A point with an
+    ok run holding impossible values (:func:`_invalid_runs`) is marked INVALID, never ok."""
     n = ds.sizes["run"]
     cols = _axis_columns(ds)
     group_cols = [c for c in cols if c != "seed"]
@@ -98,6 +115,7 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
     rs, rp = _values(ds, "rho_star_mean", n), _values(ds, "rho_planet_mean", n)
     st = _values(ds, "strehl", n)
     tr = _values(ds, "relative_integration_time", n)
+    invalid = _invalid_runs(ds, status)
     order: Dict[tuple, List[int]] = {}
     for i, k in enumerate(keys):
         order.setdefault(k, []).append(i)
@@ -117,7 +135,10 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
             single = True
         bad = [i for i in idx if status[i] in ("failed", "diverged")]
         todo = [i for i in idx if status[i] not in ("ok", "failed", "diverged")]
-        if bad:
+        inv = [i for i in ok if i in invalid]
+        if inv:
+            mark = f"INVALID: {invalid[inv[0]]}" + (f" (+{len(inv) - 1} more)" if len(inv) > 1 else "")
+        elif bad:
             first = bad[0]
             mark = f"{status[first].upper()}: {reason[first][:max_reason]}"
             if len(bad) > 1:
@@ -135,6 +156,9 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
                  "standard error = sample standard deviation / sqrt(n))")
         if single:
             text += "; a point with one ok seed: its value alone"
+    if invalid:
+        text += (f"\nINVALID: {len(invalid)} ok runs hold values no run can have (NaN where the other runs "
+                 "are finite, inf, or outside the physical bounds of conf/compare.yaml): their means are not results")
     return text
 
 
