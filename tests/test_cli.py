@@ -99,6 +99,57 @@ def test_simulate_out_with_a_bad_suffix_fails_before_running(capsys, monkeypatch
     assert rc == 2 and "does not exist" in err
 
 
+def test_simulate_out_refuses_a_store_or_a_file_before_running(capsys, monkeypatch, tmp_path, smoke_store):
+    _no_work(monkeypatch)
+    before = sorted(p.name for p in Path(smoke_store).iterdir())
+    for force in ([], ["--force"]):                # a results store: never, even with --force
+        rc, _, err = _run(["simulate", "--out", str(smoke_store), *force], capsys)
+        assert rc == 2 and "is a results store (Zarr)" in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in Path(smoke_store).iterdir()) == before
+    folder = tmp_path / "plain.zarr"
+    folder.mkdir()
+    rc, _, err = _run(["simulate", "--out", str(folder), "--force"], capsys)
+    assert rc == 2 and "is an existing folder" in err
+    f = tmp_path / "run.nc"
+    f.write_text("keep")
+    rc, _, err = _run(["simulate", "--out", str(f)], capsys)
+    assert rc == 2 and "the file exists; --force overwrites it" in err and f.read_text() == "keep"
+
+
+def test_simulate_out_where_nothing_can_be_created_fails_before_running(capsys, monkeypatch, tmp_path):
+    _no_work(monkeypatch)
+    rc, _, err = _run(["simulate", "--out", "/proc/x.zarr"], capsys)
+    assert rc == 2 and "cannot create anything in /proc" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_simulate_out_force_replaces_a_file_and_then_refuses_the_store_it_wrote(capsys, monkeypatch, tmp_path):
+    import ristretto_grid.simulate as sim
+    from ristretto_grid.grid.testing import fake_simulate
+    monkeypatch.setattr(sim, "simulate", lambda cfg, progress=None: fake_simulate(to_plain(cfg)))
+    out = tmp_path / "run.zarr"
+    out.write_text("an old file")
+    rc, stdout, err = _run(["simulate", "--no-progress", "--force", "--out", str(out)], capsys)
+    assert rc == 0 and f"saved {out}" in stdout, err
+    assert (out / "zarr.json").is_file() and [p.name for p in tmp_path.iterdir()] == ["run.zarr"]
+    rc, _, err = _run(["simulate", "--no-progress", "--force", "--out", str(out)], capsys)
+    assert rc == 2 and "is a results store (Zarr)" in err
+
+
+def test_simulate_out_a_failed_save_is_one_line_and_leaves_nothing(capsys, monkeypatch, tmp_path):
+    import ristretto_grid.simulate as sim
+    from ristretto_grid.grid.testing import fake_simulate
+    monkeypatch.setattr(sim, "simulate", lambda cfg, progress=None: fake_simulate(to_plain(cfg)))
+
+    def full(ds, path):
+        Path(path).mkdir()
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(sim, "save_record", full)
+    rc, _, err = _run(["simulate", "--no-progress", "--out", str(tmp_path / "run.zarr")], capsys)
+    assert rc == 2 and "could not be saved" in err and "No space left" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("overrides", [["xao.bwfs.enabled=false"], ["piaan.enabled=false"],
                                        ["xao.rwfs.type=zernike"], ["noise.enabled=false"]])
 def test_fourier_text_output_works_for_configurations_validate_accepts(overrides, capsys, tmp_path, monkeypatch):

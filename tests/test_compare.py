@@ -154,13 +154,14 @@ def test_seed_ensembles_compare_means_in_standard_errors(tmp_path):
 
     ov = expand(["grid=smoke", "condition=p90", "seed=1,2,3,4"])     # 2 grid points x 4 seeds
     old = write_store(tmp_path / "old.zarr", plan=ov)
-    # a changed random stream: every run carries the numbers of another seed. Runs change
-    # beyond tolerance one by one (rho_star has 5 % noise per element in the fake), the ensemble
-    # means do not move more than their scatter allows: no regression.
+    # every run carries the numbers of another seed. Single elements change beyond tolerance
+    # (rho_star has 5 % noise per element in the fake); each member's run number (the mean of
+    # the outer fibers and wavelengths) stays within it, and the ensemble means do not move more
+    # than their scatter allows: no regression.
     shuffled = write_store(tmp_path / "shuffled.zarr", plan=ov,
                            modify=lambda p, r: fake_record({**p.config, "seed": p.config["seed"] + 100}))
     cmp = compare_stores(shuffled, old)
-    assert cmp.n_ensembles == 2
+    assert cmp.n_ensembles == 2 and cmp.n_paired == 8 and not cmp.seed_changes
     assert cmp.changes and not any(c.regressed for c in cmp.changes)          # members: judged by the means
     assert cmp.ensembles and not any(e.regressed for e in cmp.ensembles)
     assert not cmp.regressed

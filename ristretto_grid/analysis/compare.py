@@ -292,7 +292,11 @@ def _compare_seeds(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances, label: 
             if xn == xb or (math.isnan(xn) and math.isnan(xb)):
                 continue
             limit = float(tol.variables[name].limit(np.asarray(xb)))
-            if math.isnan(xn) or math.isnan(xb) or not abs(xn - xb) <= limit:
+            d = abs(xn - xb)
+            ratio = d / limit if limit > 0 else (math.inf if d > 0 else 0.0)
+            if not math.isnan(ratio) and ratio > cmp.seed_worst[0]:
+                cmp.seed_worst = (ratio, name)
+            if math.isnan(xn) or math.isnan(xb) or not d <= limit:
                 cmp.seed_changes.append(SeedChange(N.ids[i], N.labels[i], label, name, _scalar_what(N.ds, name),
                                                    xb, xn, limit))
 

@@ -78,7 +78,12 @@ def markdown(cmp: Comparison, figure_name: Optional[str] = "changes.png") -> str
           f"{len(cmp.within)} within tolerance, {n_changed} beyond tolerance)",
           f"- status changes: {len(cmp.status_changes)}",
           f"- missing (baseline only): {len(cmp.missing)}; new (new store only): {len(cmp.added)}",
-          f"- seed ensembles compared: {cmp.n_ensembles}"]
+          f"- seed ensembles compared: {cmp.n_ensembles}" +
+          (f"; {cmp.n_paired} members seed by seed against the same seed of the baseline, "
+           f"{len({c.run_id for c in cmp.seed_changes})} beyond tolerance (largest {cmp.seed_text()})"
+           if cmp.n_ensembles and cmp.tolerances.paired else ""),
+          f"- sanity: {len({v.run_id for v in cmp.invalid if not v.baseline})} ok runs with invalid values "
+          "(NaN, inf, outside the physical bounds)"]
     if cmp.exact:
         L.append("- exact mode: any difference is a regression (determinism check)")
     L += [f"- note: {n}" for n in cmp.notes]

@@ -132,6 +132,7 @@ class Comparison:
     ensembles: List[EnsembleChange] = field(default_factory=list)
     seed_changes: List[SeedChange] = field(default_factory=list)    # members beyond tolerance, seed by seed
     n_paired: int = 0                                                # members compared seed by seed
+    seed_worst: Tuple[float, str] = (0.0, "")                        # largest |new - base| / tolerance, variable
     invalid: List[InvalidValue] = field(default_factory=list)        # impossible values (new store, baseline)
     n_ensembles: int = 0
     compared: List[str] = field(default_factory=list)
@@ -178,7 +179,8 @@ class Comparison:
         ]
         if self.n_ensembles:
             paired = (f"; {self.n_paired} members seed by seed, {len({c.run_id for c in self.seed_changes})} "
-                      "beyond tolerance" if self.tolerances.paired else "; seed by seed: off (ensemble.paired)")
+                      f"beyond tolerance (largest {self.seed_text()})" if self.tolerances.paired
+                      else "; seed by seed: off (ensemble.paired)")
             lines.append(f"seed ensembles: {self.n_ensembles} compared, "
                          f"{len({e.key for e in self.ensembles if e.regressed})} regressed (means){paired}")
         n_inv = [v for v in self.invalid if not v.baseline]
@@ -196,6 +198,11 @@ class Comparison:
             lines.append("OK: no regression")
         return "\n".join(lines)
 
+    def seed_text(self) -> str:
+        """The largest seed-by-seed difference in units of its tolerance: ``0.75 x tolerance, rho_star``."""
+        r, name = self.seed_worst
+        return f"{_nse(r, 2)} x tolerance, {name}" if name else "0"
+
     def to_dict(self) -> Dict[str, Any]:
         """Machine-readable summary (``comparison.json`` of the report)."""
         return {
@@ -207,6 +214,7 @@ class Comparison:
             "status_changes": [{"run": s.new.run_id, "label": s.new.label, "baseline": s.base.status,
                                 "new": s.new.status} for s in self.status_changes],
             "ensembles": self.n_ensembles, "paired_members": self.n_paired,
+            "seed_worst": {"ratio": self.seed_worst[0], "variable": self.seed_worst[1]},
             "seed_changes": sorted({c.run_id for c in self.seed_changes}),
             "invalid": [{"run": v.run_id, "variable": v.variable, "why": v.why, "baseline": v.baseline}
                         for v in self.invalid],

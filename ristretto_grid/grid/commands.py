@@ -89,8 +89,15 @@ def _invalid_runs(ds: Any, status: List[str]) -> Dict[int, str]:
     from ..analysis.tolerances import Tolerances
     ok = np.array([s == "ok" for s in status], dtype=bool)
     seeds = _str_list(ds["seed"].values) if "seed" in ds.coords else None
+
+    def values(name: str) -> np.ndarray:
+        try:
+            return np.asarray(ds[name].values, dtype=float)
+        except Exception:     # an unreadable variable: its damage is reported elsewhere, not here
+            return np.full(ds[name].shape, np.nan)
+
     out: Dict[int, str] = {}
-    for i, name, _k, x, why, _nb, _ne in invalid_values(ds, ok, Tolerances.load()):
+    for i, name, _k, x, why, _nb, _ne in invalid_values(ds, ok, Tolerances.load(), values=values):
         if i not in out:
             out[i] = f"{name}={_num(x, '.1e') if math.isfinite(x) else x} {why}" + (
                 f" (seed={seeds[i]})" if seeds else "")
