@@ -172,3 +172,11 @@ def test_tolerance_file_switches_the_seed_check_off_and_bounds_are_validated(tmp
         f.write_text(bad + "\n")
         with pytest.raises(ConfigError):
             Tolerances.load(f)
+
+
+def test_bless_refuses_a_store_with_an_impossible_value(plan, tmp_path):
+    from ristretto_grid.analysis.baseline import BlessError, bless
+    bad = write_store(tmp_path / "bad.zarr", plan=plan, modify=_inject("wfe_nm", "-1"))
+    with pytest.raises(BlessError, match=r"1 ok runs hold impossible values \(first: wfe_nm = -1, outside >= 0"):
+        bless(bad, directory=tmp_path / "baselines")
+    assert not (tmp_path / "baselines" / "smoke.zarr").exists()

@@ -102,6 +102,7 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
     if not_done and not allow_incomplete:
         raise BlessError(f"{src} has {not_done} runs not done: finish the sweep first "
                          "(or pass --allow-incomplete)")
+    _refuse_invalid(src, statuses)
     attrs = st.attrs
     grid_name = str((attrs.get("grid") or {}).get("name") or "baseline")
     name = name or grid_name
@@ -156,6 +157,22 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
     out["path"] = str(target)
     out["bytes"] = tree_bytes(target)
     return out
+
+
+def _refuse_invalid(src: Path, statuses: Any) -> None:
+    """BlessError when an ok run holds impossible values (NaN where the other runs are finite,
+    inf, outside the physical bounds): a baseline with a bad seed would make every later
+    comparison of that seed judge against it."""
+    from .compare import invalid_values   # local: compare imports this package's neighbours
+    from .tolerances import Tolerances
+    ds = open_store(src)
+    ok = np.array([str(s) == rrec.STATUS_OK for s in statuses], dtype=bool)
+    bad = invalid_values(ds, ok, Tolerances.load())
+    if bad:
+        i, name, _k, x, why, _nb, _ne = bad[0]
+        runs = len({b[0] for b in bad})
+        raise BlessError(f"{src}: {runs} ok runs hold impossible values (first: {name} = {x:g}, {why}, in run "
+                         f"{str(ds['run'].values[i])}): not a baseline; rerun them")
 
 
 def _compact_copy(src: Path, dst: Path) -> None:
