@@ -39,8 +39,8 @@ ensemble:
   min_seeds: 2
   paired: true
 # Physical bounds [lowest, highest] (null: unbounded). Any element of an ok run of the new store
-# outside them, infinite, or NaN where other runs are finite, is a regression whatever the
-# baseline (and `show` flags the run's grid point INVALID).
+# outside them, infinite, or NaN where another seed of its config or its baseline run is finite,
+# is a regression (and `show` flags the run's grid point INVALID, `bless` refuses the store).
 bounds:
   rho_star:                  [0, 1]
   rho_star_mean:             [0, 1]

@@ -180,3 +180,13 @@ def test_bless_refuses_a_store_with_an_impossible_value(plan, tmp_path):
     with pytest.raises(BlessError, match=r"1 ok runs hold impossible values \(first: wfe_nm = -1, outside >= 0"):
         bless(bad, directory=tmp_path / "baselines")
     assert not (tmp_path / "baselines" / "smoke.zarr").exists()
+
+
+def test_a_nan_every_seed_of_a_config_has_is_not_a_fault(plan, tmp_path):
+    # the p90 / delay 1 point reports no wfe_low_order_nm in any seed (a quantity it does not
+    # compute), the other point does: nothing is invalid, in compare, show or bless
+    none = lambda p: p.config["xao"]["delay_frames"] == 1       # noqa: E731
+    store = write_store(tmp_path / "s.zarr", plan=plan, modify=_inject("wfe_low_order_nm", "NaN", none))
+    cmp = compare_stores(store, store)
+    assert cmp.invalid == [] and not cmp.regressed
+    assert "INVALID" not in results_table(open_store(store))

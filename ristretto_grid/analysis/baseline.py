@@ -160,14 +160,16 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
 
 
 def _refuse_invalid(src: Path, statuses: Any) -> None:
-    """BlessError when an ok run holds impossible values (NaN where the other runs are finite,
+    """BlessError when an ok run holds impossible values (NaN where another seed is finite,
     inf, outside the physical bounds): a baseline with a bad seed would make every later
     comparison of that seed judge against it."""
     from .compare import invalid_values   # local: compare imports this package's neighbours
     from .tolerances import Tolerances
     ds = open_store(src)
     ok = np.array([str(s) == rrec.STATUS_OK for s in statuses], dtype=bool)
-    bad = invalid_values(ds, ok, Tolerances.load())
+    labels = [" ".join(t for t in str(lab).split() if not t.startswith("seed="))
+              for lab in (ds["label"].values if "label" in ds else [""] * ds.sizes["run"])]
+    bad = invalid_values(ds, ok, Tolerances.load(), groups=labels)
     if bad:
         i, name, _k, x, why, _nb, _ne = bad[0]
         runs = len({b[0] for b in bad})

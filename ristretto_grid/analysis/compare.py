@@ -21,8 +21,9 @@ keys that differ.
 **Sanity** (every ok run of the new store, whatever the baseline): an element that is
 infinite, outside the variable's physical bounds (``bounds`` of the tolerance file:
 couplings and Strehl in [0, 1], WFE and variances >= 0), or NaN where another ok run or the
-matched baseline run is finite (a structural NaN, such as the central fiber's planet
-coupling, is NaN in every run) is a regression.  The baseline's invalid values are noted.
+matched baseline run is finite, or NaN where another seed of the same config is finite (a
+structural NaN, such as the central fiber's planet coupling, is NaN in every run of the
+config) is a regression.  The baseline's invalid values are noted.
 
 **Seed ensembles**: runs that differ only by their seed (same config otherwise), at least
 ``ensemble.min_seeds`` of them ok in both stores.  Each run enters them with one number per
@@ -149,29 +150,38 @@ def _compared_variables(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) ->
 
 def invalid_values(ds: xr.Dataset, ok: np.ndarray, tol: Tolerances, names: Any = (),
                    reference: Optional[Dict[str, np.ndarray]] = None,
-                   values: Optional[Callable[[str], np.ndarray]] = None
-                   ) -> List[Tuple[int, str, int, float, str, int, int]]:
+                   values: Optional[Callable[[str], np.ndarray]] = None,
+                   groups: Optional[List[Any]] = None) -> List[Tuple[int, str, int, float, str, int, int]]:
     """Impossible values of the ok runs (mask ``ok``) of ``ds``: ``(run index, variable, first bad
     flat element, its value, why, bad elements, elements)`` per run and variable.
 
     A variable is checked when it has bounds or is in ``names``.  Bad: infinite, outside the
-    bounds, or NaN where another ok run of ``ds`` (or ``reference[name][run]``, the matched
-    baseline run, when given) is finite.  ``values(name)`` reads a variable (default: from ``ds``)."""
+    bounds, or NaN where the same config computed a number: another ok run of the same group
+    (``groups[i]``: the grid point without its seed) or ``reference[name][i]`` (the matched run
+    of the other store).  A NaN that every run of the config has (the central fiber's planet
+    coupling, couplings of a run without the IFU) is not a fault.  ``values(name)`` reads a
+    variable (default: from ``ds``)."""
     values = values or (lambda name: np.asarray(ds[name].values, dtype=float))
-    out = []
+    out: List[Tuple[int, str, int, float, str, int, int]] = []
     ok = np.asarray(ok, bool)
     if not ok.any():
         return out
+    members: Dict[Any, List[int]] = {}
+    for i in np.flatnonzero(ok):
+        members.setdefault(groups[i] if groups is not None else i, []).append(int(i))
     for name in list(tol.bounds) + [n for n in names if n not in tol.bounds]:
         if name not in ds.data_vars or ds[name].dims[:1] != ("run",) or ds[name].dtype.kind not in "fiu":
             continue
         v = np.asarray(values(name), dtype=float).reshape(ds.sizes["run"], -1)
         bad = out_of_bounds(v, tol.bounds.get(name, (None, None)))
         nan = np.isnan(v)
-        n_fin = (~nan[ok]).sum(axis=0)                          # finite runs per element
-        elsewhere = (n_fin[None, :] - (~nan).astype(int)) > 0   # finite in another ok run
+        elsewhere = np.zeros_like(nan)
+        for idx in members.values():
+            if len(idx) > 1:
+                fin = ~nan[idx]
+                elsewhere[idx] = (fin.sum(axis=0)[None, :] - fin) > 0      # finite in another run of the group
         if reference is not None and name in reference:
-            elsewhere = elsewhere | np.isfinite(reference[name].reshape(v.shape))
+            elsewhere |= np.isfinite(reference[name].reshape(v.shape))
         bad |= nan & elsewhere
         bad &= ok[:, None]
         for i in np.flatnonzero(bad.any(axis=1)):
@@ -185,8 +195,8 @@ def invalid_values(ds: xr.Dataset, ok: np.ndarray, tol: Tolerances, names: Any =
 
 def _sanity(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) -> None:
     """``cmp.invalid``: impossible values in the ok runs of the new store (regressions) and of the
-    baseline (notes).  A NaN counts where another ok run or the matched run of the other store
-    is finite."""
+    baseline (notes).  A NaN counts where another seed of the same config or the matched run of
+    the other store is finite."""
     pos_n = {r: i for i, r in enumerate(N.ids)}
     pos_b = {r: j for j, r in enumerate(B.ids)}
     pairs = [(pos_n[rn], pos_b[rb]) for rn, rb in cmp.matched]
@@ -202,7 +212,9 @@ def _sanity(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) -> None:
                     if str(other.status[b]) == rrec.STATUS_OK:
                         r[a] = other.values(name)[b]
                 ref[name] = r
-        for i, name, k, x, why, n_bad, n_el in invalid_values(side.ds, ok, tol, cmp.compared, ref, side.values):
+        groups = [side.ensemble_key(i, cmp.match) for i in range(len(side.ids))]
+        for i, name, k, x, why, n_bad, n_el in invalid_values(side.ds, ok, tol, cmp.compared, ref, side.values,
+                                                              groups):
             el = _element_names(side.ds, name, k)
             cmp.invalid.append(InvalidValue(side.ids[i], side.labels[i], name, el, x, why, n_bad, n_el, baseline))
 

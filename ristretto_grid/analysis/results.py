@@ -96,7 +96,7 @@ class SeedChange:
 
 @dataclass
 class InvalidValue:
-    """Values no ok run can have: NaN where other runs are finite, infinite, or outside the
+    """Values no ok run can have: NaN where the same config computed a number, infinite, or outside the
     variable's physical bounds (a regression whatever the baseline)."""
     run_id: str
     label: str

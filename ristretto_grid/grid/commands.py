@@ -81,9 +81,10 @@ def _pm(mean_text: str, se: float) -> str:
     return f"{mean_text} ± {se:.{dec}f}"
 
 
-def _invalid_runs(ds: Any, status: List[str]) -> Dict[int, str]:
-    """Ok runs holding values no run can have (NaN where the other runs are finite, inf,
-    outside the physical bounds of conf/compare.yaml): run index -> what, for the first one."""
+def _invalid_runs(ds: Any, status: List[str], keys: List[tuple]) -> Dict[int, str]:
+    """Ok runs holding values no run can have (NaN where another seed of the grid point ``keys[i]``
+    is finite, inf, outside the physical bounds of conf/compare.yaml): run index -> what, for the
+    first one."""
     # local: the comparison's sanity check, with the bounds it uses (analysis imports grid)
     from ..analysis.compare import invalid_values
     from ..analysis.tolerances import Tolerances
@@ -97,7 +98,7 @@ def _invalid_runs(ds: Any, status: List[str]) -> Dict[int, str]:
             return np.full(ds[name].shape, np.nan)
 
     out: Dict[int, str] = {}
-    for i, name, _k, x, why, _nb, _ne in invalid_values(ds, ok, Tolerances.load(), values=values):
+    for i, name, _k, x, why, _nb, _ne in invalid_values(ds, ok, Tolerances.load(), values=values, groups=keys):
         if i not in out:
             out[i] = f"{name}={_num(x, '.1e') if math.isfinite(x) else x} {why}" + (
                 f" (seed={seeds[i]})" if seeds else "")
@@ -122,7 +123,7 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
     rs, rp = _values(ds, "rho_star_mean", n), _values(ds, "rho_planet_mean", n)
     st = _values(ds, "strehl", n)
     tr = _values(ds, "relative_integration_time", n)
-    invalid = _invalid_runs(ds, status)
+    invalid = _invalid_runs(ds, status, keys)
     order: Dict[tuple, List[int]] = {}
     for i, k in enumerate(keys):
         order.setdefault(k, []).append(i)
@@ -164,8 +165,8 @@ def results_table(ds: Any, max_reason: int = 60) -> str:
         if single:
             text += "; a point with one ok seed: its value alone"
     if invalid:
-        text += (f"\nINVALID: {len(invalid)} ok runs hold values no run can have (NaN where the other runs "
-                 "are finite, inf, or outside the physical bounds of conf/compare.yaml): their means are not results")
+        text += (f"\nINVALID: {len(invalid)} ok runs hold values no run can have (NaN where another seed is "
+                 "finite, inf, or outside the physical bounds of conf/compare.yaml): their means are not results")
     return text
 
 
