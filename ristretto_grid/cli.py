@@ -33,6 +33,7 @@ import yaml
 
 from .config import ConfigError, compose, instrument_id, run_id, to_plain
 from .analysis.commands import add_parsers as _analysis_parsers
+from .grid.paths import _why
 from .grid.provenance import code_version
 
 #: Suffixes ``simulate --out`` can write.
@@ -89,14 +90,14 @@ def check_out_path(out: Optional[str], force: bool = False) -> None:
         probe = tempfile.mkdtemp(dir=parent, prefix=f".{p.name}.probe-")
         os.rmdir(probe)
     except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot create anything in {parent} ({exc.strerror or exc})") from None
+        raise ConfigError(f"--out {out}: cannot write in {parent} ({_why(exc)})") from None
 
 
 def save_out(ds: Any, out: str, force: bool) -> Path:
     """Save the record at ``out`` (:func:`ristretto_grid.simulate.save_record`): the path is checked
     again (something may have appeared there during the run), the record written under a hidden
-    name beside it and renamed into place, so that a failed save leaves no half record and the
-    file replaced with ``--force`` survives a failure."""
+    name beside it and renamed into place: a failed save leaves no half record at ``out`` (and a
+    .nc file that ``--force`` replaces stays as it was)."""
     from .simulate import save_record  # local: keeps the CLI start fast
 
     check_out_path(out, force)

@@ -119,7 +119,7 @@ def test_simulate_out_refuses_a_store_or_a_file_before_running(capsys, monkeypat
 def test_simulate_out_where_nothing_can_be_created_fails_before_running(capsys, monkeypatch, tmp_path):
     _no_work(monkeypatch)
     rc, _, err = _run(["simulate", "--out", "/proc/x.zarr"], capsys)
-    assert rc == 2 and "cannot create anything in /proc" in err and "Traceback" not in err
+    assert rc == 2 and "cannot write in /proc" in err and "Traceback" not in err
     assert not list(tmp_path.iterdir())
 
 
