@@ -254,6 +254,7 @@ class Sweep:
                 store = self._open_store(path, plan, prov, command, res, log)
             except OSError as exc:
                 raise StoreWriteError(path, exc) from exc
+            lock.pin()       # a store created just now: its identity lock too
             index = {rid: i for i, rid in enumerate(store.run_ids)}
             statuses = store.statuses()
             failed = [p for p in plan.points if statuses[index[p.run_id]] == rrec.STATUS_FAILED]
