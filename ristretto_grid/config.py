@@ -368,6 +368,10 @@ class ClusterConfig:
     kind: str = "local"                  # local | address | slurm
     n_workers: Optional[int] = None      # local: null = one per core; slurm: number of jobs
     address: Optional[str] = None        # kind=address: tcp://HOST:PORT of a running scheduler
+    connect_timeout_s: float = 30.0      # kind=address: a scheduler that does not answer within it is an error (exit 4)
+    tls_ca_file: Optional[str] = None    # kind=address with TLS: the cluster's CA certificate (PEM)
+    tls_cert: Optional[str] = None       # kind=address with TLS: this client's certificate (PEM), signed by that CA
+    tls_key: Optional[str] = None        # kind=address with TLS: its private key (PEM; null: inside tls_cert)
     memory_limit: str = "auto"           # resident memory of each run's process: auto (the worker's) | 2GB | 0.25 | none
     dashboard_address: Optional[str] = None   # local: e.g. ":8787" (null: no dashboard)
     runner: str = "ristretto_grid.simulate:simulate"   # module:function(config dict) -> record

@@ -6,15 +6,26 @@ per core), ``address`` (join a running scheduler: :class:`~.executor.Executor`),
 refuses a configuration that cannot work before anything starts; a cluster that never gives
 the sweep a worker raises :class:`ClusterStartError` (the CLI exits 4).
 
+Security: the embedded LocalCluster speaks TLS with a key pair made for it alone
+(``Security.temporary()``, in memory; its workers get it when they start) and listens on
+127.0.0.1 only, its dashboard too: another local user cannot join it or run code in it.
+``cluster=address`` connects with the certificates of ``cluster.tls_ca_file``,
+``cluster.tls_cert`` and ``cluster.tls_key`` (or Dask's own ``distributed.comm.tls.*``
+configuration) to a ``tls://`` scheduler, after checking within ``cluster.connect_timeout_s``
+that the address answers as a Dask scheduler (:func:`probe_scheduler`). TLS only wraps the
+messages between client, scheduler and workers; the runs themselves are not slowed.
+
 Dask is imported inside the functions that start a cluster: the fork server of the run
 processes preloads ``grid.executor`` (which imports this module) and needs no Dask.
 """
 from __future__ import annotations
 
+import asyncio
 import importlib.util
 import logging
 import os
 import shlex
+import ssl
 import shutil
 import signal
 import subprocess
@@ -41,6 +52,8 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
         raise ConfigError(f"cluster.kind={kind!r}: one of local, address, slurm")
     if kind == "address" and not cluster.get("address"):
         raise ConfigError("cluster=address needs cluster.address=tcp://HOST:PORT")
+    if kind == "address":
+        _check_address_security(cluster)
     if cluster.get("isolation") not in ("forkserver", "spawn", "none"):
         raise ConfigError(f"cluster.isolation={cluster.get('isolation')!r}: one of forkserver, spawn, none")
     if cluster.get("n_workers") is not None and int(cluster["n_workers"]) < 1:
@@ -59,6 +72,160 @@ def check_cluster(cluster: Mapping[str, Any]) -> None:
                           f"fraction of the host's memory (0.25), auto or none ({exc})") from None
     if ":" not in str(cluster.get("runner", "")):
         raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
+
+
+#: the TLS files of ``cluster=address`` (config key -> what it is)
+TLS_KEYS = {"tls_ca_file": "the cluster's CA certificate", "tls_cert": "this client's certificate",
+            "tls_key": "its private key"}
+
+
+def _check_address_security(cluster: Mapping[str, Any]) -> None:
+    """ConfigError for ``cluster=address`` TLS settings that cannot work."""
+    t = cluster.get("connect_timeout_s", 30.0)
+    try:
+        ok = t is not None and float(t) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"cluster.connect_timeout_s={t!r}: must be > 0 s")
+    given = {k: cluster.get(k) for k in TLS_KEYS if cluster.get(k)}
+    if not given:
+        if str(cluster.get("address") or "").startswith("tls://"):
+            from distributed.security import Security   # local: Dask stays out of the fork server
+
+            if not Security().tls_ca_file:     # nor in Dask's configuration (distributed.comm.tls.*)
+                raise ConfigError(f"cluster.address={cluster.get('address')}: a tls:// scheduler needs "
+                                  "cluster.tls_ca_file, cluster.tls_cert and cluster.tls_key")
+        return
+    missing = [k for k in ("tls_ca_file", "tls_cert") if k not in given]
+    if missing:
+        raise ConfigError(f"cluster.{missing[0]} is needed with "
+                          f"{', '.join('cluster.' + k for k in given)}: TLS with a scheduler takes the CA "
+                          "certificate and this client's certificate (and key)")
+    for k, v in given.items():
+        if not os.path.isfile(str(v)) or not os.access(str(v), os.R_OK):
+            raise ConfigError(f"cluster.{k}={v}: {TLS_KEYS[k]} (PEM) is not a readable file")
+    addr = str(cluster.get("address") or "")
+    if "://" in addr and not addr.startswith("tls://"):
+        raise ConfigError(f"cluster.address={addr}: with cluster.tls_* the scheduler's address is "
+                          f"tls://{addr.split('://', 1)[1]}")
+
+
+def address_security(cluster: Mapping[str, Any]):
+    """The client's :class:`distributed.security.Security` for ``cluster=address``: from
+    ``cluster.tls_*`` when set, else Dask's configuration (``distributed.comm.tls.*``)."""
+    from distributed.security import Security   # local: Dask stays out of the fork server
+
+    if not cluster.get("tls_ca_file"):
+        return Security()
+    return Security(tls_ca_file=str(cluster["tls_ca_file"]), tls_client_cert=str(cluster["tls_cert"]),
+                    tls_client_key=str(cluster["tls_key"]) if cluster.get("tls_key") else None,
+                    require_encryption=True)
+
+
+def local_security():
+    """A TLS key pair and CA made for one embedded cluster (in memory, never on disk)."""
+    try:
+        from distributed.security import Security   # local: Dask stays out of the fork server
+        return Security.temporary()
+    except ImportError as exc:     # Security.temporary needs the cryptography package
+        raise ClusterStartError(f"the embedded cluster's TLS needs the Python package cryptography "
+                                f"(pip install 'cryptography>=41'): {exc}") from None
+
+
+async def _identity(address: str, connection_args: Mapping[str, Any], timeout: float) -> Any:
+    from distributed.comm import connect   # local: Dask stays out of the fork server
+
+    comm = await connect(address, timeout=timeout, **connection_args)
+    try:
+        await comm.write({"op": "identity", "reply": True})
+        return await comm.read()
+    finally:
+        comm.abort()
+
+
+def _cause(exc: BaseException) -> BaseException:
+    """The innermost cause of ``exc`` (what a comm error wraps)."""
+    seen = {id(exc)}
+    while (exc.__cause__ or exc.__context__) is not None and id(exc.__cause__ or exc.__context__) not in seen:
+        exc = exc.__cause__ or exc.__context__   # type: ignore[assignment]
+        seen.add(id(exc))
+    return exc
+
+
+def probe_scheduler(address: str, security: Any, timeout_s: float) -> None:
+    """ClusterStartError unless ``address`` answers Dask's identity request as a scheduler
+    within ``timeout_s`` seconds.
+
+    A service that is not Dask either never answers (the probe gives up after ``timeout_s``)
+    or answers bytes that Dask would read as an absurd message length: the probe runs in a
+    thread of its own with a hard deadline and turns every outcome into one line."""
+    out: Dict[str, Any] = {}
+
+    def probe() -> None:
+        try:
+            out["reply"] = asyncio.run(asyncio.wait_for(
+                _identity(address, security.get_connection_args("client"), timeout_s), timeout_s))
+        except BaseException as exc:       # noqa: BLE001 - any failure is the answer
+            out["error"] = exc
+
+    t = threading.Thread(target=probe, name="scheduler-probe", daemon=True)
+    t.start()
+    t.join(timeout_s + 5.0)
+    where = f"cluster=address: {address}"
+    hint = ("is it the scheduler's port (`dask scheduler` listens on 8786; 8787 is its dashboard)? "
+            "Raise cluster.connect_timeout_s for a slow network")
+    if t.is_alive() or isinstance(out.get("error"), (asyncio.TimeoutError, TimeoutError)):
+        raise ClusterStartError(f"{where} did not answer as a Dask scheduler within cluster.connect_timeout_s="
+                                f"{timeout_s:g} s: {hint}")
+    if "error" in out:
+        exc = out["error"]
+        root = _cause(exc)
+        if isinstance(root, ssl.SSLError) or isinstance(exc, ssl.SSLError):
+            raise ClusterStartError(
+                f"{where}: the TLS handshake failed ({type(root).__name__}: {root}): the scheduler's "
+                "certificate must be signed by cluster.tls_ca_file, and cluster.tls_cert by the CA the "
+                "scheduler trusts (--tls-ca-file)")
+        if isinstance(exc, MemoryError) or isinstance(root, MemoryError):
+            why = "it answered something that is not a Dask message"
+        else:
+            why = f"{type(root).__name__}: {str(root).splitlines()[0] if str(root) else ''}".rstrip(": ")
+        closed = isinstance(root, (ConnectionError, EOFError)) or "Closed" in type(root).__name__
+        if closed and address.startswith("tls://"):
+            raise ClusterStartError(
+                f"{where} closed the TLS connection ({why}): the scheduler refuses this client's "
+                "certificate unless the CA it trusts (--tls-ca-file) signed cluster.tls_cert")
+        tls = "" if not closed else (
+            "; a scheduler started with --tls-* closes plain connections: give cluster.tls_ca_file, "
+            "cluster.tls_cert, cluster.tls_key and a tls:// address")
+        raise ClusterStartError(f"{where} is not a reachable Dask scheduler ({why}): {hint}{tls}")
+    reply = out.get("reply")
+    kind = reply.get("type") if isinstance(reply, dict) else None
+    if kind != "Scheduler":
+        what = f"a Dask {kind}" if isinstance(kind, str) else "not a Dask scheduler"
+        raise ClusterStartError(f"{where} is {what}, not a scheduler: give the scheduler's address "
+                                "(`dask scheduler` prints it)")
+
+
+def connect_address(cluster: Mapping[str, Any]):
+    """A Client of the running scheduler of ``cluster.address`` (checked first by
+    :func:`probe_scheduler`); ClusterStartError with one line otherwise."""
+    from distributed import Client   # local: Dask stays out of the fork server
+
+    address = str(cluster["address"])
+    timeout_s = float(cluster.get("connect_timeout_s") or 30.0)
+    try:
+        security = address_security(cluster)
+    except (OSError, ssl.SSLError, ValueError) as exc:
+        raise ClusterStartError(f"cluster=address: cannot load the TLS files ({type(exc).__name__}: {exc})") from None
+    if security.require_encryption and not address.startswith("tls://"):
+        address = "tls://" + address.split("://", 1)[-1]
+    probe_scheduler(address, security, timeout_s)
+    try:
+        return Client(address, timeout=f"{timeout_s}s", security=security)
+    except (OSError, TimeoutError, MemoryError) as exc:
+        raise ClusterStartError(f"cluster=address: cannot reach the scheduler at {address} "
+                                f"({type(exc).__name__}: {exc})") from None
 
 
 class _SigintHeld:
@@ -120,19 +287,32 @@ class SigintDeferred:
             signal.signal(signal.SIGINT, self._old)
 
 
+def local_dashboard_address(value: Optional[str]) -> str:
+    """``cluster.dashboard_address`` bound to 127.0.0.1 unless it names a host: null -> a free
+    port, ``:8787`` or ``8787`` -> ``127.0.0.1:8787``; ``0.0.0.0:8787`` (every interface) only
+    when written so."""
+    v = str(value or ":0").strip()
+    if v.isdigit():
+        v = ":" + v
+    return "127.0.0.1" + v if v.startswith(":") else v
+
+
 def local_cluster(cluster: Mapping[str, Any]):
     """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
-    is held: see :class:`_SigintHeld`)."""
+    is held: see :class:`_SigintHeld`), TLS with its own temporary certificates and every
+    listener (scheduler, workers, nannies, dashboard) on 127.0.0.1."""
     import dask   # local: Dask stays out of the fork server (module docstring)
     from distributed import LocalCluster   # local: Dask stays out of the fork server
 
     n = int(cluster.get("n_workers") or os.cpu_count() or 1)
+    security = local_security()
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
                           "distributed.worker.daemon": False}):
         with _SigintHeld() as held:
             lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                               memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
-                              dashboard_address=cluster.get("dashboard_address") or ":0",
+                              host="127.0.0.1", protocol="tls://", security=security,
+                              dashboard_address=local_dashboard_address(cluster.get("dashboard_address")),
                               silence_logs=logging.ERROR)
     if held.interrupted:
         lc.close(timeout=20)

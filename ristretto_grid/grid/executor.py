@@ -15,8 +15,8 @@ import logging
 import time
 from typing import Any, Callable, Mapping, Optional
 
-from .cluster import (ClusterStartError, SigintDeferred, _SubmitErrors, check_cluster, dashboard_line,
-                      local_cluster, slurm_cluster, start_slurm)
+from .cluster import (ClusterStartError, SigintDeferred, _SubmitErrors, check_cluster, connect_address,
+                      dashboard_line, local_cluster, slurm_cluster, start_slurm)
 from .isolation import (OUTCOMES, RUN_PROCESS_UNSET_ENV, ServerStartError, Task, TaskResult, execute,
                         function_exists, load_function, parse_memory_limit, task_env)
 # private helpers that grid/testing.py and the tests import from here
@@ -24,7 +24,7 @@ from .isolation import _allow_children, _release_fork_server, _shadowing_files, 
 
 __all__ = [
     "ClusterStartError", "Executor", "OUTCOMES", "RUN_PROCESS_UNSET_ENV", "ServerStartError",
-    "SigintDeferred", "Task", "TaskResult", "check_cluster", "dashboard_line", "execute",
+    "SigintDeferred", "Task", "TaskResult", "check_cluster", "connect_address", "dashboard_line", "execute",
     "function_exists", "load_function", "local_cluster", "parse_memory_limit", "resolve_prepare",
     "slurm_cluster", "start_slurm", "task_env",
 ]
@@ -66,11 +66,7 @@ class Executor:
                 self.cluster = local_cluster(self.cfg)
                 self.client = Client(self.cluster)
             elif kind == "address":
-                try:
-                    self.client = Client(self.cfg["address"], timeout="30s")
-                except OSError as exc:
-                    raise ClusterStartError(f"cluster=address: cannot reach the scheduler at "
-                                            f"{self.cfg['address']} ({exc})") from None
+                self.client = connect_address(self.cfg)
             else:
                 self.cluster, self.client, self._catcher = start_slurm(self.cfg, self.log)
         return self
