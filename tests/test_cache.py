@@ -1,14 +1,17 @@
 """The calibration cache under concurrency: processes building the same artefact at the same
 time (as two workers of a sweep, on one host or on hosts sharing RISTRETTO_CACHE) leave one
 complete, valid entry; a reader never sees a partial file; a writer killed mid-write leaves
-no entry at all."""
+no entry at all. Each entry carries a content digest: an altered, damaged or undigested entry
+is rebuilt, and the digests of the entries used are recorded."""
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import signal
 import stat
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -100,3 +103,59 @@ def test_a_reader_never_sees_a_partial_entry_and_a_killed_writer_leaves_none(tmp
             np.testing.assert_array_equal(z["basis"], expected["basis"])
     a = cache.cached_arrays("kl-test", INPUTS, _arrays)
     np.testing.assert_array_equal(a["basis"], expected["basis"])
+
+
+def _entry(tmp_path):
+    return tmp_path / (cache.key_of("kl-test", INPUTS) + ".npz")
+
+
+def test_an_entry_carries_its_content_digest_and_the_runs_can_record_it(tmp_path, monkeypatch):
+    monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
+    expected = _arrays()
+    with cache.recording() as used:
+        built = cache.cached_arrays("kl-test", INPUTS, _arrays)
+    digest = cache.digest_of(expected)
+    assert built.digest == digest == cache.stored_digest(_entry(tmp_path))
+    assert used == {built.key: digest} and cache.used_digests()[built.key] == digest
+    with np.load(_entry(tmp_path), allow_pickle=False) as z:       # the digest is not an array
+        assert sorted(z.files) == ["basis", "eig"]
+
+    def never():
+        raise AssertionError("rebuilt although cached and intact")
+
+    with cache.recording() as used:
+        loaded = cache.cached_arrays("kl-test", INPUTS, never)
+    assert loaded.digest == digest and used == {loaded.key: digest} and sorted(loaded) == ["basis", "eig"]
+
+
+def test_an_altered_or_undigested_entry_is_rebuilt_with_a_warning(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path))
+    expected = _arrays()
+    path = _entry(tmp_path)
+    cache.cached_arrays("kl-test", INPUTS, _arrays)
+    comment = zipfile.ZipFile(path).comment
+
+    def altered():        # a valid npz with one value changed and the old digest kept
+        bad = dict(expected, eig=expected["eig"].copy())
+        bad["eig"][7] += 1e-9
+        np.savez(path, **bad)
+        with zipfile.ZipFile(path, "a") as z:
+            z.comment = comment
+
+    def undigested():     # written without a digest (by hand, or by an older version)
+        np.savez(path, **expected)
+
+    def flipped():        # bytes damaged in place
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(data)
+
+    for damage, says in ((altered, "does not match its content digest"), (undigested, "has no content digest"),
+                         (flipped, "")):
+        damage()
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="ristretto_grid.cache"):
+            got = cache.cached_arrays("kl-test", INPUTS, _arrays)
+        assert any("rebuilt" in r.getMessage() and says in r.getMessage() for r in caplog.records), damage
+        np.testing.assert_array_equal(got["eig"], expected["eig"])
+        assert got.digest == cache.digest_of(expected) == cache.stored_digest(path)
