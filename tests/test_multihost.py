@@ -1,8 +1,9 @@
 """A multi-host Dask sweep under host failure, on this machine: four network namespaces
 (a scheduler host, two worker hosts, the client) joined by veth links to a bridge, the
-README's commands in them (``dask scheduler``, ``dask worker tcp://SCHED:8786 --nworkers 1
---nthreads 1``, ``ristretto-grid sweep ... cluster=address``), a real smoke grid at quick
-fidelity, and SIGKILL of every process of one worker host while it computes a run. The
+README's commands in them with TLS (``pipelines/tls_certs``, ``dask scheduler --tls-ca-file
+... --tls-cert ... --tls-key ...``, ``dask worker tls://SCHED:8786 --nworkers 1 --nthreads 1
+--tls-...``, ``ristretto-grid sweep ... cluster=address cluster.tls_...``), a real smoke grid
+at quick fidelity, and SIGKILL of every process of one worker host while it computes a run. The
 shared calibration cache is the client's (hard links) without its KL bases and B-WFS matrices,
 so that the first run of each host builds those at the same time.
 
@@ -26,6 +27,7 @@ from typing import Dict, List
 
 import numpy as np
 import pytest
+from test_cluster_security import make_certs
 
 from ristretto_grid.grid.lock import lock_path
 from ristretto_grid.grid.store import Store, open_store
@@ -151,10 +153,14 @@ def hosts(tmp_path):
 WATCH = r"""
 import json, sys, time
 from distributed import Client
-c = Client(sys.argv[1], timeout="30s")
+from distributed.security import Security
+certs = sys.argv[3]
+sec = Security(tls_ca_file=certs + "/ca.pem", tls_client_cert=certs + "/client.pem",
+               tls_client_key=certs + "/client.key", require_encryption=True)
+c = Client(sys.argv[1], timeout="30s", security=sec)
 t0 = time.time()
 while time.time() - t0 < 240:
-    keys = [str(k) for w, ks in c.processing().items() if w.startswith("tcp://" + sys.argv[2] + ":")
+    keys = [str(k) for w, ks in c.processing().items() if w.startswith("tls://" + sys.argv[2] + ":")
             for k in ks if str(k).startswith("run-")]
     if keys:
         print(json.dumps(keys), flush=True)
@@ -196,11 +202,11 @@ def _done(store: Path) -> dict:
         return {}
 
 
-def _kill_wb_while_it_computes(hosts, sched: str, store: Path, env: dict, t0: float):
+def _kill_wb_while_it_computes(hosts, sched: str, store: Path, env: dict, t0: float, certs: Path):
     """The runs in flight on host wb, then SIGKILL of every process of wb (nanny, worker,
     fork server, run process) at once: ``(line, killed, t_kill, done_before)``."""
     watch = subprocess.Popen(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", WATCH, sched,
-                              hosts.addr("wb")], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                              hosts.addr("wb"), str(certs)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = watch.stdout.readline()            # the watcher gives up after 240 s
         killed = hosts.kill_host("wb")            # at once, while wb computes those runs
@@ -245,22 +251,28 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     store = tmp_path / "multihost.zarr"
     env = dict(os.environ, RISTRETTO_CACHE=str(cache), PYTHONUNBUFFERED="1")
     env.pop("RISTRETTO_NO_CACHE", None)
-    sched = f"tcp://{hosts.addr('sched')}:{PORT}"
+    sched = f"tls://{hosts.addr('sched')}:{PORT}"
     dask = _dask_cli()
+    certs = make_certs(tmp_path / "tls")       # the README's pipelines/tls_certs
+    tls = lambda who: ["--tls-ca-file", str(certs / "ca.pem"), "--tls-cert", str(certs / f"{who}.pem"),
+                       "--tls-key", str(certs / f"{who}.key")]
     t0 = time.time()
     # the README's commands: scheduler host, then one worker per worker host (1 core each here)
-    hosts.start("sched", "scheduler", [dask, "scheduler"], env)
+    hosts.start("sched", "scheduler", [dask, "scheduler", *tls("scheduler")], env)
     for role in ("wa", "wb"):
-        hosts.start(role, f"worker-{role}", [dask, "worker", sched, "--nworkers", "1", "--nthreads", "1"], env)
+        hosts.start(role, f"worker-{role}", [dask, "worker", sched, "--nworkers", "1", "--nthreads", "1",
+                                             *tls("worker")], env)
     # the client: 6 real runs (smoke with 3 conditions, quick, 0.03 s); prepare=none so that the first
     # run of each host builds the missing calibrations at the same time in the shared cache
     sweep = [sys.executable, "-m", "ristretto_grid.cli", "sweep", "grid=smoke", "condition=p10,p50,p90", "fidelity=quick",
              "cluster=address", f"cluster.address={sched}", "cluster.prepare=none",
+             f"cluster.tls_ca_file={certs / 'ca.pem'}", f"cluster.tls_cert={certs / 'client.pem'}",
+             f"cluster.tls_key={certs / 'client.key'}",
              f"store={store}", "--no-progress"]
     client = hosts.start("client", "client", sweep, env)
     _wait_for(lambda: len(_done(store)) >= 2 or client.poll() is not None, 400, "2 runs stored", tmp_path)
     assert client.poll() is None, (tmp_path / "client.log").read_text()
-    line, killed, t_kill, done_before = _kill_wb_while_it_computes(hosts, sched, store, env, t0)
+    line, killed, t_kill, done_before = _kill_wb_while_it_computes(hosts, sched, store, env, t0, certs)
     in_flight = {k.split("-")[1] for k in json.loads(line)} - done_before
     assert len(killed) >= 3 and not hosts.pids("wb")          # nanny, worker, its run processes
     rc = client.wait(300)
@@ -280,9 +292,9 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
     duplicated = stored - len(set(run_ids))
     # the runs of the dead host that were in flight were computed again, on host wa
     assert in_flight, f"wb's runs were stored before it was killed: {line}"
-    wa = f"tcp://{hosts.addr('wa')}:"
+    wa = f"tls://{hosts.addr('wa')}:"
     assert all(workers[run_ids.index(r)].startswith(wa) for r in in_flight), (in_flight, run_ids, workers)
-    by_host = {h: sum(w.startswith(f"tcp://{hosts.addr(h)}:") for w in workers) for h in ("wa", "wb")}
+    by_host = {h: sum(w.startswith(f"tls://{hosts.addr(h)}:") for w in workers) for h in ("wa", "wb")}
     assert by_host["wa"] + by_host["wb"] == 6 and by_host["wb"] >= 1
     # the store is consistent: finite numbers, every run done, the lock released
     assert np.isfinite(ds["rho_star"].values).all() and np.isfinite(ds["strehl"].values).all()
@@ -291,6 +303,14 @@ def test_sweep_over_two_worker_hosts_survives_sigkill_of_one_host(hosts, tmp_pat
                                 capture_output=True, text=True, env=env, timeout=120)
     assert "6/6 done: 6 ok" in status_cmd.stdout and "none running" in status_cmd.stdout, status_cmd.stdout
     built = _check_calibrations_built_at_once(cache, src_cache)
+    # a client without the certificates cannot use the cluster (plain TCP, or TLS with a key of its own)
+    foreign = ("import sys\nfrom distributed import Client\nfrom distributed.security import Security\n"
+               "for a, s in ((sys.argv[1].replace('tls://', 'tcp://'), None), (sys.argv[1], Security.temporary())):\n"
+               "    try:\n        Client(a, security=s, timeout='5s'); print('CONNECTED', a)\n"
+               "    except Exception as exc:\n        print('refused', a, type(exc).__name__)\n")
+    r = subprocess.run(["ip", "netns", "exec", hosts.ns("client"), sys.executable, "-c", foreign, sched],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert r.stdout.count("refused") == 2 and "CONNECTED" not in r.stdout, (r.stdout, r.stderr[-2000:])
     print(f"\nmulti-host sweep: {stored} runs stored ({by_host['wa']} by host wa, {by_host['wb']} by host wb, "
           f"killed after {len(done_before)} stored, at {t_kill:.0f} s), in flight on the killed host and "
           f"retried on wa: {len(in_flight)}, duplicated: {duplicated}; {len(killed)} processes of wb killed; "
