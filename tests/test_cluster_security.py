@@ -217,6 +217,12 @@ def test_an_address_that_is_not_a_dask_scheduler_fails_within_connect_timeout_s(
             with pytest.raises(ClusterStartError, match="scheduler") as exc:
                 connect_address({"address": f"tcp://127.0.0.1:{port}", "connect_timeout_s": 3})
             assert time.time() - t < 3 + 6 and "\n" not in str(exc.value), (port, str(exc.value))
+        free = socket.socket()
+        free.bind(("127.0.0.1", 0))
+        port = free.getsockname()[1]
+        free.close()                        # nothing listens there
+        with pytest.raises(ClusterStartError, match="nothing listens there"):
+            connect_address({"address": f"tcp://127.0.0.1:{port}", "connect_timeout_s": 3})
     finally:
         svc.close()
 

@@ -175,7 +175,12 @@ def probe_scheduler(address: str, security: Any, timeout_s: float) -> None:
     where = f"cluster=address: {address}"
     hint = ("is it the scheduler's port (`dask scheduler` listens on 8786; 8787 is its dashboard)? "
             "Raise cluster.connect_timeout_s for a slow network")
-    if t.is_alive() or isinstance(out.get("error"), (asyncio.TimeoutError, TimeoutError)):
+    err = out.get("error")
+    if err is not None and isinstance(_cause(err), ConnectionRefusedError):
+        raise ClusterStartError(f"{where}: nothing listens there (connection refused): is the scheduler "
+                                "running, and is this its address (`dask scheduler` prints it)?")
+    if t.is_alive() or isinstance(err, (TimeoutError, asyncio.CancelledError)) \
+            or isinstance(_cause(err) if err is not None else None, (TimeoutError, asyncio.CancelledError)):
         raise ClusterStartError(f"{where} did not answer as a Dask scheduler within cluster.connect_timeout_s="
                                 f"{timeout_s:g} s: {hint}")
     if "error" in out:
