@@ -25,6 +25,7 @@ from typing import Any, Dict, Optional, Tuple
 import hcipy
 import numpy as np
 
+from . import cache
 from .config import ConfigLike, RunConfig, RunSpec, WFSConfig, instrument_dict, resolve
 from .control.calibration import calibrate_wfs
 from .control.reconstructor import LoopMatrix
@@ -213,6 +214,7 @@ class Instrument:
 
     config: Dict[str, Any]           # the instrument part of the config (config.instrument_dict)
     cache_key: str
+    calibration_digests: Dict[str, str]   # {cache key: content digest} of the cache entries it was built from
     pupil: Any                       # optics.pupil.Pupil
     hodm: Any                        # optics.dm.HODM
     lodm: Optional[Any]              # optics.dm.LODM or None
@@ -240,9 +242,10 @@ class Instrument:
         if use_memo and key in _MEMO:
             _MEMO.move_to_end(key)
             return _MEMO[key]
-        with one_blas_thread():   # the same bits whoever builds it (ristretto_grid/threads.py)
+        with one_blas_thread(), cache.recording() as used:   # one thread: ristretto_grid/threads.py
             inst = cls._build(spec)
         inst.cache_key = key
+        inst.calibration_digests = dict(used)
         if use_memo:
             _MEMO[key] = inst
             while len(_MEMO) > _MEMO_SIZE:

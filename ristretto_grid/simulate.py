@@ -8,6 +8,7 @@ per instrument config and cached on disk and in the process.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -69,6 +70,7 @@ def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: f
         tc = time.perf_counter()
         inst = Instrument.build(spec)
         calib_s = time.perf_counter() - tc
+        attrs["calibration_digests"] = json.dumps(inst.calibration_digests, sort_keys=True)
         timer = FrameTimer()
         loop = Loop.from_config(inst, spec, timer=timer)
         bar = None

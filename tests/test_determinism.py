@@ -87,3 +87,21 @@ def test_fourier_run_does_not_depend_on_the_cache_state(tmp_path, monkeypatch):
         if k in cold:
             np.testing.assert_array_equal(cold[k].values, warm[k].values, err_msg=k)
             np.testing.assert_array_equal(cold[k].values, threads[k].values, err_msg=k)
+
+
+def test_a_record_carries_the_digests_of_the_calibration_it_used(tmp_path, monkeypatch):
+    """Provenance: each cache entry the run's instrument was built from, by key and content
+    digest, equal to the digest stored in the entry on disk."""
+    import json
+
+    from ristretto_grid import cache
+
+    monkeypatch.setenv("RISTRETTO_CACHE", str(tmp_path / "cache"))
+    spec = resolve(compose(SMALL + ["duration_s=0.005", "piaan.gaussian_width=0.95"]))
+    instrument_memo.pop(spec.instrument_id, None)
+    rec = simulate(spec)
+    used = json.loads(rec.attrs["calibration_digests"])
+    assert {k.split("-")[0] for k in used} >= {"kl", "calib"}
+    assert sum(k.startswith("calib-") for k in used) == 3          # R-WFS, B-WFS, bootstrap sensor
+    for key, digest in used.items():
+        assert cache.stored_digest(tmp_path / "cache" / f"{key}.npz") == digest, key
