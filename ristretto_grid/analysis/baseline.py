@@ -35,6 +35,7 @@ from .. import record as rrec
 from ..grid.lock import describe, is_stale, read_lock
 from ..grid.provenance import code_version, now_iso
 from ..grid.store import Store, _quiet, consolidate, open_store
+from ..tolerances import Tolerances, invalid_values
 
 BASELINES_DIR = Path("results") / "baselines"
 #: The committed baseline must stay small (the repository carries it).
@@ -163,8 +164,6 @@ def _refuse_invalid(src: Path, statuses: Any) -> None:
     """BlessError when an ok run holds impossible values (NaN where another seed is finite,
     inf, outside the physical bounds): a baseline with a bad seed would make every later
     comparison of that seed judge against it."""
-    from .compare import invalid_values   # local: compare imports this package's neighbours
-    from .tolerances import Tolerances
     ds = open_store(src)
     ok = np.array([str(s) == rrec.STATUS_OK for s in statuses], dtype=bool)
     labels = [" ".join(t for t in str(lab).split() if not t.startswith("seed="))

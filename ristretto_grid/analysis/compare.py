@@ -52,7 +52,7 @@ within tolerance or not.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 import warnings
 
 import numpy as np
@@ -64,7 +64,7 @@ from .matching import MATCHES, Ensembles, _ensemble_label, _Side, match_runs, se
 from .report import figure, markdown, write_report
 from .results import (Comparison, Deviation, EnsembleChange, InvalidValue, RunRef, SeedChange, StatusChange,
                       VarChange, _fmt, _pct, _rel)
-from .tolerances import Tolerance, Tolerances, bounds_text, default_tolerances_path, out_of_bounds
+from ..tolerances import Tolerance, Tolerances, default_tolerances_path, invalid_values
 from .tables import outer_fibers
 
 __all__ = ["MATCHES", "Comparison", "Deviation", "EnsembleChange", "InvalidValue", "RunRef", "SeedChange",
@@ -146,51 +146,6 @@ def _compared_variables(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) ->
     skip = set(tol.never) | set(tol.variables) | {"status", "reason"}
     cmp.not_compared = sorted(n for n in set(N.ds.data_vars) & set(B.ds.data_vars)
                               if n not in skip and N.ds[n].dims[:1] == ("run",))
-
-
-def invalid_values(ds: xr.Dataset, ok: np.ndarray, tol: Tolerances, names: Any = (),
-                   reference: Optional[Dict[str, np.ndarray]] = None,
-                   values: Optional[Callable[[str], np.ndarray]] = None,
-                   groups: Optional[List[Any]] = None) -> List[Tuple[int, str, int, float, str, int, int]]:
-    """Impossible values of the ok runs (mask ``ok``) of ``ds``: ``(run index, variable, first bad
-    flat element, its value, why, bad elements, elements)`` per run and variable.
-
-    A variable is checked when it has bounds or is in ``names``.  Bad: infinite, outside the
-    bounds, or NaN where the same config computed a number: another ok run of the same group
-    (``groups[i]``: the grid point without its seed) or ``reference[name][i]`` (the matched run
-    of the other store).  A NaN that every run of the config has (the central fiber's planet
-    coupling, couplings of a run without the IFU) is not a fault.  ``values(name)`` reads a
-    variable (default: from ``ds``)."""
-    values = values or (lambda name: np.asarray(ds[name].values, dtype=float))
-    out: List[Tuple[int, str, int, float, str, int, int]] = []
-    ok = np.asarray(ok, bool)
-    if not ok.any():
-        return out
-    members: Dict[Any, List[int]] = {}
-    for i in np.flatnonzero(ok):
-        members.setdefault(groups[i] if groups is not None else i, []).append(int(i))
-    for name in list(tol.bounds) + [n for n in names if n not in tol.bounds]:
-        if name not in ds.data_vars or ds[name].dims[:1] != ("run",) or ds[name].dtype.kind not in "fiu":
-            continue
-        v = np.asarray(values(name), dtype=float).reshape(ds.sizes["run"], -1)
-        bad = out_of_bounds(v, tol.bounds.get(name, (None, None)))
-        nan = np.isnan(v)
-        elsewhere = np.zeros_like(nan)
-        for idx in members.values():
-            if len(idx) > 1:
-                fin = ~nan[idx]
-                elsewhere[idx] = (fin.sum(axis=0)[None, :] - fin) > 0      # finite in another run of the group
-        if reference is not None and name in reference:
-            elsewhere |= np.isfinite(reference[name].reshape(v.shape))
-        bad |= nan & elsewhere
-        bad &= ok[:, None]
-        for i in np.flatnonzero(bad.any(axis=1)):
-            k = int(np.argmax(bad[i]))
-            x = float(v[i, k])
-            why = ("NaN" if math.isnan(x) else "inf" if math.isinf(x)
-                   else f"outside {bounds_text(tol.bounds[name])}")
-            out.append((int(i), name, k, x, why, int(bad[i].sum()), int(v.shape[1])))
-    return out
 
 
 def _sanity(cmp: Comparison, N: _Side, B: _Side, tol: Tolerances) -> None:

@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Tuple
 
-from .tolerances import Tolerances
+from ..tolerances import Tolerances
 
 
 @dataclass

@@ -18,6 +18,7 @@ from .expand import coord_name
 from .paths import check_readable
 from .store import DONE_STATUSES, SKELETON, Store, StoreUnreadable, _str_list, open_readable
 from .sweeper import StoreWriteError, Sweep
+from ..tolerances import Tolerances, invalid_values
 
 
 # --------------------------------------------------------------------------- tables
@@ -85,9 +86,6 @@ def _invalid_runs(ds: Any, status: List[str], keys: List[tuple]) -> Dict[int, st
     """Ok runs holding values no run can have (NaN where another seed of the grid point ``keys[i]``
     is finite, inf, outside the physical bounds of conf/compare.yaml): run index -> what, for the
     first one."""
-    # local: the comparison's sanity check, with the bounds it uses (analysis imports grid)
-    from ..analysis.compare import invalid_values
-    from ..analysis.tolerances import Tolerances
     ok = np.array([s == "ok" for s in status], dtype=bool)
     seeds = _str_list(ds["seed"].values) if "seed" in ds.coords else None
 

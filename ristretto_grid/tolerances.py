@@ -10,12 +10,13 @@ import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
+import xarray as xr
 import yaml
 
-from ..config import ConfigError, conf_dir
+from .config import ConfigError, conf_dir
 
 
 def default_tolerances_path() -> Path:
@@ -167,4 +168,49 @@ def _merge(a: Mapping[str, Any], b: Mapping[str, Any]) -> Dict[str, Any]:
             out[k] = merged
         else:
             out[k] = v
+    return out
+
+
+def invalid_values(ds: xr.Dataset, ok: np.ndarray, tol: Tolerances, names: Any = (),
+                   reference: Optional[Dict[str, np.ndarray]] = None,
+                   values: Optional[Callable[[str], np.ndarray]] = None,
+                   groups: Optional[List[Any]] = None) -> List[Tuple[int, str, int, float, str, int, int]]:
+    """Impossible values of the ok runs (mask ``ok``) of ``ds``: ``(run index, variable, first bad
+    flat element, its value, why, bad elements, elements)`` per run and variable.
+
+    A variable is checked when it has bounds or is in ``names``.  Bad: infinite, outside the
+    bounds, or NaN where the same config computed a number: another ok run of the same group
+    (``groups[i]``: the grid point without its seed) or ``reference[name][i]`` (the matched run
+    of the other store).  A NaN that every run of the config has (the central fiber's planet
+    coupling, couplings of a run without the IFU) is not a fault.  ``values(name)`` reads a
+    variable (default: from ``ds``)."""
+    values = values or (lambda name: np.asarray(ds[name].values, dtype=float))
+    out: List[Tuple[int, str, int, float, str, int, int]] = []
+    ok = np.asarray(ok, bool)
+    if not ok.any():
+        return out
+    members: Dict[Any, List[int]] = {}
+    for i in np.flatnonzero(ok):
+        members.setdefault(groups[i] if groups is not None else i, []).append(int(i))
+    for name in list(tol.bounds) + [n for n in names if n not in tol.bounds]:
+        if name not in ds.data_vars or ds[name].dims[:1] != ("run",) or ds[name].dtype.kind not in "fiu":
+            continue
+        v = np.asarray(values(name), dtype=float).reshape(ds.sizes["run"], -1)
+        bad = out_of_bounds(v, tol.bounds.get(name, (None, None)))
+        nan = np.isnan(v)
+        elsewhere = np.zeros_like(nan)
+        for idx in members.values():
+            if len(idx) > 1:
+                fin = ~nan[idx]
+                elsewhere[idx] = (fin.sum(axis=0)[None, :] - fin) > 0      # finite in another run of the group
+        if reference is not None and name in reference:
+            elsewhere |= np.isfinite(reference[name].reshape(v.shape))
+        bad |= nan & elsewhere
+        bad &= ok[:, None]
+        for i in np.flatnonzero(bad.any(axis=1)):
+            k = int(np.argmax(bad[i]))
+            x = float(v[i, k])
+            why = ("NaN" if math.isnan(x) else "inf" if math.isinf(x)
+                   else f"outside {bounds_text(tol.bounds[name])}")
+            out.append((int(i), name, k, x, why, int(bad[i].sum()), int(v.shape[1])))
     return out
