@@ -25,6 +25,7 @@ import importlib.util
 import logging
 import os
 import shlex
+import socket
 import ssl
 import shutil
 import signal
@@ -160,6 +161,18 @@ def probe_scheduler(address: str, security: Any, timeout_s: float) -> None:
     A service that is not Dask either never answers (the probe gives up after ``timeout_s``)
     or answers bytes that Dask would read as an absurd message length: the probe runs in a
     thread of its own with a hard deadline and turns every outcome into one line."""
+    where = f"cluster=address: {address}"
+    refused = ClusterStartError(f"{where}: nothing listens there (connection refused): is the scheduler "
+                                "running, and is this its address (`dask scheduler` prints it)?")
+    try:   # a plain TCP connect first: Dask's own connect retries a refusal until its timeout
+        from distributed.comm.addressing import parse_address, parse_host_port   # local: Dask stays out of the fork server
+
+        host, port = parse_host_port(parse_address(address)[1])
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except ConnectionRefusedError:
+        raise refused from None
+    except (OSError, ValueError):
+        pass                                # unreachable or unparsable: the Dask probe says why
     out: Dict[str, Any] = {}
 
     def probe() -> None:
@@ -172,13 +185,11 @@ def probe_scheduler(address: str, security: Any, timeout_s: float) -> None:
     t = threading.Thread(target=probe, name="scheduler-probe", daemon=True)
     t.start()
     t.join(timeout_s + 5.0)
-    where = f"cluster=address: {address}"
     hint = ("is it the scheduler's port (`dask scheduler` listens on 8786; 8787 is its dashboard)? "
             "Raise cluster.connect_timeout_s for a slow network")
     err = out.get("error")
     if err is not None and isinstance(_cause(err), ConnectionRefusedError):
-        raise ClusterStartError(f"{where}: nothing listens there (connection refused): is the scheduler "
-                                "running, and is this its address (`dask scheduler` prints it)?")
+        raise refused
     if t.is_alive() or isinstance(err, (TimeoutError, asyncio.CancelledError)) \
             or isinstance(_cause(err) if err is not None else None, (TimeoutError, asyncio.CancelledError)):
         raise ClusterStartError(f"{where} did not answer as a Dask scheduler within cluster.connect_timeout_s="
