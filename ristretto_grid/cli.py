@@ -29,7 +29,7 @@ from importlib import metadata
 
 import yaml
 
-from .config import ConfigError, compose, instrument_id, run_id, to_plain
+from .config import ConfigError, compose, instrument_id, run_id, running_model, to_plain
 from .analysis.commands import add_parsers as _analysis_parsers
 from .grid.provenance import code_version
 
@@ -164,10 +164,11 @@ def _grid_command(name: str) -> Callable[[argparse.Namespace], int]:
 def _cmd_fourier(args: argparse.Namespace) -> int:
     from .fourier import commands  # local: keeps the CLI start fast
 
-    if args.cfg:
-        print(config_text(compose(args.overrides)))
-        return 0
-    return commands.fourier_main(args)
+    with running_model("fourier"):   # the memory check estimates the model this command runs
+        if args.cfg:
+            print(config_text(compose(args.overrides)))
+            return 0
+        return commands.fourier_main(args)
 
 
 OVERRIDES_HELP = ("Hydra overrides, e.g. condition=p90 airmass=2.0 xao=baseline (names of conf/; "

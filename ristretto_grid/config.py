@@ -21,6 +21,8 @@ RunSpec); on a RunSpec they return what it holds, without converting anything.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import copy
 import dataclasses
 import difflib
@@ -32,7 +34,7 @@ import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Dict, List, Mapping, Optional, Union
+from typing import Any, Callable, ClassVar, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -45,6 +47,15 @@ SCIENCE_WAVELENGTHS_M = [620e-9, 675e-9, 730e-9, 785e-9, 840e-9]
 
 class ConfigError(ValueError):
     """A configuration value is out of its physical or allowed range."""
+
+
+class MemoryEstimateError(ConfigError):
+    """A run whose :func:`memory_estimate` (``need`` bytes) exceeds the memory available;
+    ``key`` is the setting named first (``fidelity.pupil_px=9600``)."""
+
+    def __init__(self, message: str, key: str, need: float) -> None:
+        super().__init__(message)
+        self.key, self.need = key, need
 
 
 class _Schema:
@@ -493,14 +504,117 @@ def compose(overrides: Optional[List[str]] = None, config_name: str = "config") 
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             cfg = hcompose(config_name=config_name, overrides=overrides)
     except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(f"bad configuration: {_short(exc)}") from exc
+        raise ConfigError(f"bad configuration: {_short(exc, overrides)}") from exc
+    raw = OmegaConf.to_container(cfg, resolve=False)
+    check_resolvers(raw)
+    try:
+        plain = to_plain(cfg)
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"bad configuration: {_interpolation_error(exc, raw)}") from exc
     if config_name == "config":
-        unknown = sorted(set(flatten(to_plain(cfg))) - set(schema_keys()))
+        unknown = sorted(set(flatten(plain)) - set(schema_keys()))
         if unknown:
             raise ConfigError("bad configuration: " + "; ".join(
                 f"unknown key {k}{_did_you_mean(k, schema_keys())}" for k in unknown))
-    validate(cfg)
+    _validate_plain(plain)
     return cfg
+
+
+# --------------------------------------------------------------------------- interpolations
+#: Resolvers a run config may use: pure functions of their arguments and of the config itself.
+#: Every other one is refused (below), including any registered later, whose purity is unknown.
+PURE_RESOLVERS = frozenset({"oc.create", "oc.decode", "oc.deprecated", "oc.dict.keys", "oc.dict.values",
+                            "oc.select"})
+
+#: Why the resolvers that OmegaConf and Hydra register, and that are not pure, are refused.
+ENVIRONMENT_RESOLVERS = {
+    "oc.env": "reads an environment variable",
+    "now": "reads the clock",
+    "hydra": "reads Hydra's runtime state (working directory, job, overrides)",
+    "python_version": "reads the Python version",
+}
+
+#: Keys whose values never enter a run's identity nor its record, where any resolver may be
+#: used (``store=${oc.env:SCRATCH}/a.zarr``, ``cluster.cache_dir=${oc.env:HOME}/cache``).
+RESOLVER_FREE_KEYS = ("store", "cluster")
+
+_RESOLVER_CALL = re.compile(r"(?<!\\)\$\{\s*([^\s:{}]+?)\s*:")
+
+
+def impure_resolvers(text: str) -> List[str]:
+    """Names of the resolvers called in ``text`` that are not :data:`PURE_RESOLVERS`
+    (``"${oc.decode:${oc.env:X}}"`` -> ``["oc.env"]``); a plain interpolation between config
+    keys (``${xao.rate_hz}``) calls none."""
+    if "${" not in text:
+        return []
+    return [n for n in _RESOLVER_CALL.findall(text) if n not in PURE_RESOLVERS]
+
+
+def _resolver_free(key: str) -> bool:
+    return any(key == k or key.startswith(k + ".") for k in RESOLVER_FREE_KEYS)
+
+
+def check_override_value(key: str, value: Any) -> None:
+    """ConfigError for the value of an override of ``key`` (as Hydra's parser gives it: a
+    sweep's items are escaped in the override text, not in the value) that calls an
+    environment-dependent resolver (see :func:`check_resolvers`)."""
+    if not _resolver_free(key.lstrip("+~")):
+        check_resolvers(value, key.lstrip("+~") + ".")
+
+
+def check_resolvers(container: Any, prefix: str = "") -> None:
+    """ConfigError for a string of a run config (an unresolved container, or a plain config)
+    that calls a resolver other than :data:`PURE_RESOLVERS`.
+
+    Refused rather than resolved: a run's identity is the hash of its resolved config, so a
+    value read from the environment would give the same command a different run id on another
+    machine or account (and record that environment in the store), and ``${now:...}`` a new
+    one at every call; the value itself, written on the command line, gives neither."""
+    if isinstance(container, dict):
+        for k, v in container.items():
+            key = f"{prefix}{k}"
+            if not _resolver_free(key):
+                check_resolvers(v, key + ".")
+    elif isinstance(container, list):
+        for i, v in enumerate(container):
+            check_resolvers(v, f"{prefix[:-1]}[{i}].")
+    elif isinstance(container, str):
+        _refuse(f"{prefix[:-1]}={container}", container)
+
+
+def _refuse(where: str, text: str) -> None:
+    bad = impure_resolvers(text)
+    if bad:
+        name = bad[0]
+        why = ENVIRONMENT_RESOLVERS.get(name, "is not known to be a pure function of the config")
+        raise ConfigError(f"bad configuration: {where}: the resolver {name} {why}, which would make the run "
+                          "id depend on the machine, the account or the time; write the value itself (a run "
+                          f"config takes ${{key}} references and the resolvers {', '.join(sorted(PURE_RESOLVERS))})")
+
+
+def _interpolation_error(exc: BaseException, raw: Any) -> str:
+    """One line for an interpolation that does not resolve: the key, its value as written and
+    OmegaConf's reason (a missing key, a reference to itself, a value of the wrong type)."""
+    text = str(exc).strip()
+    fk = re.search(r"full_key: (\S+)", text)
+    reason = text.splitlines()[0].strip() if text else type(exc).__name__
+    if not fk:
+        return f"cannot resolve an interpolation: {reason}"
+    key = fk.group(1)
+    value = _raw_value(raw, key)
+    shown = f"{key}={value}" if isinstance(value, str) else key
+    return f"{shown}: cannot resolve the interpolation: {reason}"
+
+
+def _raw_value(raw: Any, key: str) -> Any:
+    node = raw
+    for part in re.split(r"\.|(?=\[)", key):
+        m = re.fullmatch(r"\[(\d+)\]", part)
+        try:
+            node = node[int(m.group(1))] if m else node[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
 
 
 def schema_keys() -> List[str]:
@@ -556,12 +670,18 @@ def _causes(exc: BaseException) -> List[BaseException]:
     return out
 
 
-def _short(exc: BaseException) -> str:
+def _short(exc: BaseException, overrides: Sequence[str] = ()) -> str:
     """One readable message from a Hydra / OmegaConf error: every option of a config group
     (without the internal ``*_schema`` entries), the cause of a failed override (what could
-    not be converted to what, with the key), a "did you mean" for a misspelled key, and for
-    a comma-separated value the command that sweeps it."""
+    not be converted to what, with the key), a "did you mean" for a misspelled key, for
+    a comma-separated value the command that sweeps it, and for a character that Hydra's
+    override grammar reads only in a quoted value (``overrides``: the override strings) the
+    quoted form."""
     text = str(exc).strip()
+    if "LexerNoViableAltException" in text or "token recognition error" in text:
+        quoted = _quoting_hint(text, overrides)
+        if quoted:
+            return quoted
     m = re.search(r"Could not find '([^']+)/([^']+)'", text)
     if m and "Available options in" in text:
         group, choice = m.groups()
@@ -588,10 +708,32 @@ def _short(exc: BaseException) -> str:
         head = text.splitlines()[0]
         head = re.sub(r"^Error merging override ", "", head)
         where = f" (key {fk})" if fk else ""
-        return f"{head}: {lines[0]}{where}"
+        return f"{head}{where}" if head == lines[0] else f"{head}: {lines[0]}{where}"
     lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith(
         ("reference_type=", "object_type="))]
     return " | ".join(lines)
+
+
+def _quoting_hint(text: str, overrides: Sequence[str]) -> str:
+    """For Hydra's lexer error ``text``: the override it names, whose value holds a character
+    the override grammar reads only quoted (any non-ASCII one, and some punctuation), and its
+    quoted form as a shell passes it; "" when no override is named."""
+    m = re.search(r"token recognition error at: '(.+?)'", text)
+    first = text.splitlines()[0]
+    bad = next((o for o in overrides if "=" in o and first.endswith(o)), None)
+    if bad is None and m:
+        bad = next((o for o in overrides if "=" in o and m.group(1) in o), None)
+    if bad is None:
+        return ""
+    odd = [c for c in bad if not c.isascii()]
+    char = odd[0] if odd else (m.group(1) if m else "")
+    key, _, value = bad.partition("=")
+    q = "'" if "'" not in value else '"'
+    quoted = f"{key}={q}{value}{q}"
+    shell = f'"{quoted}"' if q == "'" else f"'{quoted}'"
+    what = "non-ASCII characters" if odd else (f"the character {char!r}" if char else "this character")
+    return (f"{bad}: Hydra reads a value with {what} only quoted: write {quoted} "
+            f"(in a shell: {shell})")
 
 
 # --------------------------------------------------------------------------- the resolved run
@@ -740,6 +882,7 @@ def validate(cfg: ConfigLike) -> None:
 
 
 def _validate_plain(plain: dict) -> None:
+    check_resolvers(plain)     # a plain string "${...}" is an interpolation again once structured
     c = _completed(plain)
     errs: List[str] = []
 
@@ -758,6 +901,7 @@ def _validate_plain(plain: dict) -> None:
     check("seed", isinstance(c["seed"], int) and c["seed"] >= 0, "must be an integer >= 0 (numpy SeedSequence entropy)")
     if errs:
         raise ConfigError("bad configuration: " + "; ".join(errs))
+    _check_memory(c)
 
 
 Check = Callable[[str, bool, str], None]
@@ -892,6 +1036,196 @@ def _check_model(c: dict, check: Check) -> None:
 def _check_ablation(ab: dict, check: Check) -> None:
     check("ablation.ideal_sensor_noise", ab["ideal_sensor"] or not ab["ideal_sensor_noise"],
           "needs ablation.ideal_sensor=true (the noise of the ideal sensor)")
+
+
+# --------------------------------------------------------------------------- memory
+#: The runner whose arrays :func:`memory_estimate` counts (another runner is not checked).
+SIMULATE_RUNNER = "ristretto_grid.simulate:simulate"
+#: Resident memory of a run process before its arrays: Python, numpy, scipy, numba (and its
+#: compiled loop kernels), xarray, Hydra (285 MB measured after the imports and a compose).
+MEMORY_BASE_BYTES = 300e6
+#: Fraction of a (VLT, centrally obstructed) pupil's subapertures that are valid.
+VALID_SUBAPERTURE_FRACTION = 0.75
+_PUPIL_DIAMETER_M = 8.0
+
+
+_RUN_MODEL: contextvars.ContextVar[Optional[str]] = contextvars.ContextVar("ristretto_run_model", default=None)
+
+
+@contextlib.contextmanager
+def running_model(model: str) -> Iterator[None]:
+    """Within it, the configs validated are run with ``model`` ("e2e" | "fourier") whatever
+    their ``model`` key says (the ``fourier`` command evaluates the Fourier model of any
+    config): :func:`check_memory` estimates that model."""
+    token = _RUN_MODEL.set(model)
+    try:
+        yield
+    finally:
+        _RUN_MODEL.reset(token)
+
+
+def memory_estimate(cfg: ConfigLike, model: Optional[str] = None) -> Dict[str, float]:
+    """Peak resident bytes of a run of ``model`` (default: the config's), by term: its
+    dominant arrays, each times the copies that coexist at its peak.
+
+    The Fourier model: ``base`` plus ``fourier grid``, ``960 x 4N`` (about 120 float64 arrays
+    over its ``(2 n)^2`` frequency grid: the PSD terms per wavelength and their temporaries;
+    measured 319 MB at quick, estimate 335 MB; 823 MB at ``pupil_px=384``, estimate 866 MB).
+
+    An end-to-end run (:func:`ristretto_grid.simulate.simulate`, calibration included, from an
+    empty cache). ``n = pupil_px``, ``N = n^2``, ``M = n_modes + 3`` (petal modes),
+    ``T = duration``, ``v = condition.wind_mps``, ``D = 8 m``, ``k = 4`` (screens oversampled;
+    1 bilinear):
+
+    * ``base``: :data:`MEMORY_BASE_BYTES`;
+    * ``modal basis``: ``6 M N 4`` (the float64 KL build, the float32 basis, its pupil-weighted
+      copy, chunk temporaries);
+    * ``KL build``: ``3 A^2 8``, ``A = hodm_actuators^2`` (actuator covariance, eigenvectors);
+    * ``interaction matrices``: ``24 S M`` for the R-WFS (interaction matrix, reconstructor and
+      its int16 form, of the sensor and of its modulated bootstrap; the pseudo-inverse's
+      workspace), ``S = sides x 0.75 n_subap^2`` valid signals of a pyramid (``0.75 n_subap^2``
+      of a Zernike sensor); ``16 S_b M_b`` for the B-WFS's modes;
+    * ``pupil-plane rows``: ``16 W N``, ``W`` rows per wavelength (science and sensors): OPD
+      float32 and complex64 fields;
+    * ``pyramid focal planes``: ``32 (pyramid_padding n)^2`` per pyramid sensor (complex64 field,
+      FFT workspace, image, modulation);
+    * ``phase screens``: ``4 L (k n)^2 (1 + 2 v T / D)`` for the ``L`` layers (each as long as the
+      run) plus ``16 b`` for the FFT box of one, ``b = (k n (1 + 2 v T / D) + g)(k n + g)``,
+      ``g = k n L0 / D`` (its outer-scale guard).
+
+    Measured peak RSS (``/usr/bin/time -v python3 -m ristretto_grid.cli simulate``): 762 MB
+    at quick, ``duration_s=0.05`` (estimate 760 MB; 739 MB with the calibration cached);
+    1051 MB at ``fidelity=paper duration_s=0.05`` (estimate 1.09 GB); 1485 MB at
+    ``fidelity.pupil_px=192 duration_s=0.02`` (estimate 1.55 GB). A default paper run (5 s):
+    1.35 GB, of which 317 MB of phase screens."""
+    return _memory_terms(_completed(to_plain(cfg)), model)
+
+
+def _memory_terms(c: dict, model: Optional[str] = None) -> Dict[str, float]:
+    """:func:`memory_estimate` of a completed plain config (:func:`_completed`)."""
+    f, x, a = c["fidelity"], c["xao"], c["atmosphere"]
+    n = int(f["pupil_px"])
+    big_n = float(n) * n
+    m = int(f["n_modes"]) + 3
+    out: Dict[str, float] = {"base": MEMORY_BASE_BYTES}
+    if (model or c["model"]) == "fourier":
+        out["fourier grid"] = 960.0 * 4 * big_n
+        return out
+    out["modal basis"] = 6.0 * m * big_n * 4
+    out["KL build"] = 3.0 * float(f["hodm_actuators"]) ** 4 * 8
+
+    def signals(w: dict) -> float:
+        valid = VALID_SUBAPERTURE_FRACTION * float(f["n_subap"]) ** 2
+        return valid * (int(w["sides"]) if w["type"] == "pyramid" else 1)
+
+    def rows(w: dict) -> int:
+        return int(w["n_wavelengths"]) if w["type"] == "pyramid" and w["polychromatic"] else 1
+
+    b = x["bwfs"]
+    m_b = max(0, int(b["last_mode"]) - int(b["first_mode"]) + 1) if b["enabled"] else 0
+    out["interaction matrices"] = 24.0 * signals(x["rwfs"]) * m + 16.0 * signals(b) * m_b
+    n_rows = len(c["piaan"]["wavelengths_m"]) + rows(x["rwfs"]) + (rows(b) if b["enabled"] else 0)
+    out["pupil-plane rows"] = 16.0 * n_rows * big_n
+    n_pyr = (2 if x["rwfs"]["type"] == "pyramid" else 0) + (1 if b["enabled"] and b["type"] == "pyramid" else 0)
+    out["pyramid focal planes"] = 32.0 * n_pyr * (float(f["pyramid_padding"]) * n) ** 2
+    out["phase screens"] = 0.0
+    if a["enabled"]:
+        k = 4 if a["subpixel"] == "oversampled" else 1
+        run_s = float(c["duration_s"] if c["duration_s"] is not None else f["duration_s"])
+        stretch = 1.0 + 2.0 * float(c["condition"]["wind_mps"]) * run_s / _PUPIL_DIAMETER_M
+        guard = k * n * float(a["outer_scale_m"]) / _PUPIL_DIAMETER_M
+        box = (k * n * stretch + guard) * (k * n + guard)
+        out["phase screens"] = 4.0 * len(a["heights_m"]) * (k * n) ** 2 * stretch + 16.0 * box
+    return out
+
+
+#: The keys that set each term of :func:`memory_estimate` (named when it is refused).
+_MEMORY_KEYS = {
+    "modal basis": ("fidelity.pupil_px", "fidelity.n_modes"),
+    "KL build": ("fidelity.hodm_actuators",),
+    "interaction matrices": ("fidelity.n_subap", "fidelity.n_modes"),
+    "pupil-plane rows": ("fidelity.pupil_px", "piaan.wavelengths_m"),
+    "pyramid focal planes": ("fidelity.pyramid_padding", "fidelity.pupil_px"),
+    "phase screens": ("duration_s", "fidelity.pupil_px"),
+    "fourier grid": ("fidelity.pupil_px",),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def machine_memory_bytes() -> Optional[int]:
+    """Physical memory of this machine, or its cgroup's limit when lower (None if unknown)."""
+    try:
+        total: Optional[int] = int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        total = None
+    for p in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            v = Path(p).read_text().strip()
+        except OSError:
+            continue
+        if v.isdigit() and int(v) > 0:
+            total = min(total, int(v)) if total else int(v)
+    return total
+
+
+def _memory_limit_bytes(value: Any, total: Optional[int]) -> Optional[int]:
+    """An explicit ``cluster.memory_limit`` in bytes (a size or a fraction of ``total``), None
+    for auto / none or a value that does not parse (the cluster checks report those)."""
+    if value is None or isinstance(value, bool):
+        return None
+    v = str(value).strip().lower()
+    if v in ("", "auto", "none", "null", "0"):
+        return None
+    try:
+        x = float(v)
+    except ValueError:
+        try:
+            from dask.utils import parse_bytes   # local: only for a size with a unit
+
+            return int(parse_bytes(str(value)))
+        except (ImportError, ValueError, TypeError):
+            return None
+    if x <= 0:
+        return None
+    if x <= 1:
+        return int(x * total) if total else None
+    return int(x)
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= scale:
+            return f"{n / scale:.3g} {unit}"
+    return f"{n:.0f} B"
+
+
+def check_memory(cfg: ConfigLike) -> None:
+    """ConfigError, before anything is allocated, for an end-to-end run whose
+    :func:`memory_estimate` exceeds this machine's memory (:func:`machine_memory_bytes`), or an
+    explicit ``cluster.memory_limit`` (a size or a fraction; ``auto`` and ``none``: the
+    machine's). The estimate is that of this simulator (end-to-end or Fourier model, as
+    :func:`running_model` or the config's ``model`` says): a run of another
+    ``cluster.runner`` (the tests' fakes) is not checked."""
+    _check_memory(_completed(to_plain(cfg)))
+
+
+def _check_memory(c: dict) -> None:
+    """:func:`check_memory` of a completed plain config (:func:`_completed`)."""
+    if c["cluster"]["runner"] != SIMULATE_RUNNER:
+        return
+    terms = _memory_terms(c, _RUN_MODEL.get())
+    need = sum(terms.values())
+    total = machine_memory_bytes()
+    limit = _memory_limit_bytes(c["cluster"]["memory_limit"], total)
+    avail, what = (limit, f"cluster.memory_limit={c['cluster']['memory_limit']}") if limit else (total, "this machine")
+    if not avail or need <= avail:
+        return
+    top = max((t for t in terms if t != "base"), key=terms.get)
+    keys = ", ".join(f"{k}={_get(c, k)!r}" for k in _MEMORY_KEYS[top])
+    parts = ", ".join(f"{t} {_fmt_bytes(v)}" for t, v in sorted(terms.items(), key=lambda kv: -kv[1])[:3])
+    raise MemoryEstimateError(f"bad configuration: {keys}: a run needs about {_fmt_bytes(need)} of memory ({parts}; "
+                      f"config.memory_estimate), more than the {_fmt_bytes(avail)} of {what}: lower "
+                      f"{_MEMORY_KEYS[top][0]}", keys.split(", ")[0], need)
 
 
 # --------------------------------------------------------------------------- identity

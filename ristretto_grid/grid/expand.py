@@ -137,7 +137,7 @@ def parse_overrides(overrides: Sequence[str]) -> list:
     try:
         return _parser().parse_overrides(overrides=list(overrides))
     except HydraException as exc:
-        raise ConfigError(f"bad override: {rconfig._short(exc)}") from exc
+        raise ConfigError(f"bad override: {rconfig._short(exc, overrides)}") from exc
 
 
 def _value_str(value: Any) -> str:
@@ -198,6 +198,8 @@ class _Composer:
 
     def compose(self, overrides: List[str]) -> Dict[str, Any]:
         parsed = self._parse(overrides)
+        for ov in parsed:     # the fast path resolves a value without the checks of compose
+            rconfig.check_override_value(ov.key_or_group, ov.value())
         group_ovs, value_ovs = [], []
         fast = True
         for s, ov in zip(overrides, parsed):
@@ -300,8 +302,8 @@ def _typed_value(scratch: Any, ov: Any) -> Any:
     if isinstance(parent._get_node(last), (DictConfig, ListConfig)):
         return _SLOW
     value = ov.value()
-    if isinstance(value, (dict, list)):
-        return _SLOW
+    if isinstance(value, (dict, list)) or (isinstance(value, str) and "${" in value):
+        return _SLOW     # an interpolation resolves against the point's other overrides
     OmegaConf.update(scratch, key, value, merge=True)
     out = OmegaConf.select(scratch, key)
     if isinstance(out, (DictConfig, ListConfig)):
@@ -465,6 +467,7 @@ def expand(overrides: Sequence[str] = ()) -> Plan:
     points: List[Point] = []
     seen: Dict[str, int] = {}
     errors: Dict[str, List[str]] = {}      # message -> labels of the points it concerns
+    worst: Dict[str, Tuple[float, str]] = {}     # memory refusals: key -> (largest need, its message)
     n_bad = 0
     n_total = 1
     for ax in axes:
@@ -476,7 +479,13 @@ def expand(overrides: Sequence[str] = ()) -> Plan:
         try:
             cfg = composer.compose(ovs)
         except ConfigError as exc:
-            errors.setdefault(str(exc), []).append(f"point {k}/{n_total} ({label})")
+            group = str(exc)
+            if isinstance(exc, rconfig.MemoryEstimateError):
+                # one line per setting, whatever each point's estimate: the largest is said
+                group = f"memory {exc.key}"
+                if group not in worst or exc.need > worst[group][0]:
+                    worst[group] = (exc.need, str(exc))
+            errors.setdefault(group, []).append(f"point {k}/{n_total} ({label})")
             n_bad += 1
             if n_bad >= 10:
                 break
@@ -489,10 +498,12 @@ def expand(overrides: Sequence[str] = ()) -> Plan:
     if errors:
         lines = []
         for msg, where in errors.items():
+            msg = worst[msg][1] if msg in worst else msg
             more = f" and {len(where) - 1} more" if len(where) > 1 else ""
             lines.append(f"{msg}  [at {where[0]}{more}]")
         stop = " (stopped after 10 bad points)" if n_bad >= 10 else ""
-        raise ConfigError(f"invalid sweep{stop}:\n  " + "\n  ".join(lines))
+        sep = " " if len(lines) == 1 else "\n  "       # one line per distinct error
+        raise ConfigError(f"invalid sweep{stop}:{sep}" + "\n  ".join(lines))
 
     coord_names = dict(STANDARD_COORDS)
     cube_dims: List[str] = []

@@ -325,12 +325,19 @@ def _call(task: Task) -> TaskResult:
                           traceback=traceback.format_exc(limit=30))
 
 
-def _send(conn: Any, result: TaskResult) -> None:
+def _send(conn: Any, result: TaskResult) -> bool:
+    """Send the result to the worker; False when the worker is gone (a closed pipe)."""
     try:
         conn.send(result)
+    except OSError:    # BrokenPipeError, ConnectionResetError: nobody waits for the result
+        return False
     except Exception as exc:   # e.g. an unpicklable record: reported as the run's error
-        conn.send(TaskResult("raised", error=f"cannot send the result back: {type(exc).__name__}: {exc}",
-                             traceback=traceback.format_exc(limit=10)))
+        try:
+            conn.send(TaskResult("raised", error=f"cannot send the result back: {type(exc).__name__}: {exc}",
+                                 traceback=traceback.format_exc(limit=10)))
+        except OSError:
+            return False
+    return True
 
 
 def _child_main(task: Task, conn: Any, parent_pid: Optional[int]) -> None:
@@ -354,7 +361,8 @@ def _server_main(conn: Any) -> None:
             return
         os.environ.clear()              # each run sees the worker's environment + its own
         os.environ.update(base_env)
-        _send(conn, _call(task))
+        if not _send(conn, _call(task)):
+            return                      # the worker died during the run: exit quietly
 
 
 def _wait(conn: Any, proc: Any, timeout: Optional[float],

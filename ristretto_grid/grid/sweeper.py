@@ -24,9 +24,11 @@
    the next sweep recomputes only the runs without a status;
 6. on resume, every stored run is verified against its checksum first
    (:meth:`~.store.Store.verify`): a damaged run is marked not done and recomputed;
-7. a write that fails with an ``OSError`` (a full disk, a read-only file system) stops the
-   sweep with :class:`StoreWriteError`: the runs of that batch stay not done (never
-   ``failed``) and the same command resumes them once the store can be written.
+7. a write that fails with an ``OSError`` (a full disk or quota, a file system gone
+   read-only, a permission taken away) stops the sweep with :class:`StoreWriteError`, one
+   line: the runs of that batch stay not done (never ``failed``) and the same command resumes
+   them once the store can be written; a lock that cannot be removed then is said in the same
+   line (it is stale once the sweep has exited, and the next sweep on its host takes it over).
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ from .. import record as rrec
 from ..config import ConfigError, flatten, physics_dict
 from .executor import Executor, SigintDeferred, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
-from .lock import StoreLock, describe
+from .lock import LockReleaseError, StoreLock, describe
 from .paths import check_writable
 from .provenance import code_version, provenance, threadpools
 from .store import DONE_STATUSES, Store, load_config_yaml, note_attempt, stored_attempts
@@ -74,20 +76,47 @@ class GridMismatch(ConfigError):
     """The store holds a different grid (and --extend was not given)."""
 
 
+#: What to do about a write error, by errno (else: fix the file system).
+_WRITE_ADVICE = {
+    errno.ENOSPC: "free space", errno.EDQUOT: "free space (or raise the disk quota)",
+    errno.EROFS: "make the file system writable again", errno.EACCES: "fix the permissions",
+    errno.EPERM: "fix the permissions",
+}
+
+
 class StoreWriteError(RuntimeError):
-    """The store could not be written (``OSError``: full disk, read-only, ...); nothing stored
-    is lost and the runs not written are not done (the same command resumes them)."""
+    """The store could not be written (``OSError``: full disk, read-only, quota, permissions);
+    nothing stored is lost and the runs not written are not done (the same command resumes
+    them). One line: the CLI prints it and exits with status 4."""
 
     def __init__(self, store: Path, exc: OSError, not_written: int = 0) -> None:
         code = errno.errorcode.get(exc.errno, "") if exc.errno else ""
         what = f"{exc.strerror or exc}" + (f" ({code})" if code else "")
         lost = (f"; {not_written} finished run(s) could not be stored and are not done" if not_written else "")
+        advice = _WRITE_ADVICE.get(exc.errno, "fix the file system")
         super().__init__(f"cannot write the store {store}: {what}{lost}. The runs stored before are "
-                         "intact; free space (or fix the file system) and run the same command again "
+                         f"intact; {advice} and run the same command again "
                          "to compute the runs that are not done")
         self.store = Path(store)
         self.errno = exc.errno
         self.not_written = not_written
+
+    def add_lock_note(self, note: str) -> None:
+        """Add why the store's lock is left behind to the (one-line) message."""
+        self.args = (f"{self.args[0]}; {note}",)
+
+
+def _release_lock(lock: StoreLock, log: Callable[[str], None], pending: Optional[BaseException]) -> None:
+    """Release the sweep's lock; one that cannot be removed (the file system went read-only)
+    is said in one line: in the message of the StoreWriteError that stops the sweep, else in
+    the log."""
+    try:
+        lock.release()
+    except LockReleaseError as exc:
+        if isinstance(pending, StoreWriteError):
+            pending.add_lock_note(str(exc))
+        else:
+            log(f"warning: {exc}")
 
 
 @dataclass
@@ -278,8 +307,10 @@ class Sweep:
                 log(f"recomputing {res.retried_failed} runs stored failed (--retry-failed)")
             if todo:
                 self._compute(store, index, todo, res, client, progress, progress_lines, log)
-        finally:
-            lock.release()
+        except BaseException as exc:
+            _release_lock(lock, log, exc)
+            raise
+        _release_lock(lock, log, None)
         res.wall_s = time.time() - t_start
         return res
 
@@ -420,7 +451,12 @@ class _Scheduler:
         self.attempts[p.run_id] += 1
         a = self.attempts[p.run_id]
         i = self.index[p.run_id]
-        note_attempt(self.store, i, self.prior[i] + a)
+        try:
+            note_attempt(self.store, i, self.prior[i] + a)
+        except OSError as exc:
+            n_lost = len(self.batch)
+            self.batch.clear()
+            raise StoreWriteError(self.store.path, exc, n_lost) from exc
         f = self.ex.submit(self.sweep._task("run", self.cluster["runner"], p, a, self.run_env),
                            key=_key("run", p.run_id, a))
         self.inflight[f] = (p, a)
