@@ -15,6 +15,12 @@ Public API
 ``validate(cfg)``          -> raises :class:`ConfigError` on unphysical values
 ``run_id(cfg)``            -> hash of the physics of a run (seed included)
 ``instrument_id(cfg)``     -> hash of the parts that define the calibration
+``memory_estimate(cfg)``   -> peak resident bytes of a run, by term (:func:`check_memory` refuses
+                              one that exceeds the machine or ``cluster.memory_limit``)
+
+A run config takes interpolations between its keys and the pure resolvers
+(:data:`PURE_RESOLVERS`) only; an environment-dependent one (``${oc.env:...}``, ``${now:...}``)
+is refused (:func:`check_resolvers` says why).
 
 Every function here takes any form of a run config (DictConfig, plain dict, RunConfig or
 RunSpec); on a RunSpec they return what it holds, without converting anything.
