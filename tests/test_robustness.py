@@ -335,16 +335,24 @@ def test_a_file_system_remounted_read_only_in_mid_sweep(client, fake_dir, tmp_pa
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
 
 
-def test_lock_release_on_a_read_only_file_system_is_one_line(tmp_path, monkeypatch):
-    lk = glock.StoreLock(tmp_path / "s.zarr").acquire()
+def test_a_lock_that_cannot_be_removed_is_said_in_one_line(tmp_path, monkeypatch):
+    store = tmp_path / "s.zarr"
+    said = []
+    lk = glock.StoreLock(store).acquire()
     _fail_writes_after(monkeypatch, 0)
-    with pytest.raises(glock.LockReleaseError) as err:
-        lk.release()
-    assert str(err.value) == (f"could not remove the lock {lock_path(tmp_path / 's.zarr')} (Read-only file "
-                              "system); it is stale once this process has exited: the next sweep on this "
-                              "host takes it over")
+    gsweep._release_lock(lk, said.append, None)          # the sweep itself went well: a warning
+    assert said == [f"warning: could not remove the lock {lock_path(store)} (Read-only file system); it is "
+                    "stale once this process has exited: the next sweep on this host takes it over"]
+    lk = glock.StoreLock(tmp_path / "t.zarr")
     monkeypatch.undo()
-    lk.release()        # released once: nothing more to do
+    lk.acquire()
+    _fail_writes_after(monkeypatch, 0)
+    err = StoreWriteError(tmp_path / "t.zarr", OSError(errno.EROFS, "Read-only file system"))
+    gsweep._release_lock(lk, said.append, err)           # in the message of the failed write
+    assert len(said) == 1 and "\n" not in str(err)
+    assert str(err).endswith("; could not remove the lock " + str(lock_path(tmp_path / "t.zarr")) +
+                             " (Read-only file system); it is stale once this process has exited: the next "
+                             "sweep on this host takes it over")
 
 
 # --------------------------------------------------------------------------- an orphaned run process

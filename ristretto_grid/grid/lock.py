@@ -31,17 +31,6 @@ class StoreLocked(RuntimeError):
     """Another sweep holds the store."""
 
 
-class LockReleaseError(OSError):
-    """The lock file could not be removed; the message says what becomes of it."""
-
-    def __init__(self, path: Path, exc: OSError) -> None:
-        super().__init__(exc.errno, f"could not remove the lock {path} ({exc.strerror or exc}); it is stale once "
-                                    "this process has exited: the next sweep on this host takes it over")
-
-    def __str__(self) -> str:
-        return str(self.strerror)
-
-
 def _proc_start(pid: int) -> Optional[str]:
     try:
         with open(f"/proc/{pid}/stat", "rb") as f:
@@ -189,8 +178,6 @@ class StoreLock:
         raise StoreLocked(f"could not take the lock {self.path} (contended)")
 
     def release(self) -> None:
-        """Remove the lock; :class:`LockReleaseError` (one line) when it cannot be (a file
-        system gone read-only): the lock stays, stale once this process has exited."""
         if not self._held:
             return
         self._held = False
@@ -200,8 +187,6 @@ class StoreLock:
                 self.path.unlink()
             except FileNotFoundError:
                 pass
-            except OSError as exc:
-                raise LockReleaseError(self.path, exc) from exc
 
     def __enter__(self) -> "StoreLock":
         return self.acquire()

@@ -51,7 +51,7 @@ from .. import record as rrec
 from ..config import ConfigError, flatten, physics_dict
 from .executor import Executor, SigintDeferred, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
-from .lock import LockReleaseError, StoreLock, describe
+from .lock import StoreLock, describe
 from .paths import check_writable
 from .provenance import code_version, provenance, threadpools
 from .store import DONE_STATUSES, Store, load_config_yaml, note_attempt, stored_attempts
@@ -109,14 +109,16 @@ class StoreWriteError(RuntimeError):
 def _release_lock(lock: StoreLock, log: Callable[[str], None], pending: Optional[BaseException]) -> None:
     """Release the sweep's lock; one that cannot be removed (the file system went read-only)
     is said in one line: in the message of the StoreWriteError that stops the sweep, else in
-    the log."""
+    the log. It stays, and is stale once this process has exited."""
     try:
         lock.release()
-    except LockReleaseError as exc:
+    except OSError as exc:
+        note = (f"could not remove the lock {exc.filename or lock.path} ({exc.strerror or exc}); it is stale "
+                "once this process has exited: the next sweep on this host takes it over")
         if isinstance(pending, StoreWriteError):
-            pending.add_lock_note(str(exc))
+            pending.add_lock_note(note)
         else:
-            log(f"warning: {exc}")
+            log(f"warning: {note}")
 
 
 @dataclass
