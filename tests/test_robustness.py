@@ -125,6 +125,13 @@ def test_an_interpolation_that_does_not_resolve_is_one_line_exit_2(override, cap
         assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, (argv, err)
 
 
+def test_budget_says_an_interpolation_error_in_one_line(capsys, monkeypatch):
+    monkeypatch.setattr(gsweep.Sweep, "run", lambda *a, **k: pytest.fail("work started"))
+    for override in ("xao.name=${oc.env:HOME}", "xao.gain=${xao.gain}", "seed=${oc.env:NOPE}"):
+        rc, out, err = _run(["budget", override], capsys)
+        assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, (override, err)
+
+
 def test_the_run_ids_of_existing_configs_do_not_change():
     # pinned: the store and the nightly baseline are keyed by them
     assert run_id(compose([])) == "92fc2b03d70cd68f"
