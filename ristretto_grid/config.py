@@ -429,6 +429,18 @@ class ClusterConfig(_Schema):
     slurm: SlurmConfig = field(default_factory=SlurmConfig)
 
 
+def cluster_config(cluster: Union[ClusterConfig, Mapping[str, Any]]) -> ClusterConfig:
+    """The cluster block as a read-only :class:`ClusterConfig`: a mapping is merged over the
+    schema (its defaults filled, its types checked); a ClusterConfig is returned as it is."""
+    if isinstance(cluster, ClusterConfig):
+        return cluster
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(ClusterConfig), cluster)
+    except OmegaConfBaseException as exc:
+        raise ConfigError(f"bad configuration: cluster: {_short(exc)}") from exc
+    return freeze(OmegaConf.to_object(merged))
+
+
 @dataclass
 class RunConfig(_Schema):
     condition: ConditionConfig = field(default_factory=ConditionConfig)

@@ -33,9 +33,9 @@ import subprocess
 import threading
 import time
 from multiprocessing import resource_tracker
-from typing import Any, Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 
-from ..config import ConfigError
+from ..config import ClusterConfig, ConfigError, cluster_config
 from .isolation import parse_memory_limit, task_env
 
 log = logging.getLogger(__name__)
@@ -46,33 +46,37 @@ class ClusterStartError(RuntimeError):
     started within ``cluster.slurm.wait_s``, scheduler unreachable): the CLI exits 4."""
 
 
-def check_cluster(cluster: Mapping[str, Any]) -> None:
+#: a cluster block: the schema's ClusterConfig, or a mapping normalised by config.cluster_config
+ClusterLike = Union[ClusterConfig, Mapping[str, Any]]
+
+
+def check_cluster(cluster: ClusterLike) -> None:
     """ConfigError for a cluster configuration that cannot work (before anything starts)."""
-    kind = cluster.get("kind")
+    c = cluster_config(cluster)
+    kind = c.kind
     if kind not in ("local", "address", "slurm"):
         raise ConfigError(f"cluster.kind={kind!r}: one of local, address, slurm")
-    if kind == "address" and not cluster.get("address"):
+    if kind == "address" and not c.address:
         raise ConfigError("cluster=address needs cluster.address=tcp://HOST:PORT")
     if kind == "address":
-        _check_address_security(cluster)
-    if cluster.get("isolation") not in ("forkserver", "spawn", "none"):
-        raise ConfigError(f"cluster.isolation={cluster.get('isolation')!r}: one of forkserver, spawn, none")
-    if cluster.get("n_workers") is not None and int(cluster["n_workers"]) < 1:
+        _check_address_security(c)
+    if c.isolation not in ("forkserver", "spawn", "none"):
+        raise ConfigError(f"cluster.isolation={c.isolation!r}: one of forkserver, spawn, none")
+    if c.n_workers is not None and c.n_workers < 1:
         raise ConfigError("cluster.n_workers must be >= 1 (or null: one per core)")
-    if int(cluster.get("max_attempts", 1)) < 1:
+    if c.max_attempts < 1:
         raise ConfigError("cluster.max_attempts must be >= 1")
-    if cluster.get("run_timeout_s") is not None and float(cluster["run_timeout_s"]) <= 0:
+    if c.run_timeout_s is not None and c.run_timeout_s <= 0:
         raise ConfigError("cluster.run_timeout_s must be > 0 s (or null)")
-    wait_s = (cluster.get("slurm") or {}).get("wait_s")
-    if kind == "slurm" and wait_s is not None and float(wait_s) <= 0:
+    if kind == "slurm" and c.slurm.wait_s <= 0:
         raise ConfigError("cluster.slurm.wait_s must be > 0 s")
     try:
-        parse_memory_limit(cluster.get("memory_limit"))
+        parse_memory_limit(c.memory_limit)
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"cluster.memory_limit={cluster.get('memory_limit')!r}: a size (2GB, 512MiB), a "
+        raise ConfigError(f"cluster.memory_limit={c.memory_limit!r}: a size (2GB, 512MiB), a "
                           f"fraction of the host's memory (0.25), auto or none ({exc})") from None
-    if ":" not in str(cluster.get("runner", "")):
-        raise ConfigError(f"cluster.runner={cluster.get('runner')!r}: must look like 'package.module:function'")
+    if ":" not in c.runner:
+        raise ConfigError(f"cluster.runner={c.runner!r}: must look like 'package.module:function'")
 
 
 #: the TLS files of ``cluster=address`` (config key -> what it is)
@@ -80,22 +84,19 @@ TLS_KEYS = {"tls_ca_file": "the cluster's CA certificate", "tls_cert": "this cli
             "tls_key": "its private key"}
 
 
-def _check_address_security(cluster: Mapping[str, Any]) -> None:
+def _check_address_security(cluster: ClusterLike) -> None:
     """ConfigError for ``cluster=address`` TLS settings that cannot work."""
-    t = cluster.get("connect_timeout_s", 30.0)
-    try:
-        ok = t is not None and float(t) > 0
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ConfigError(f"cluster.connect_timeout_s={t!r}: must be > 0 s")
-    given = {k: cluster.get(k) for k in TLS_KEYS if cluster.get(k)}
+    c = cluster_config(cluster)
+    if not c.connect_timeout_s > 0:
+        raise ConfigError(f"cluster.connect_timeout_s={c.connect_timeout_s!r}: must be > 0 s")
+    given = {k: getattr(c, k) for k in TLS_KEYS if getattr(c, k)}
+    addr = c.address or ""
     if not given:
-        if str(cluster.get("address") or "").startswith("tls://"):
+        if addr.startswith("tls://"):
             from distributed.security import Security   # local: Dask stays out of the fork server
 
             if not Security().tls_ca_file:     # nor in Dask's configuration (distributed.comm.tls.*)
-                raise ConfigError(f"cluster.address={cluster.get('address')}: a tls:// scheduler needs "
+                raise ConfigError(f"cluster.address={addr}: a tls:// scheduler needs "
                                   "cluster.tls_ca_file, cluster.tls_cert and cluster.tls_key")
         return
     missing = [k for k in ("tls_ca_file", "tls_cert") if k not in given]
@@ -106,21 +107,20 @@ def _check_address_security(cluster: Mapping[str, Any]) -> None:
     for k, v in given.items():
         if not os.path.isfile(str(v)) or not os.access(str(v), os.R_OK):
             raise ConfigError(f"cluster.{k}={v}: {TLS_KEYS[k]} (PEM) is not a readable file")
-    addr = str(cluster.get("address") or "")
     if "://" in addr and not addr.startswith("tls://"):
         raise ConfigError(f"cluster.address={addr}: with cluster.tls_* the scheduler's address is "
                           f"tls://{addr.split('://', 1)[1]}")
 
 
-def address_security(cluster: Mapping[str, Any]):
+def address_security(cluster: ClusterLike):
     """The client's :class:`distributed.security.Security` for ``cluster=address``: from
     ``cluster.tls_*`` when set, else Dask's configuration (``distributed.comm.tls.*``)."""
     from distributed.security import Security   # local: Dask stays out of the fork server
 
-    if not cluster.get("tls_ca_file"):
+    c = cluster_config(cluster)
+    if not c.tls_ca_file:
         return Security()
-    return Security(tls_ca_file=str(cluster["tls_ca_file"]), tls_client_cert=str(cluster["tls_cert"]),
-                    tls_client_key=str(cluster["tls_key"]) if cluster.get("tls_key") else None,
+    return Security(tls_ca_file=c.tls_ca_file, tls_client_cert=c.tls_cert, tls_client_key=c.tls_key or None,
                     require_encryption=True)
 
 
@@ -223,15 +223,16 @@ def probe_scheduler(address: str, security: Any, timeout_s: float) -> None:
                                 "(`dask scheduler` prints it)")
 
 
-def connect_address(cluster: Mapping[str, Any]):
+def connect_address(cluster: ClusterLike):
     """A Client of the running scheduler of ``cluster.address`` (checked first by
     :func:`probe_scheduler`); ClusterStartError with one line otherwise."""
     from distributed import Client   # local: Dask stays out of the fork server
 
-    address = str(cluster["address"])
-    timeout_s = float(cluster.get("connect_timeout_s") or 30.0)
+    c = cluster_config(cluster)
+    address = str(c.address)
+    timeout_s = c.connect_timeout_s
     try:
-        security = address_security(cluster)
+        security = address_security(c)
     except (OSError, ssl.SSLError, ValueError) as exc:
         raise ClusterStartError(f"cluster=address: cannot load the TLS files ({type(exc).__name__}: {exc})") from None
     if security.require_encryption and not address.startswith("tls://"):
@@ -313,14 +314,15 @@ def local_dashboard_address(value: Optional[str]) -> str:
     return "127.0.0.1" + v if v.startswith(":") else v
 
 
-def local_cluster(cluster: Mapping[str, Any]):
+def local_cluster(cluster: ClusterLike):
     """The embedded LocalCluster: one single-threaded worker process per core (their Ctrl-C
     is held: see :class:`_SigintHeld`), TLS with its own temporary certificates and every
     listener (scheduler, workers, nannies, dashboard) on 127.0.0.1."""
     import dask   # local: Dask stays out of the fork server (module docstring)
     from distributed import LocalCluster   # local: Dask stays out of the fork server
 
-    n = int(cluster.get("n_workers") or os.cpu_count() or 1)
+    c = cluster_config(cluster)
+    n = c.n_workers or os.cpu_count() or 1     # n_workers null: one per core
     security = local_security()
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,   # the client retries
                           "distributed.worker.daemon": False}):
@@ -328,7 +330,7 @@ def local_cluster(cluster: Mapping[str, Any]):
             lc = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                               memory_limit="auto",   # the worker's own; cluster.memory_limit bounds each run
                               host="127.0.0.1", protocol="tls://", security=security,
-                              dashboard_address=local_dashboard_address(cluster.get("dashboard_address")),
+                              dashboard_address=local_dashboard_address(c.dashboard_address),
                               silence_logs=logging.ERROR)
     if held.interrupted:
         lc.close(timeout=20)
@@ -352,7 +354,7 @@ def dashboard_line(client: Any) -> str:
     return "Dask dashboard: off on this cluster"
 
 
-def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] = None):
+def slurm_cluster(cluster: ClusterLike, env: Optional[Mapping[str, str]] = None):
     """A dask-jobqueue SLURMCluster from ``cluster.slurm``: one worker per job (with
     ``cluster.slurm.cores`` threads; the sweep still gives each worker one run at a time).
 
@@ -360,20 +362,20 @@ def slurm_cluster(cluster: Mapping[str, Any], env: Optional[Mapping[str, str]] =
     """
     from dask_jobqueue import SLURMCluster   # local: Dask stays out of the fork server
 
-    s = dict(cluster.get("slurm") or {})
-    prologue = list(s.get("job_script_prologue") or [])
+    s = cluster_config(cluster).slurm
+    prologue = list(s.job_script_prologue)
     for k, v in sorted((env or {}).items()):
         prologue.append(f"export {k}={_shell_quote(v)}")
     kwargs: Dict[str, Any] = dict(
-        cores=int(s.get("cores") or 1), processes=1, memory=s.get("memory") or "8GB",
-        walltime=s.get("walltime"), queue=s.get("queue"), account=s.get("account"),
-        job_extra_directives=list(s.get("job_extra_directives") or []),
+        cores=s.cores, processes=1, memory=s.memory,
+        walltime=s.walltime, queue=s.queue, account=s.account,
+        job_extra_directives=list(s.job_extra_directives),
         job_script_prologue=prologue,
-        local_directory=s.get("local_directory"), log_directory=s.get("log_directory"),
-        interface=s.get("interface"),
+        local_directory=s.local_directory, log_directory=s.log_directory,
+        interface=s.interface,
     )
-    if s.get("python"):
-        kwargs["python"] = s["python"]
+    if s.python:
+        kwargs["python"] = s.python
     kwargs = {k: v for k, v in kwargs.items() if v is not None}
     return SLURMCluster(**kwargs)
 
@@ -435,7 +437,7 @@ def _squeue_states(job_ids: List[str]) -> str:
         return f"squeue failed: {exc}"
 
 
-def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
+def start_slurm(cfg: ClusterLike, log: Callable[[str], None]):
     """Submit ``cluster.n_workers`` SLURM jobs and wait until one worker has joined.
 
     ClusterStartError, with one message, when ``sbatch`` is missing or refuses the jobs, or
@@ -443,8 +445,8 @@ def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
     Returns ``(cluster, client, catcher)``."""
     from distributed import Client   # local: Dask stays out of the fork server
 
-    s = dict(cfg.get("slurm") or {})
-    wait_s = float(s.get("wait_s") or 900)
+    cfg = cluster_config(cfg)
+    wait_s = cfg.slurm.wait_s
     if shutil.which("sbatch") is None:
         raise ClusterStartError("cluster=slurm: `sbatch` is not on PATH: no SLURM here (run the sweep on "
                                 "a login node of the cluster, or use cluster=local or cluster=address)")
@@ -452,7 +454,7 @@ def start_slurm(cfg: Mapping[str, Any], log: Callable[[str], None]):
     cluster = client = None
     try:
         cluster = slurm_cluster(cfg, task_env(cfg))
-        n = int(cfg.get("n_workers") or 1)
+        n = cfg.n_workers or 1     # n_workers null: one job
         cluster.scale(jobs=n)
         client = Client(cluster)
         t0 = time.monotonic()

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Optional
 
-from .cluster import (ClusterStartError, SigintDeferred, _SubmitErrors, check_cluster, connect_address,
+from ..config import cluster_config
+from .cluster import (ClusterLike, ClusterStartError, SigintDeferred, _SubmitErrors, check_cluster, connect_address,
                       dashboard_line, local_cluster, slurm_cluster, start_slurm)
 from .isolation import (OUTCOMES, RUN_PROCESS_UNSET_ENV, ServerStartError, Task, TaskResult, execute,
                         function_exists, load_function, parse_memory_limit, task_env)
@@ -32,13 +33,14 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-def resolve_prepare(cluster: Mapping[str, Any]) -> Optional[str]:
+def resolve_prepare(cluster: ClusterLike) -> Optional[str]:
     """Dotted path of the calibration pre-warm function, or None."""
-    prep = cluster.get("prepare") or "none"
-    if prep == "none":
+    c = cluster_config(cluster)
+    prep = c.prepare
+    if prep in ("", "none"):
         return None
     if prep == "auto":
-        cand = cluster["runner"].split(":", 1)[0] + ":prepare_instrument"
+        cand = c.runner.split(":", 1)[0] + ":prepare_instrument"
         return cand if function_exists(cand) else None
     return prep
 
@@ -46,9 +48,9 @@ def resolve_prepare(cluster: Mapping[str, Any]) -> Optional[str]:
 class Executor:
     """A Dask client for a sweep (context manager): starts/joins the cluster, submits tasks."""
 
-    def __init__(self, cluster: Mapping[str, Any], client: Any = None,
+    def __init__(self, cluster: ClusterLike, client: Any = None,
                  log: Optional[Callable[[str], None]] = None) -> None:
-        self.cfg = dict(cluster)
+        self.cfg = cluster_config(cluster)
         self.client = client
         self.cluster = None
         self._own_client = client is None
@@ -61,7 +63,7 @@ class Executor:
         from distributed import Client   # local: Dask stays out of the fork server
 
         if self.client is None:
-            kind = self.cfg["kind"]
+            kind = self.cfg.kind
             if kind == "local":
                 self.cluster = local_cluster(self.cfg)
                 self.client = Client(self.cluster)

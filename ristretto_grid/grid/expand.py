@@ -104,14 +104,16 @@ class Plan:
     base: Dict[str, Any]            # plain config of the execution settings (grid, cluster, store)
     coord_names: Dict[str, str]     # coordinate name -> dotted config path
     cube_dims: List[str]
+    cluster_config: rconfig.ClusterConfig   # base["cluster"] normalised once: what the sweep reads
 
     @property
     def cluster(self) -> Dict[str, Any]:
+        """The plain cluster block (as composed; the sweep reads :attr:`cluster_config`)."""
         return self.base["cluster"]
 
     @property
     def store(self) -> Optional[str]:
-        return self.base.get("store")
+        return self.base["store"]
 
     def definition(self) -> Dict[str, Any]:
         """What the store records as the grid (and compares on resume)."""
@@ -321,20 +323,21 @@ def _copy_plain(obj: Any) -> Any:
 
 # --------------------------------------------------------------------------- axes
 def _grid_axes(grid: Dict[str, Any]) -> List[Axis]:
+    """The axes of a composed ``grid`` block (every key present: config.GridConfig)."""
     axes = []
-    for i, entry in enumerate(grid.get("axes") or []):
+    for i, entry in enumerate(grid["axes"]):
         if not isinstance(entry, dict) or not entry:
-            raise ConfigError(f"grid {grid.get('name')!r}: axes[{i}] must map keys to lists of values")
+            raise ConfigError(f"grid {grid['name']!r}: axes[{i}] must map keys to lists of values")
         keys = tuple(entry)
         lists = []
         for k in keys:
             vals = entry[k]
             if not isinstance(vals, (list, tuple)) or len(vals) == 0:
-                raise ConfigError(f"grid {grid.get('name')!r}: axis {k} needs a non-empty list of values")
+                raise ConfigError(f"grid {grid['name']!r}: axis {k} needs a non-empty list of values")
             lists.append([_value_str(v) for v in vals])
         n = {len(v) for v in lists}
         if len(n) != 1:
-            raise ConfigError(f"grid {grid.get('name')!r}: zipped keys {', '.join(keys)} need "
+            raise ConfigError(f"grid {grid['name']!r}: zipped keys {', '.join(keys)} need "
                               f"equally long value lists (got {[len(v) for v in lists]})")
         axes.append(Axis(keys, tuple(zip(*lists)), "grid"))
     return axes
@@ -448,7 +451,7 @@ def expand(overrides: Sequence[str] = ()) -> Plan:
     base = rconfig.to_plain(rconfig.compose(execution))
     grid = base["grid"]
     axes = _grid_axes(grid)
-    fixed = list(grid.get("overrides") or [])
+    fixed = list(grid["overrides"])
     user_keys = {k.lstrip("+~") for k, _ in fixed_user} | {k.lstrip("+~") for k, _ in sweeps}
     fixed = [o for o in fixed if _key(o) not in user_keys]
     for key, s in fixed_user:
@@ -517,7 +520,7 @@ def expand(overrides: Sequence[str] = ()) -> Plan:
         coord_names.setdefault(coord_name(path), path)
     for p in points:
         p.coords = point_coords(p.config, coord_names)
-    return Plan(grid_name=str(grid.get("name") or "custom"), axes=axes, fixed=fixed,
+    return Plan(grid_name=str(grid["name"]), axes=axes, fixed=fixed,
                 execution=execution, points=points, duplicates=n_total - len(points),
                 base={k: base[k] for k in rconfig.EXECUTION_KEYS}, coord_names=coord_names,
-                cube_dims=cube_dims)
+                cube_dims=cube_dims, cluster_config=rconfig.cluster_config(base["cluster"]))

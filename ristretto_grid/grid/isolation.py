@@ -68,8 +68,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from multiprocessing import forkserver, util
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 
+from ..config import ClusterConfig, cluster_config
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
@@ -139,13 +140,14 @@ def function_exists(path: str) -> bool:
         return False
 
 
-def task_env(cluster: Mapping[str, Any]) -> Dict[str, str]:
+def task_env(cluster: Union[ClusterConfig, Mapping[str, Any]]) -> Dict[str, str]:
     """Environment a run needs on the worker: every RISTRETTO_* variable of the client,
     with RISTRETTO_CACHE set so that all workers share one calibration cache."""
+    c = cluster_config(cluster)
     env = {k: v for k, v in os.environ.items() if k.startswith(ENV_PREFIX)}
-    if cluster.get("cache_dir"):
-        env["RISTRETTO_CACHE"] = str(Path(cluster["cache_dir"]).expanduser().resolve())
-    elif "RISTRETTO_CACHE" not in env and cluster.get("kind", "local") == "local":
+    if c.cache_dir:
+        env["RISTRETTO_CACHE"] = str(Path(c.cache_dir).expanduser().resolve())
+    elif "RISTRETTO_CACHE" not in env and c.kind == "local":
         env["RISTRETTO_CACHE"] = str(Path.home() / ".cache" / "ristretto_grid")
     return env
 

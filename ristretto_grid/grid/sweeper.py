@@ -48,7 +48,7 @@ from distributed import KilledWorker, wait
 from tqdm import tqdm
 
 from .. import record as rrec
-from ..config import ConfigError, flatten, physics_dict
+from ..config import ConfigError, duration_s, flatten, physics_dict
 from .executor import Executor, SigintDeferred, Task, TaskResult, check_cluster, function_exists, resolve_prepare, task_env
 from .expand import Plan, Point, expand
 from .lock import StoreLock, describe
@@ -223,8 +223,8 @@ class Sweep:
         self.retry_failed = retry_failed
         self.heartbeat_s = heartbeat_s
         self.plan = plan if plan is not None else expand(self.overrides)
-        check_cluster(self.plan.cluster)
-        runner = self.plan.cluster["runner"]
+        check_cluster(self.plan.cluster_config)
+        runner = self.plan.cluster_config.runner
         if not function_exists(runner):
             raise ConfigError(f"cluster.runner={runner!r} cannot be imported here "
                               "(is the simulator installed?)")
@@ -232,12 +232,12 @@ class Sweep:
 
     # -- tasks
     def _task(self, kind: str, function: str, point: Point, attempt: int, env: Mapping[str, str]) -> Task:
-        c = self.plan.cluster
-        runner_module = c["runner"].split(":", 1)[0]
+        c = self.plan.cluster_config
+        runner_module = c.runner.split(":", 1)[0]
         return Task(kind=kind, function=function, config=point.config, run_id=point.run_id,
-                    attempt=attempt, env=dict(env), isolation=c["isolation"],
-                    timeout_s=c.get("run_timeout_s") if kind == "run" else None,
-                    memory_limit=c.get("memory_limit") if kind == "run" else None,
+                    attempt=attempt, env=dict(env), isolation=c.isolation,
+                    timeout_s=c.run_timeout_s if kind == "run" else None,
+                    memory_limit=c.memory_limit if kind == "run" else None,
                     preload=["ristretto_grid.grid.executor", runner_module])
 
     def _record_of(self, store: Store, point: Point, res: TaskResult, attempt: int):
@@ -252,7 +252,7 @@ class Sweep:
         if res.outcome == "timeout":   # not retried: the same run would time out again
             return _failed_record(rrec.STATUS_FAILED, res.error + "; not retried (sweep --retry-failed "
                                   "recomputes it, e.g. with a longer cluster.run_timeout_s)", wl)
-        extra = f" (attempt {attempt} of {self.plan.cluster['max_attempts']}; sweep --retry-failed recomputes it)"
+        extra = f" (attempt {attempt} of {self.plan.cluster_config.max_attempts}; sweep --retry-failed recomputes it)"
         return _failed_record(rrec.STATUS_FAILED, res.error + extra, wl)
 
     def run(self, *, client: Any = None, progress: bool = False, progress_lines: bool = False,
@@ -358,12 +358,12 @@ class _Scheduler:
 
     def __init__(self, sweep: "Sweep", store: Store, index: Dict[str, int], todo: List[Point],
                  res: SweepResult, progress: bool, progress_lines: bool, log: Callable[[str], None]) -> None:
-        c = sweep.plan.cluster
+        c = sweep.plan.cluster_config
         self.sweep, self.cluster, self.store, self.index, self.todo = sweep, c, store, index, todo
         self.res, self.log = res, log
         self.env = task_env(c)
         self.version = code_version()[0]
-        self.max_attempts = int(c["max_attempts"])
+        self.max_attempts = c.max_attempts
         self.prepare = resolve_prepare(c)
         self.pending = collections.deque(longest_first(todo))
         self.attempts: Dict[str, int] = collections.Counter()
@@ -463,7 +463,7 @@ class _Scheduler:
             n_lost = len(self.batch)
             self.batch.clear()
             raise StoreWriteError(self.store.path, exc, n_lost) from exc
-        f = self.ex.submit(self.sweep._task("run", self.cluster["runner"], p, a, self.run_env),
+        f = self.ex.submit(self.sweep._task("run", self.cluster.runner, p, a, self.run_env),
                            key=_key("run", p.run_id, a))
         self.inflight[f] = (p, a)
 
@@ -593,12 +593,11 @@ def expected_cost(p: Point) -> float:
     Missing keys count 1."""
     c = p.config
     try:
-        dur = c.get("duration_s") or c["fidelity"]["duration_s"]
-        frames = float(dur) * float(c["xao"]["rate_hz"])
+        frames = duration_s(c) * float(c["xao"]["rate_hz"])
     except (KeyError, TypeError, ValueError):
         frames = 1.0
     try:
-        turb = float(c["condition"]["seeing_arcsec"]) * float(c.get("airmass", 1.0)) ** 0.6
+        turb = float(c["condition"]["seeing_arcsec"]) * float(c["airmass"]) ** 0.6
     except (KeyError, TypeError, ValueError):
         turb = 1.0
     return frames * turb
