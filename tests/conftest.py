@@ -4,9 +4,12 @@
 * ``smoke_plan``: the smoke grid expanded once per session (Hydra composition is slow);
 * ``smoke_store``: a complete smoke store of the fake runner (all ok), written once per session;
 * ``fake_dir``: the marker folder of the fake runners (``RISTRETTO_FAKE_DIR``);
-* ``client``: a 2-worker Dask LocalCluster with a short worker TTL, one per test module.
+* ``client``: a 2-worker Dask LocalCluster with a short worker TTL, one per test module;
+* ``join_client``: the ``cluster=address`` overrides that join ``client`` (it speaks TLS).
 """
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 
@@ -56,3 +59,21 @@ def client():
     yield c
     c.close()
     cluster.close()
+
+
+@pytest.fixture
+def join_client(client, tmp_path):
+    """``cluster=address`` overrides that join the test cluster: its scheduler's address and,
+    as it speaks TLS, its certificates written to files (readable by the owner only)."""
+    def overrides(folder: Path = tmp_path / "tls") -> list:
+        folder.mkdir(parents=True, exist_ok=True)
+        sec = client.security
+        ov = ["cluster=address", f"cluster.address={client.scheduler.address}"]
+        for key, pem in (("tls_ca_file", sec.tls_ca_file), ("tls_cert", sec.tls_client_cert),
+                         ("tls_key", sec.tls_client_key)):
+            f = folder / f"{key}.pem"
+            f.write_text(pem)
+            f.chmod(0o600)
+            ov.append(f"cluster.{key}={f}")
+        return ov
+    return overrides

@@ -4,7 +4,6 @@ and workers, a GIL-holding run beyond the heartbeat limit, the real simulator (w
 from __future__ import annotations
 
 import importlib.util
-import logging
 import os
 import signal
 import subprocess
@@ -197,21 +196,6 @@ def test_control_the_same_run_in_the_worker_gets_it_killed(client, fake_dir, tmp
     client.wait_for_workers(2, timeout=60)
 
 
-def _join(client, folder: Path) -> list:
-    """``cluster=address`` overrides that join the test cluster: its scheduler's address and,
-    as it speaks TLS, its certificates written to files (readable by the owner only)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    sec = client.security
-    ov = ["cluster=address", f"cluster.address={client.scheduler.address}"]
-    for key, pem in (("tls_ca_file", sec.tls_ca_file), ("tls_cert", sec.tls_client_cert),
-                     ("tls_key", sec.tls_client_key)):
-        f = folder / f"{key}.pem"
-        f.write_text(pem)
-        f.chmod(0o600)
-        ov.append(f"cluster.{key}={f}")
-    return ov
-
-
 def _wait_for(cond, timeout=90.0):
     t0 = time.time()
     while not cond():
@@ -220,10 +204,10 @@ def _wait_for(cond, timeout=90.0):
         time.sleep(0.1)
 
 
-def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(client, tmp_path, monkeypatch):
+def test_interrupt_and_sigkill_of_the_client_lose_nothing_and_resume_exactly(client, join_client, tmp_path, monkeypatch):
     store = tmp_path / "k.zarr"
     ov = ["grid=smoke", "seed=1,2,3", RUNNER + "fake_simulate", f"store={store}"]
-    cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov, *_join(client, tmp_path / "tls"), "--no-progress"]
+    cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov, *join_client(), "--no-progress"]
     env = dict(os.environ, RISTRETTO_FAKE_DIR=str(tmp_path / "fake1"), RISTRETTO_FAKE_SLEEP_S="1.5")
     # 1. Ctrl-C: exits 130, releases its lock, keeps what it stored
     proc = subprocess.Popen(cli, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -524,7 +508,7 @@ def _tmpfs(path, size):
         pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
 
 
-def test_a_full_file_system_stops_the_sweep_with_one_message_and_resumes(client, fake_dir, tmp_path):
+def test_a_full_file_system_stops_the_sweep_with_one_message_and_resumes(client, join_client, fake_dir, tmp_path):
     # the same on a real 2 MiB tmpfs that fills up
     mnt = tmp_path / "mnt"
     _tmpfs(mnt, "2m")
@@ -533,7 +517,7 @@ def test_a_full_file_system_stops_the_sweep_with_one_message_and_resumes(client,
         ov = ["grid=smoke", "seed=1,2,3", RUNNER + "fake_simulate", f"store={store}", "cluster=address",
               f"cluster.address={client.scheduler.address}", "--no-progress"]
         filler = mnt / "filler"
-        cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov[:-1], *_join(client, tmp_path / "tls")[2:],
+        cli = [sys.executable, "-m", "ristretto_grid.cli", "sweep", *ov[:-1], *join_client()[2:],
                "--no-progress"]
         env = dict(os.environ, PYTHONPATH=str(Path(__file__).parents[1]))
         # the store is created, then the disk is full before the first batch is written

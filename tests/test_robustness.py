@@ -291,12 +291,13 @@ def test_a_failed_attempt_count_stops_the_sweep_as_a_failed_write(client, fake_d
     assert "failed" not in Store.open(store, mode="r").statuses()
 
 
-def test_the_cli_says_a_store_gone_read_only_in_one_line_exit_4(client, fake_dir, tmp_path, monkeypatch, capsys):
+def test_the_cli_says_a_store_gone_read_only_in_one_line_exit_4(join_client, fake_dir, tmp_path, monkeypatch,
+                                                                 capsys):
     store = tmp_path / "c.zarr"
     monkeypatch.setattr(gsweep, "BATCH_RUNS", 2)
     _fail_writes_after(monkeypatch, 1)
     rc, out, err = _run(["sweep", "grid=smoke", "seed=1,2", RUNNER + "fake_simulate", f"store={store}",
-                         "cluster=address", f"cluster.address={client.scheduler.address}", "--no-progress"],
+                         *join_client(), "--no-progress"],
                         capsys)
     msg = [ln for ln in err.splitlines() if ln.startswith("ristretto-grid:")]
     assert rc == 4 and len(msg) == 1 and "Read-only file system (EROFS)" in msg[0], err

@@ -301,9 +301,9 @@ def plan_text(sw: Any) -> str:
         lines.append(f"axis     {', '.join(ax.keys)}: {', '.join('/'.join(st) for st in ax.steps)} ({ax.source})")
     if plan.fixed:
         lines.append(f"fixed    {' '.join(plan.fixed)}")
-    c = plan.cluster
-    lines.append(f"cluster  {c['kind']} (n_workers {c.get('n_workers') or 'one per core'}, isolation {c['isolation']}, "
-                 f"max_attempts {c['max_attempts']}, run_timeout_s {c.get('run_timeout_s')})")
+    c = plan.cluster_config
+    lines.append(f"cluster  {c.kind} (n_workers {c.n_workers or 'one per core'}, isolation {c.isolation}, "
+                 f"max_attempts {c.max_attempts}, run_timeout_s {c.run_timeout_s})")
     lines.append("points   run_id            instrument_id     label")
     lines += [f"         {p.run_id}  {p.instrument_id}  {p.label}" for p in plan.points]
     return "\n".join(lines)
