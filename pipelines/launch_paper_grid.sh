@@ -4,7 +4,8 @@
 #
 #   pipelines/launch_paper_grid.sh                      # embedded LocalCluster (one worker per core)
 #   CLUSTER=slurm QUEUE=normal ACCOUNT=myproj JOBS=30 pipelines/launch_paper_grid.sh
-#   CLUSTER=address ADDRESS=tcp://head:8786 pipelines/launch_paper_grid.sh
+#   CLUSTER=address ADDRESS=tls://head:8786 TLS_DIR=certs pipelines/launch_paper_grid.sh
+#                       # a TLS scheduler (pipelines/tls_certs makes TLS_DIR; README "Scale-out")
 #   SEEDS=1,2,3 pipelines/launch_paper_grid.sh          # an ensemble of phase-screen seeds
 #
 # Rerunning the same command resumes: only runs that are not in the store are computed.
@@ -27,7 +28,11 @@ case "$CLUSTER" in
     [[ -n "${ACCOUNT:-}" ]] && args+=("cluster.slurm.account=$ACCOUNT")
     ;;
   address)
-    args+=("cluster.address=${ADDRESS:?set ADDRESS=tcp://HOST:PORT of a running dask scheduler}")
+    args+=("cluster.address=${ADDRESS:?set ADDRESS=tls://HOST:PORT of a running dask scheduler}")
+    if [[ -n "${TLS_DIR:-}" ]]; then
+      args+=("cluster.tls_ca_file=$TLS_DIR/ca.pem" "cluster.tls_cert=$TLS_DIR/client.pem"
+             "cluster.tls_key=$TLS_DIR/client.key")
+    fi
     ;;
   local)
     [[ -n "${WORKERS:-}" ]] && args+=("cluster.n_workers=$WORKERS")
