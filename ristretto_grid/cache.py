@@ -34,7 +34,7 @@ import numpy as np
 
 from .threads import one_blas_thread
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2   # 2: entries carry a content digest (older checkouts keep their own keys)
 
 #: prefix of the digest in an entry's zip comment
 _DIGEST_TAG = b"ristretto-sha256:"

@@ -1239,7 +1239,13 @@ def _check_memory(c: dict) -> None:
     need = sum(terms.values())
     total = machine_memory_bytes()
     limit = _memory_limit_bytes(c["cluster"]["memory_limit"], total)
-    avail, what = (limit, f"cluster.memory_limit={c['cluster']['memory_limit']}") if limit else (total, "this machine")
+    if limit:
+        avail, what = limit, f"cluster.memory_limit={c['cluster']['memory_limit']}"
+    elif c["cluster"]["kind"] == "slurm":      # the runs execute in the jobs, not on this host
+        job = c["cluster"]["slurm"]["memory"]
+        avail, what = _memory_limit_bytes(job, total), f"a SLURM job (cluster.slurm.memory={job})"
+    else:
+        avail, what = total, "this machine"
     if not avail or need <= avail:
         return
     top = max((t for t in terms if t != "base"), key=terms.get)

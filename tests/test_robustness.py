@@ -175,6 +175,17 @@ def test_quick_and_paper_fit_on_a_24_GB_machine(monkeypatch):
         compose(["fidelity.pupil_px=960"])
 
 
+def test_on_slurm_the_memory_check_reads_the_jobs_memory_not_this_hosts(monkeypatch):
+    """The runs of cluster=slurm execute in jobs of cluster.slurm.memory: that is what a run
+    must fit in, whatever the submitting host has."""
+    monkeypatch.setattr(rconfig, "machine_memory_bytes", lambda: 4e12)
+    with pytest.raises(ConfigError, match=r"a SLURM job \(cluster\.slurm\.memory=1GB\)"):
+        compose(["fidelity=paper", "cluster=slurm", "cluster.slurm.memory=1GB"])
+    compose(["fidelity=paper", "cluster=slurm", "cluster.slurm.memory=16GB"])
+    monkeypatch.setattr(rconfig, "machine_memory_bytes", lambda: 1e9)   # a small login node
+    compose(["fidelity=paper", "cluster=slurm", "cluster.slurm.memory=16GB"])
+
+
 def test_the_memory_estimate_matches_the_measured_peaks():
     # peak RSS of `simulate` measured with /usr/bin/time -v, calibration from an empty cache
     measured = {("duration_s=0.05",): 762e6, ("fidelity=paper", "duration_s=0.05"): 1051e6,
