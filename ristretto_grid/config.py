@@ -1064,7 +1064,7 @@ def _check_ablation(ab: dict, check: Check) -> None:
 #: The runner whose arrays :func:`memory_estimate` counts (another runner is not checked).
 SIMULATE_RUNNER = "ristretto_grid.simulate:simulate"
 #: Resident memory of a run process before its arrays: Python, numpy, scipy, numba (and its
-#: compiled loop kernels), xarray, Hydra (285 MB measured after the imports and a compose).
+#: compiled loop kernels), xarray, Hydra, after the imports and a compose.
 MEMORY_BASE_BYTES = 300e6
 #: Fraction of a (VLT, centrally obstructed) pupil's subapertures that are valid.
 VALID_SUBAPERTURE_FRACTION = 0.75
@@ -1091,8 +1091,7 @@ def memory_estimate(cfg: ConfigLike, model: Optional[str] = None) -> Dict[str, f
     dominant arrays, each times the copies that coexist at its peak.
 
     The Fourier model: ``base`` plus ``fourier grid``, ``960 x 4N`` (about 120 float64 arrays
-    over its ``(2 n)^2`` frequency grid: the PSD terms per wavelength and their temporaries;
-    measured 319 MB at quick, estimate 335 MB; 823 MB at ``pupil_px=384``, estimate 866 MB).
+    over its ``(2 n)^2`` frequency grid: the PSD terms per wavelength and their temporaries).
 
     An end-to-end run (:func:`ristretto_grid.simulate.simulate`, calibration included, from an
     empty cache). ``n = pupil_px``, ``N = n^2``, ``M = n_modes + 3`` (petal modes),
@@ -1115,11 +1114,8 @@ def memory_estimate(cfg: ConfigLike, model: Optional[str] = None) -> Dict[str, f
       run) plus ``16 b`` for the FFT box of one, ``b = (k n (1 + 2 v T / D) + g)(k n + g)``,
       ``g = k n L0 / D`` (its outer-scale guard).
 
-    Measured peak RSS (``/usr/bin/time -v python3 -m ristretto_grid.cli simulate``): 762 MB
-    at quick, ``duration_s=0.05`` (estimate 760 MB; 739 MB with the calibration cached);
-    1051 MB at ``fidelity=paper duration_s=0.05`` (estimate 1.09 GB); 1485 MB at
-    ``fidelity.pupil_px=192 duration_s=0.02`` (estimate 1.55 GB). A default paper run (5 s):
-    1.35 GB, of which 317 MB of phase screens."""
+    Its calibration against measured peak RSS is in ``docs/findings/loop-config.md``;
+    ``tests/test_robustness.py`` keeps it within a factor 2."""
     return _memory_terms(_completed(to_plain(cfg)), model)
 
 
@@ -1190,28 +1186,48 @@ def machine_memory_bytes() -> Optional[int]:
     return total
 
 
-def _memory_limit_bytes(value: Any, total: Optional[int]) -> Optional[int]:
-    """An explicit ``cluster.memory_limit`` in bytes (a size or a fraction of ``total``), None
-    for auto / none or a value that does not parse (the cluster checks report those)."""
-    if value is None or isinstance(value, bool):
-        return None
-    v = str(value).strip().lower()
-    if v in ("", "auto", "none", "null", "0"):
-        return None
-    try:
-        x = float(v)
-    except ValueError:
-        try:
-            from dask.utils import parse_bytes   # local: only for a size with a unit
+def parse_memory_limit(value: Any, total: Callable[[], Optional[int]],
+                       worker_limit: Optional[int] = None) -> Optional[int]:
+    """``cluster.memory_limit`` -> bytes, or None for no limit (ValueError if it does not parse).
 
-            return int(parse_bytes(str(value)))
-        except (ImportError, ValueError, TypeError):
-            return None
-    if x <= 0:
+    ``auto``: ``worker_limit`` (the Dask worker's memory limit) when known, else none;
+    ``none``/``null``/0: none; a float in (0, 1]: that fraction of ``total()`` (the host's
+    memory); an integer: bytes; a string with a unit: ``dask.utils.parse_bytes`` (``2GB``)."""
+    if value is None or value is False:
         return None
-    if x <= 1:
-        return int(x * total) if total else None
-    return int(x)
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("", "none", "null", "0"):
+            return None
+        if v == "auto":
+            return int(worker_limit) if worker_limit else None
+        try:
+            value = float(v)
+        except ValueError:
+            from dask.utils import parse_bytes   # local: Dask stays out of the fork server
+
+            n = int(parse_bytes(value))
+            if n <= 0:
+                raise ValueError(f"memory limit {value!r} must be > 0")
+            return n
+    f = float(value)
+    if f < 0:
+        raise ValueError(f"memory limit {value!r} must be >= 0")
+    if f == 0:
+        return None
+    if f <= 1:
+        t = total()
+        return int(f * t) if t else None
+    return int(f)
+
+
+def _memory_limit_bytes(value: Any, total: Optional[int]) -> Optional[int]:
+    """An explicit memory limit in bytes (:func:`parse_memory_limit`), None for auto / none or
+    a value that does not parse (the cluster checks report those)."""
+    try:
+        return parse_memory_limit(value, lambda: total)
+    except (ValueError, TypeError):
+        return None
 
 
 def _fmt_bytes(n: float) -> str:

@@ -11,6 +11,7 @@ from ristretto_grid import record as rrec
 from ristretto_grid.grid.expand import expand
 from ristretto_grid.grid.provenance import provenance
 from ristretto_grid.grid.store import Store, cube, open_store
+from ristretto_grid.grid.testing import fake_meta as _meta
 from ristretto_grid.grid.testing import fake_record
 
 
@@ -19,10 +20,6 @@ def plan():
     # 2 conditions x 2 (delay, gain) x 2 rates: the fake record's time axis depends on the rate
     return expand(["grid=smoke", "xao.rate_hz=2000.0,4000.0"])
 
-
-def _meta(i):
-    return {"host": "h", "worker": "w", "start_time": "2026-01-01T00:00:00", "end_time": "2026-01-01T00:00:01",
-            "run_wall_s": 1.5 + i, "attempts": 1, "code_version": "v1"}
 
 
 def test_store_roundtrip_dims_coords_values_and_strings(plan, tmp_path):

@@ -17,6 +17,7 @@ from ristretto_grid.grid.expand import expand
 from ristretto_grid.grid.provenance import provenance
 from ristretto_grid.grid.store import RUN, RUN_CHUNK, Store, open_store
 from ristretto_grid.grid.sweeper import Sweep
+from ristretto_grid.grid.testing import fake_meta as _meta
 from ristretto_grid.grid.testing import fake_record
 
 RUNNER = "cluster.runner=ristretto_grid.grid.testing:fake_simulate"
@@ -26,10 +27,6 @@ RUNNER = "cluster.runner=ristretto_grid.grid.testing:fake_simulate"
 def plan():
     return expand(["grid=smoke", "seed=1,2"])
 
-
-def _meta(i):
-    return {"host": "h", "worker": "w", "start_time": "2026-01-01T00:00:00", "end_time": "2026-01-01T00:00:01",
-            "run_wall_s": 1.5 + i, "attempts": 1, "code_version": "v1"}
 
 
 def _failed(plan):

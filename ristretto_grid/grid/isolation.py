@@ -71,6 +71,7 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Union
 
 from ..config import ClusterConfig, cluster_config
+from ..config import parse_memory_limit as config_parse_memory_limit
 from .provenance import now_iso
 
 ENV_PREFIX = "RISTRETTO_"
@@ -159,36 +160,8 @@ def _total_memory() -> int:
 
 
 def parse_memory_limit(value: Any, worker_limit: Optional[int] = None) -> Optional[int]:
-    """``cluster.memory_limit`` -> bytes, or None for no limit (ValueError if it does not parse).
-
-    ``auto``: ``worker_limit`` (the Dask worker's memory limit) when known, else none;
-    ``none``/``null``/0: none; a float in (0, 1]: that fraction of this host's memory;
-    an integer: bytes; a string with a unit: ``dask.utils.parse_bytes`` (``2GB``, ``512MiB``)."""
-    if value is None or value is False:
-        return None
-    if isinstance(value, str):
-        v = value.strip().lower()
-        if v in ("", "none", "null", "0"):
-            return None
-        if v == "auto":
-            return int(worker_limit) if worker_limit else None
-        try:
-            value = float(v)
-        except ValueError:
-            from dask.utils import parse_bytes   # local: Dask stays out of the fork server
-
-            n = int(parse_bytes(value))
-            if n <= 0:
-                raise ValueError(f"memory limit {value!r} must be > 0")
-            return n
-    f = float(value)
-    if f < 0:
-        raise ValueError(f"memory limit {value!r} must be >= 0")
-    if f == 0:
-        return None
-    if f <= 1:
-        return int(f * _total_memory())
-    return int(f)
+    """``cluster.memory_limit`` -> bytes on this host (:func:`ristretto_grid.config.parse_memory_limit`)."""
+    return config_parse_memory_limit(value, _total_memory, worker_limit)
 
 
 def _worker_memory_limit() -> Optional[int]:

@@ -91,6 +91,12 @@ def fake_record(config: Dict[str, Any]) -> xr.Dataset:
     return rrec.make_record(values, wl, coords=coords, attrs={"runner": "ristretto_grid.grid.testing"})
 
 
+def fake_meta(i: int) -> Dict[str, Any]:
+    """Run metadata as the sweep stores it with a record (host, worker, times, attempts), for run ``i``."""
+    return {"host": "h", "worker": "w", "start_time": "2026-01-01T00:00:00", "end_time": "2026-01-01T00:00:01",
+            "run_wall_s": 1.5 + i, "attempts": 1, "code_version": "v1"}
+
+
 def fake_simulate(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.Dataset:
     """Fast fake run: a plausible record; diverges (status ``diverged``) when xao.gain >= 1.8."""
     _marker("run", run_id(config))
