@@ -18,7 +18,6 @@ instrument and its runs to 1.
 """
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import mmap
 import os
@@ -32,6 +31,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import numpy as np
 
 from ..cache import cached_arrays
+from ..threads import one_blas_thread
 
 
 def push_pull_amplitude_m(wavelength_m: float, phase_rad: float = 0.01) -> float:
@@ -93,18 +93,6 @@ def _die_with_parent() -> None:
         pass
 
 
-def _one_blas_thread():
-    """One BLAS thread per batch process (``jobs`` processes already fill the CPUs; more
-    threads would only contend). The sensors' matrices do not depend on it
-    (docs/findings/loop-config.md)."""
-    try:
-        from threadpoolctl import threadpool_limits   # local: optional dependency
-
-        return threadpool_limits(limits=1, user_api="blas")
-    except Exception:   # pragma: no cover - threadpoolctl missing
-        return contextlib.nullcontext()
-
-
 def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_cols: int,
                      jobs: Optional[int] = None, dtype: Any = np.float32) -> np.ndarray:
     """The ``(n_rows, n_cols)`` matrix whose columns ``lo:hi`` are ``compute(lo, hi)``, built in
@@ -133,7 +121,7 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
                 code = 1
                 try:
                     _die_with_parent()
-                    with _one_blas_thread():
+                    with one_blas_thread():   # jobs processes already fill the CPUs
                         out[:, lo:hi] = compute(lo, hi)
                     code = 0
                 except BaseException:
@@ -145,7 +133,7 @@ def parallel_columns(compute: Callable[[int, int], np.ndarray], n_rows: int, n_c
                         os._exit(code)
             children[pid] = (lo, hi)
         lo, hi = batches[0]
-        with _one_blas_thread():
+        with one_blas_thread():   # jobs processes already fill the CPUs
             out[:, lo:hi] = compute(lo, hi)
         failed = []
         while children:

@@ -5,7 +5,6 @@ thread with ``threadpoolctl`` when it is installed, and the FFTs run with ``work
 """
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
 import warnings
@@ -13,17 +12,10 @@ import warnings
 import numpy as np
 
 from ..optics.pupil import make_pupil
+from ..threads import one_blas_thread
 from .detector import Detector
 from .pyramid import PyramidWFS
 from .zernike import ZernikeWFS
-
-
-def _one_thread():
-    try:
-        from threadpoolctl import threadpool_limits   # local: optional dependency
-    except ImportError:  # pragma: no cover
-        return contextlib.nullcontext()
-    return threadpool_limits(1)
 
 
 def _tmin(f, repeats):
@@ -42,7 +34,7 @@ def bench_wfs(n_px: int = 120, n_subap: int | None = None, repeats: int = 30) ->
     pupil = make_pupil(n_px)
     opd = np.random.default_rng(0).standard_normal(n_px * n_px) * 50e-9
     out = {}
-    with _one_thread():
+    with one_blas_thread():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sensors = {
