@@ -40,7 +40,7 @@ import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, ClassVar, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -261,6 +261,15 @@ class XaoConfig(_Schema):
     predictor_regularisation: float = 1e-6   # ridge, relative to the mean regressor power
     predictor_guard_ratio: float = 1.2   # hand a mode back when its prediction error > this x the integrator's
     predictor_guard_tau_s: float = 0.01  # time constant of the guard's running mean [s]
+    # ---- the IIR law (xao.controller=iir, control/controllers.py ModalIIR, servo.py): modes in bins,
+    # per bin C(z) = g prod(1 - zeros / z) / prod(1 - poles / z), g = iir_gain x xao.gain (x xao.bwfs.gain / xao.gain on the B-WFS modes)
+    iir_bins: List[int] = field(default_factory=lambda: [1])   # first mode (1-based) of each IIR mode bin, increasing from 1; a bin ends where the next begins
+    iir_gain: List[float] = field(default_factory=lambda: [1.0])   # per bin: multiplier of the loop gain (dimensionless)
+    iir_poles: List[List[float]] = field(default_factory=lambda: [[1.0]])   # per bin: real poles of C(z) ([1] integrator, [1 - leak] leaky, [1, 1] double integrator)
+    iir_zeros: List[List[float]] = field(default_factory=lambda: [[]])   # per bin: real zeros of C(z) (a double integrator needs one to be stable with a delay)
+    # ---- the sensors' photons and the R-WFS band (config.derive_sensor_keys)
+    flux_split: Optional[float] = None   # fraction of the R-WFS + B-WFS detector fluxes [ph/ms] sent to the R-WFS, the rest to the B-WFS (a beam splitter); null: each detector's own flux_photons_per_ms
+    rwfs_band_m: Optional[List[float]] = None   # R-WFS band [centre, width] [m]: sets xao.rwfs.wavelength_m = centre (so the R-WFS row's DAR shift and air index) and xao.rwfs.band_m = centre -/+ width / 2; null: those keys as given
 
 
 @dataclass
@@ -471,7 +480,7 @@ INSTRUMENT_KEYS = ("fidelity", "dm", "piaan")
 #: fidelity keys of the frame loop, not of the instrument (its optics and calibration)
 LOOP_FIDELITY_KEYS = ("science_sample_s",)
 INSTRUMENT_XAO_KEYS = ("rwfs", "bwfs", "reconstructor_rcond", "bootstrap_modulation_lod", "bootstrap_modes",
-                       "offload_modes")
+                       "offload_modes", "rwfs_band_m")
 
 _registered = False
 
@@ -850,7 +859,29 @@ def _structure(plain: dict) -> RunConfig:
         merged = OmegaConf.merge(OmegaConf.structured(RunConfig), plain)
     except OmegaConfBaseException as exc:
         raise ConfigError(f"bad configuration: {_short(exc)}") from exc
-    return OmegaConf.to_object(merged)
+    return derive_sensor_keys(OmegaConf.to_object(merged))
+
+
+def derive_sensor_keys(run: RunConfig) -> RunConfig:
+    """Apply ``xao.flux_split`` and ``xao.rwfs_band_m`` to the keys every part reads (in
+    place, before freezing; returns ``run``), so the end-to-end loop, the calibration, the
+    noise model and the Fourier model all see the same fluxes and R-WFS band.
+
+    ``flux_split = f``: the total ``T`` of the two detectors' ``flux_photons_per_ms`` is split
+    ``f T`` to the R-WFS and ``T - f T`` to the B-WFS (photons conserved: the two sum to ``T``).
+    ``rwfs_band_m = [c, w]``: ``xao.rwfs.wavelength_m = c``, ``xao.rwfs.band_m = [c - w/2, c + w/2]``.
+    """
+    x = run.xao
+    if x.flux_split is not None:
+        dr, db = x.rwfs.detector, x.bwfs.detector
+        total = float(dr.flux_photons_per_ms) + float(db.flux_photons_per_ms)
+        to_r = float(x.flux_split) * total
+        dr.flux_photons_per_ms, db.flux_photons_per_ms = to_r, total - to_r
+    if x.rwfs_band_m is not None:
+        c, w = float(x.rwfs_band_m[0]), float(x.rwfs_band_m[1])
+        x.rwfs.wavelength_m = c
+        x.rwfs.band_m = [c - 0.5 * w, c + 0.5 * w]
+    return run
 
 
 def _duration(run: RunConfig) -> float:
@@ -1006,6 +1037,18 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
               "wavelength in metres, between 300 nm and 5 um")
     for w in ("rwfs", "bwfs"):
         _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
+    _check_sensor_split(x, check)
+
+
+def _check_sensor_split(x: dict, check: Check) -> None:
+    """``xao.flux_split`` and ``xao.rwfs_band_m`` (:func:`derive_sensor_keys`)."""
+    f = x["flux_split"]
+    if f is not None:
+        check("xao.flux_split", 0 < f < 1, "fraction of the photons sent to the R-WFS, in (0, 1) (null: each detector's flux)")
+    band = x["rwfs_band_m"]
+    if band is not None:
+        ok = len(band) == 2 and 300e-9 < band[0] < 5e-6 and 0 <= band[1] < 2 * band[0]
+        check("xao.rwfs_band_m", ok, "[centre, width] in metres: centre between 300 nm and 5 um, 0 <= width < 2 x centre")
 
 
 def _check_acquisition(x: dict, check: Check) -> None:
@@ -1028,7 +1071,9 @@ def _check_acquisition(x: dict, check: Check) -> None:
 def _check_control_law(x: dict, check: Check) -> None:
     """The control law of ``xao``: optimized modal gains and the predictor."""
     check("xao.gain_mode", x["gain_mode"] in ("fixed", "optimized"), "one of fixed, optimized")
-    check("xao.controller", x["controller"] in ("integrator", "predictive"), "one of integrator, predictive")
+    check("xao.controller", x["controller"] in ("integrator", "predictive", "iir"), "one of integrator, predictive, iir")
+    if x["controller"] == "iir":
+        _check_iir(x, check)
     check("xao.gain_update_s", x["gain_update_s"] > 0, "must be > 0 s")
     check("xao.gain_window_s", x["gain_window_s"] * x["rate_hz"] >= 32, "window must hold >= 32 frames")
     check("xao.gain_margin", x["gain_margin"] >= 1, "gain margin factor must be >= 1 (1 = stability limit)")
@@ -1040,6 +1085,52 @@ def _check_control_law(x: dict, check: Check) -> None:
     check("xao.predictor_regularisation", x["predictor_regularisation"] >= 0, "must be >= 0")
     check("xao.predictor_guard_ratio", x["predictor_guard_ratio"] > 0, "must be > 0")
     check("xao.predictor_guard_tau_s", x["predictor_guard_tau_s"] > 0, "must be > 0 s")
+
+
+def iir_bin_gains(x: Any) -> List[Tuple[int, int, List[float]]]:
+    """``(first, end, gains)`` per IIR bin of an ``xao`` block (a plain dict or an
+    :class:`XaoConfig`): 0-based modes ``first..end - 1`` and the loop gains the bin's filter
+    runs at (``iir_gain x xao.gain``, and ``iir_gain x xao.bwfs.gain`` where the bin holds B-WFS modes);
+    ``end`` None: to the last mode."""
+    g = (lambda k: x[k]) if isinstance(x, dict) else (lambda k: getattr(x, k))
+    b = g("bwfs")
+    gb = (lambda k: b[k]) if isinstance(b, dict) else (lambda k: getattr(b, k))
+    bins = [int(v) for v in g("iir_bins")]
+    out = []
+    for i, first in enumerate(bins):
+        end = bins[i + 1] - 1 if i + 1 < len(bins) else None
+        gains = [float(g("iir_gain")[i]) * float(g("gain"))]
+        b_lo, b_hi = int(gb("first_mode")) - 1, int(gb("last_mode"))
+        if gb("enabled") and b_lo < (end if end is not None else b_hi) and first - 1 < b_hi:
+            gains.append(float(g("iir_gain")[i]) * float(gb("gain")))
+        out.append((first - 1, end, gains))
+    return out
+
+
+def _check_iir(x: dict, check: Check) -> None:
+    """The IIR law: bins, per-bin filters, and closed-loop stability with the delay (servo.py)."""
+    from .servo import iir_closed_loop_poles   # servo is a leaf module (numpy, scipy)
+
+    bins, n = x["iir_bins"], len(x["iir_bins"])
+    check("xao.gain_mode", x["gain_mode"] == "fixed", "xao.controller=iir runs its gains as given (fixed)")
+    check("xao.leak", x["leak"] == 0, "xao.controller=iir: put the leak in xao.iir_poles (pole 1 - leak)")
+    check("xao.iir_bins", n >= 1 and bins[0] == 1 and all(a < b for a, b in zip(bins, bins[1:])),
+          "first modes (1-based) of the bins, increasing from 1")
+    ok = all(len(x[k]) == n for k in ("iir_gain", "iir_poles", "iir_zeros"))
+    check("xao.iir_poles", ok, f"xao.iir_gain, xao.iir_poles, xao.iir_zeros need one entry per bin ({n})")
+    if not ok or not (n >= 1 and bins[0] == 1):
+        return
+    check("xao.iir_gain", all(v > 0 for v in x["iir_gain"]), "gain multipliers must be > 0")
+    d = int(x["delay_frames"])
+    for i, (first, end, gains) in enumerate(iir_bin_gains(x)):
+        for g in gains:
+            z = iir_closed_loop_poles(g, x["iir_poles"][i], x["iir_zeros"][i], d)
+            r = float(max(abs(complex(v)) for v in z)) if z.size else 0.0
+            if not r < 1.0 - 1e-12:
+                modes = f"{first + 1}-{end}" if end is not None else f"{first + 1}-"
+                check("xao.iir_poles", False, f"bin {i + 1} (modes {modes}) unstable at loop gain {g:g} with "
+                      f"delay {d}: closed-loop pole |z| = {r:.4g} >= 1")
+                break
 
 
 def _check_piaan(p: dict, check: Check) -> None:
@@ -1312,7 +1403,7 @@ def instrument_dict(cfg: ConfigLike) -> dict:
     c = _identity_compat(to_plain(cfg))
     d = {k: c[k] for k in INSTRUMENT_KEYS}
     d["fidelity"] = {k: v for k, v in c["fidelity"].items() if k not in LOOP_FIDELITY_KEYS}
-    d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS}
+    d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS if k in c["xao"]}   # a key at its default is dropped
     d["outer_scale_m"] = c["atmosphere"]["outer_scale_m"]   # KL statistics
     return d
 
@@ -1341,7 +1432,8 @@ OPTIONAL_BLOCKS = ("lwe", "vibration")
 
 #: Keys added after stores existed: at their schema default they are left out of the hash, so
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
-IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"),)
+IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "flux_split"), ("xao", "rwfs_band_m"),
+                         ("xao", "iir_bins"), ("xao", "iir_gain"), ("xao", "iir_poles"), ("xao", "iir_zeros"))
 
 
 @functools.lru_cache(maxsize=1)

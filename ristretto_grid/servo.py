@@ -30,6 +30,20 @@ Public API
 ``gain_grid(delay_frames, leak, gain_margin, n_grid)``       -> geometric grid up to g_max / margin
 ``Integrator(rate_hz, delay_frames, gain, leak)``            the loop as an object
 ``DelayCompensated(rate_hz, gain, leak)``                    the delay-free loop, same interface
+``iir_coefficients(poles, zeros)``                          -> (A, B) polynomials in z^-1
+``iir_closed_loop_poles(gain, poles, zeros, delay_frames)``  -> closed-loop poles of an IIR law
+``iir_is_stable(gain, poles, zeros, delay_frames)``          -> bool
+``IIRLaw(rate_hz, delay_frames, gain, poles, zeros)``        an IIR law, :class:`Integrator`'s interface
+
+IIR laws
+--------
+``C(z) = g B(z^-1) / A(z^-1)``, ``A = prod_i (1 - p_i z^-1)``, ``B = prod_j (1 - z_j z^-1)``
+(real poles ``p_i``, zeros ``z_j``): the command ``a_k = -sum_i A_i a_{k-i} + g sum_j B_j
+m_{k-j}``. The integrator is ``poles = [1]``, the leaky integrator ``[1 - leak]``, the double
+integrator ``[1, 1]`` with a zero (``C = g (1 - z_0 z^-1) / (1 - z^-1)^2``; stable with a delay
+only with the zero). With the ``d``-frame delay the closed-loop poles are the roots in ``z`` of
+``z^n (A(z^-1) + g z^-d B(z^-1))``, ``n`` its degree in ``z^-1``; the loop is stable when every
+one lies strictly inside the unit circle. ``E = A / (A + g z^-d B)``, ``H = 1 - E``.
 """
 from __future__ import annotations
 
@@ -212,3 +226,80 @@ class DelayCompensated:
         g = self.gain
         rho = (1.0 - self.leak) / (1.0 + g)
         return float((g / (1.0 + g)) ** 2 / (1.0 - rho ** 2))
+
+
+# ------------------------------------------------------------------------------ IIR laws
+def iir_coefficients(poles: Any, zeros: Any) -> Tuple[np.ndarray, np.ndarray]:
+    """``(A, B)``: the coefficients of ``prod (1 - p_i z^-1)`` and ``prod (1 - z_j z^-1)`` in
+    increasing powers of ``z^-1`` (``A[0] = B[0] = 1``)."""
+    return (np.atleast_1d(np.poly(np.asarray(poles, dtype=float))).astype(float),
+            np.atleast_1d(np.poly(np.asarray(zeros, dtype=float))).astype(float))
+
+
+def _iir_characteristic(gain: float, poles: Any, zeros: Any, delay_frames: int) -> np.ndarray:
+    """``A(q) + g q^d B(q)`` in increasing powers of ``q = z^-1`` (so, read as decreasing powers
+    of ``z``, the polynomial whose roots are the closed-loop poles)."""
+    A, B = iir_coefficients(poles, zeros)
+    d = int(delay_frames)
+    p = np.zeros(max(A.size, d + B.size))
+    p[:A.size] += A
+    p[d:d + B.size] += float(gain) * B
+    return p
+
+
+def iir_closed_loop_poles(gain: float, poles: Any, zeros: Any, delay_frames: int) -> np.ndarray:
+    """Closed-loop poles (complex) of the IIR law ``g B / A`` with a ``delay_frames`` delay."""
+    return np.roots(_iir_characteristic(gain, poles, zeros, delay_frames))
+
+
+def iir_is_stable(gain: float, poles: Any, zeros: Any, delay_frames: int) -> bool:
+    """Every closed-loop pole strictly inside ``|z| = 1`` (a pole on the circle, e.g. a lone
+    integrator at gain 0, is not stable)."""
+    z = iir_closed_loop_poles(gain, poles, zeros, delay_frames)
+    return bool(z.size == 0 or np.max(np.abs(z)) < 1.0 - 1e-12)
+
+
+@dataclass(frozen=True)
+class IIRLaw:
+    """The IIR law ``g B / A`` (module docstring) with a ``delay_frames`` delay at ``rate_hz``."""
+
+    rate_hz: float
+    delay_frames: int
+    gain: float
+    poles: Tuple[float, ...] = (1.0,)
+    zeros: Tuple[float, ...] = ()
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def rejection(self, f_hz: np.ndarray) -> np.ndarray:
+        """``E = A / (A + g z^-d B)`` at ``z = exp(2 pi i f / rate_hz)``."""
+        A, B = iir_coefficients(self.poles, self.zeros)
+        q = np.exp(-2j * np.pi * self.period_s * np.asarray(f_hz, dtype=float))
+        a = np.polynomial.polynomial.polyval(q, A)
+        b = np.polynomial.polynomial.polyval(q, B)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return a / (a + self.gain * q ** int(self.delay_frames) * b)
+
+    def closed_loop(self, f_hz: np.ndarray) -> np.ndarray:
+        return 1.0 - self.rejection(f_hz)
+
+    @cached_property
+    def is_stable(self) -> bool:
+        return iir_is_stable(self.gain, self.poles, self.zeros, self.delay_frames)
+
+    @cached_property
+    def noise_gain(self) -> float:
+        """``<|H|^2>``: the sum of the squared impulse response of ``g z^-d B / (A + g z^-d B)``
+        (:data:`NOISE_GAIN_SAMPLES` samples); inf for an unstable loop."""
+        if not self.is_stable:
+            return float("inf")
+        _, B = iir_coefficients(self.poles, self.zeros)
+        d = int(self.delay_frames)
+        b = np.zeros(d + B.size)
+        b[d:] = self.gain * B
+        imp = np.zeros(NOISE_GAIN_SAMPLES)
+        imp[0] = 1.0
+        h = signal.lfilter(b, _iir_characteristic(self.gain, self.poles, self.zeros, d), imp)
+        return float(np.sum(h * h))

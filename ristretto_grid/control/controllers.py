@@ -127,3 +127,68 @@ class ModalIntegrator(Controller):
     def reset(self) -> None:
         self._a[:] = 0.0
         self._ring[:] = 0.0
+
+
+class ModalIIR(Controller):
+    """A per-mode IIR law (servo.py, "IIR laws"): ``a_k = sum_i alpha_i a_{k-i} + y_k``,
+    ``y_k = sum_j beta_j x_{k-j}``, ``x_k = g m_k`` (``g``: :meth:`Controller.effective_gains`).
+
+    ``alpha`` (n_modes, n_a) are ``-A[1:]`` and ``beta`` (n_modes, n_b) ``B[1:]`` of each
+    mode's filter (zero-padded to the longest; ``A[0] = B[0] = 1``). One pole at 1 and no zero
+    is the integrator, with the same floating-point operations in the same order as
+    :class:`ModalIntegrator` (``1.0 * a + x``), hence the same records; one pole at ``1 - leak``
+    is its leaky form (``ModalIntegrator``'s ``(1 - leak) a + x``).
+    """
+
+    def __init__(self, n_modes: int, delay_frames: int, gains: np.ndarray, gains_b: Optional[np.ndarray],
+                 b_modes: Any, alpha: np.ndarray, beta: np.ndarray):
+        super().__init__(n_modes, delay_frames, gains, gains_b, b_modes)
+        self.alpha = np.asarray(alpha, dtype=np.float64).reshape(self.n_modes, -1)
+        self.beta = np.asarray(beta, dtype=np.float64).reshape(self.n_modes, -1)
+        self._a = np.zeros((max(self.alpha.shape[1], 1), self.n_modes))   # a_{k-1}, a_{k-2}, ...
+        self._x = np.zeros((self.beta.shape[1], self.n_modes))            # x_{k-1}, x_{k-2}, ...
+        self._alpha_t = [np.ascontiguousarray(self.alpha[:, i]) for i in range(self.alpha.shape[1])]
+        self._beta_t = [np.ascontiguousarray(self.beta[:, j]) for j in range(self.beta.shape[1])]
+
+    @classmethod
+    def from_bins(cls, n_modes: int, delay_frames: int, gains: np.ndarray, gains_b: Optional[np.ndarray],
+                  b_modes: Any, bins: Any, poles: Any, zeros: Any) -> "ModalIIR":
+        """Filters per mode bin: ``bins`` the 0-based first mode of each bin (increasing from
+        0), ``poles`` / ``zeros`` one list per bin."""
+        from ..servo import iir_coefficients   # leaf module
+
+        coeffs = [iir_coefficients(p, z) for p, z in zip(poles, zeros)]
+        na = max(a.size - 1 for a, _ in coeffs)
+        nb = max(b.size - 1 for _, b in coeffs)
+        alpha, beta = np.zeros((int(n_modes), na)), np.zeros((int(n_modes), nb))
+        which = np.searchsorted(np.asarray(bins), np.arange(int(n_modes)), side="right") - 1
+        for i, (A, B) in enumerate(coeffs):
+            sel = which == i
+            alpha[sel, :A.size - 1] = -A[1:]
+            beta[sel, :B.size - 1] = B[1:]
+        return cls(n_modes, delay_frames, gains, gains_b, b_modes, alpha, beta)
+
+    def state_m(self) -> np.ndarray:
+        return self._a[0]
+
+    def step(self, measurement_m: np.ndarray, gain_scale: np.ndarray, b_active: bool,
+             compensation: Optional[np.ndarray] = None) -> None:
+        x = self.effective_gains(gain_scale, b_active, compensation) * measurement_m
+        y = x
+        for j, b in enumerate(self._beta_t):
+            y = y + b * self._x[j]
+        a = y if not self._alpha_t else self._alpha_t[0] * self._a[0] + y
+        for i in range(1, len(self._alpha_t)):
+            a += self._alpha_t[i] * self._a[i]
+        if self._x.shape[0]:
+            self._x[1:] = self._x[:-1].copy()
+            self._x[0] = x
+        if self._a.shape[0] > 1:
+            self._a[1:] = self._a[:-1].copy()
+        self._a[0] = a
+        self._push(self._a[0])
+
+    def reset(self) -> None:
+        self._a[:] = 0.0
+        self._x[:] = 0.0
+        self._ring[:] = 0.0

@@ -10,6 +10,7 @@ integrator         fixed        :class:`~.controllers.ModalIntegrator`
 integrator         optimized    :class:`~.modal_gains.OptimizedGainController`
 predictive         fixed        :class:`~.predictor.PredictiveController` (fixed fall-back gains)
 predictive         optimized    :class:`~.predictor.PredictiveController` (optimised fall-back gains)
+iir                fixed        :class:`~.controllers.ModalIIR` (per mode bin, ``xao.iir_*``)
 =================  ===========  ==========================================================
 
 Initial gains: ``xao.gain`` on every mode, ``xao.bwfs.gain`` on the B-WFS modes ``b_modes``
@@ -23,7 +24,7 @@ from typing import Any, Tuple
 import numpy as np
 
 from ..config import XaoConfig
-from .controllers import Controller, ModalIntegrator
+from .controllers import Controller, ModalIIR, ModalIntegrator
 from .modal_gains import OptimizedGainController
 from .predictor import PredictiveController
 
@@ -66,4 +67,20 @@ def make_law(xao: XaoConfig, n_modes: int, b_modes: Any) -> Controller:
                                     gain_update_s=float(xao.gain_update_s),
                                     gain_window_s=float(xao.gain_window_s),
                                     gain_margin=float(xao.gain_margin))
-    raise ValueError(f"xao.controller={ctl!r}: one of integrator, predictive")
+    if ctl == "iir":
+        if mode != "fixed":
+            raise ValueError("xao.controller=iir runs its gains as given (xao.gain_mode=fixed)")
+        return _iir(xao, common)
+    raise ValueError(f"xao.controller={ctl!r}: one of integrator, predictive, iir")
+
+
+def _iir(xao: XaoConfig, common: dict) -> Controller:
+    """The per-bin IIR law: the base gains times each bin's ``iir_gain``."""
+    n = common["n_modes"]
+    bins = np.asarray([int(b) - 1 for b in xao.iir_bins])
+    which = np.searchsorted(bins, np.arange(n), side="right") - 1
+    mult = np.asarray([float(v) for v in xao.iir_gain])[which]
+    b_lo, b_hi = common["b_range"]
+    return ModalIIR.from_bins(n, common["delay_frames"], common["gains"] * mult,
+                              common["gains_b"] * mult[b_lo:b_hi], common["b_range"], bins,
+                              [list(p) for p in xao.iir_poles], [list(z) for z in xao.iir_zeros])

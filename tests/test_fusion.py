@@ -1,0 +1,173 @@
+"""The sensors' photon split and the R-WFS band as configuration, the per-mode IIR law and the
+per-mode fusion of the two sensors (config.derive_sensor_keys, servo.py, control/fusion.py)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ristretto_grid.config import ConfigError, compose, resolve, run_id, to_plain
+from ristretto_grid.wfs.detector import Detector
+
+FLUX_R, FLUX_B = 4.1e5, 1.3e5          # today's detector fluxes [ph/ms] (conf/xao/goal)
+
+
+def _cfg(*overrides):
+    return resolve(compose(list(overrides))).config
+
+
+def test_default_fluxes_and_band_are_today():
+    x = _cfg().xao
+    assert (x.flux_split, x.rwfs_band_m) == (None, None)
+    assert (x.rwfs.detector.flux_photons_per_ms, x.bwfs.detector.flux_photons_per_ms) == (FLUX_R, FLUX_B)
+    assert x.rwfs.wavelength_m == 1600e-9 and tuple(x.rwfs.band_m) == (1500e-9, 1700e-9)
+    # the new keys at their default change no run id (a config written before they existed)
+    plain = to_plain(compose([]))
+    del plain["xao"]["flux_split"], plain["xao"]["rwfs_band_m"]
+    assert run_id(plain) == run_id(compose([]))
+
+
+@pytest.mark.parametrize("f", [0.1, 0.5, 0.9])
+def test_flux_split_conserves_photons(f):
+    x = _cfg(f"xao.flux_split={f}", "xao.rate_hz=2000").xao
+    r, b = x.rwfs.detector.flux_photons_per_ms, x.bwfs.detector.flux_photons_per_ms
+    assert r + b == pytest.approx(FLUX_R + FLUX_B, rel=1e-15)
+    assert r == pytest.approx(f * (FLUX_R + FLUX_B), rel=1e-15)
+    # photons per frame on the two detectors (same duty cycle): the star's, split
+    dt = 1 / 2000.0
+    n = [Detector.from_config(d, dt, None, enabled=False).n_photons for d in (x.rwfs.detector, x.bwfs.detector)]
+    assert sum(n) == pytest.approx((FLUX_R + FLUX_B) * 1e3 * dt * 0.8, rel=1e-14)
+
+
+def test_todays_split_is_the_default_fraction():
+    f0 = FLUX_R / (FLUX_R + FLUX_B)
+    x = _cfg(f"xao.flux_split={f0!r}").xao
+    assert x.rwfs.detector.flux_photons_per_ms == pytest.approx(FLUX_R, rel=1e-14)
+    assert x.bwfs.detector.flux_photons_per_ms == pytest.approx(FLUX_B, rel=1e-14)
+
+
+def test_rwfs_band_moves_wavelength_band_dar_and_index():
+    from ristretto_grid.optics.atmosphere import Atmosphere
+    c = _cfg("xao.rwfs_band_m=[1.2e-6,0.3e-6]")
+    assert c.xao.rwfs.wavelength_m == 1.2e-6
+    assert tuple(c.xao.rwfs.band_m) == pytest.approx((1.05e-6, 1.35e-6), rel=1e-15)
+    # another instrument (the R-WFS calibration depends on its wavelength)
+    assert resolve(compose(["xao.rwfs_band_m=[1.2e-6,0.3e-6]"])).instrument_id != resolve(compose([])).instrument_id
+    # the atmosphere reads the R-WFS row's wavelength as the reference of the DAR and of the air index
+    from ristretto_grid.instrument import WavelengthRows
+    rows = WavelengthRows.for_wavelengths(c.xao.rwfs.wavelength_m, c.xao.bwfs.wavelength_m, c.piaan.wavelengths_m)
+    assert rows.wavelengths_m[rows.rwfs] == 1.2e-6
+
+
+def test_fourier_model_reads_split_and_band():
+    from ristretto_grid.fourier.model import FourierModel
+    base = FourierModel(compose(["xao.rate_hz=2000"]))
+    m = FourierModel(compose(["xao.rate_hz=2000", "xao.flux_split=0.5", "xao.rwfs_band_m=[1.2e-6,0.2e-6]"]))
+    half = 0.5 * (FLUX_R + FLUX_B) * 1e3 * 0.8 / 2000
+    assert m.wfs_r.photons_per_frame == pytest.approx(half, rel=1e-14)
+    assert m.wfs_b.photons_per_frame == pytest.approx(half, rel=1e-14)
+    assert base.wfs_r.photons_per_frame == pytest.approx(FLUX_R * 1e3 * 0.8 / 2000, rel=1e-14)
+    assert (base.wfs_r.wavelength_m, m.wfs_r.wavelength_m) == (1600e-9, 1.2e-6)
+
+
+@pytest.mark.parametrize("override,needle", [("xao.flux_split=1.0", "xao.flux_split"),
+                                             ("xao.flux_split=0", "xao.flux_split"),
+                                             ("xao.rwfs_band_m=[1.6e-6]", "xao.rwfs_band_m"),
+                                             ("xao.rwfs_band_m=[1.6e-6,4e-6]", "xao.rwfs_band_m")])
+def test_bad_split_or_band_refused(override, needle):
+    with pytest.raises(ConfigError, match=needle.replace(".", r"\.")):
+        compose([override])
+
+
+# --------------------------------------------------------------------------- the IIR law
+from ristretto_grid import servo  # noqa: E402
+from ristretto_grid.control.controllers import ModalIIR, ModalIntegrator  # noqa: E402
+from ristretto_grid.control.laws import make_law  # noqa: E402
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_iir_integrator_stability_limit_is_the_closed_form(d):
+    g_max = 2 * np.sin(np.pi / (2 * (2 * d - 1)))
+    assert servo.iir_is_stable(0.999 * g_max, [1.0], [], d) and not servo.iir_is_stable(1.001 * g_max, [1.0], [], d)
+    # same poles as the integrator's z^d - (1 - leak) z^(d-1) + g
+    z = np.sort_complex(servo.iir_closed_loop_poles(0.4, [0.99], [], d))
+    assert np.allclose(z, np.sort_complex(np.roots(servo._poly(0.4, d, 0.01))), atol=1e-12)
+    # double integrator: poles at 1 of multiplicity 2 -> unstable at any gain without a zero
+    # (d = 1: z^2 - (2 - g) z + 1, product of the poles 1); a zero at 0.9 stabilises a small gain
+    assert not any(servo.iir_is_stable(g, [1.0, 1.0], [], d) for g in (0.01, 0.1, 0.5))
+    assert servo.iir_is_stable(0.05, [1.0, 1.0], [0.9], d)
+
+
+def test_iir_noise_gain_and_rejection_of_the_integrator():
+    for d, g in ((1, 0.5), (2, 0.3)):
+        law = servo.IIRLaw(2000.0, d, g)
+        assert law.noise_gain == pytest.approx(servo.noise_gain(g, d), rel=1e-12)
+        f = np.linspace(1, 999, 7)
+        assert np.allclose(law.rejection(f), servo.rejection(f, g, d, rate_hz=2000.0), rtol=1e-12)
+    assert servo.IIRLaw(2000.0, 1, 0.5, (1.0, 1.0)).noise_gain == float("inf")
+
+
+def _drive(ctrl, m, b_from=None):
+    """Step a controller on measurements ``m`` (T, n); return the applied commands (T, n)."""
+    T, n = m.shape
+    out = np.empty_like(m)
+    rng = np.random.default_rng(5)
+    comp = 1.0 + 0.1 * rng.random(n)
+    for k in range(T):
+        out[k] = ctrl.applied_m()
+        scale = np.full(n, min(1.0, 0.3 + k / 20))
+        ctrl.step(m[k], scale, b_from is not None and k >= b_from, comp)
+        if k == T // 2:
+            ctrl.reset()
+    return out
+
+
+@pytest.mark.parametrize("leak", [0.0, 0.02])
+def test_iir_integrator_is_bit_identical_to_the_integrator(leak):
+    rng = np.random.default_rng(1)
+    n, T, d = 50, 300, 2
+    m = rng.standard_normal((T, n)) * 1e-8
+    gains, gb = np.full(n, 0.4), np.full(10, 0.3)
+    ref = _drive(ModalIntegrator(n, d, gains, gb, (5, 15), leak=leak), m, b_from=100)
+    iir = _drive(ModalIIR.from_bins(n, d, gains, gb, (5, 15), [0], [[1.0 - leak]], [[]]), m, b_from=100)
+    assert np.array_equal(ref, iir)
+
+
+def test_iir_double_integrator_and_bins_against_a_reference_filter():
+    """Two bins (integrator on modes 0-19, C = g (1 - 0.9/z) / (1 - 1/z)^2 on 20-39), open
+    loop: the commands are scipy's lfilter of g m through each bin's C, delayed d frames."""
+    from scipy.signal import lfilter
+    rng = np.random.default_rng(2)
+    n, T, d = 40, 200, 1
+    m = rng.standard_normal((T, n))
+    ctrl = ModalIIR.from_bins(n, d, np.full(n, 0.1), None, None, [0, 20], [[1.0], [1.0, 1.0]], [[], [0.9]])
+    out = np.empty_like(m)
+    for k in range(T):
+        out[k] = ctrl.applied_m()
+        ctrl.step(m[k], np.ones(n), False, None)
+    ref = np.zeros_like(m)
+    ref[d:, :20] = lfilter([0.1], [1.0, -1.0], m[:, :20], axis=0)[:-d]
+    ref[d:, 20:] = lfilter([0.1, -0.09], [1.0, -2.0, 1.0], m[:, 20:], axis=0)[:-d]
+    assert np.allclose(out, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+
+
+def test_iir_law_from_config_and_stability_refusal():
+    c = _cfg("xao.controller=iir", "xao.iir_bins=[1,101]", "xao.iir_gain=[1.0,0.5]",
+             "xao.iir_poles=[[1.0],[0.98]]", "xao.iir_zeros=[[],[]]")
+    law = make_law(c.xao, 1000, (0, 100))
+    assert isinstance(law, ModalIIR)
+    assert law.gains[0] == 1.0 and law.gains[200] == 0.5 and np.all(law.gains_b == 0.5)
+    assert law.alpha[0, 0] == 1.0 and law.alpha[500, 0] == 0.98
+    for bad, needle in ((["xao.iir_poles=[[1.0,1.0]]"], "unstable"),              # double integrator, no zero
+                        (["xao.gain=2.5"], "unstable"),                             # above g_max = 2 at d = 1
+                        (["xao.iir_bins=[1,50]"], "one entry per bin"),
+                        (["xao.gain_mode=optimized"], "xao.gain_mode")):
+        with pytest.raises(ConfigError, match=needle):
+            compose(["xao.controller=iir"] + bad)
+
+
+def test_unstable_iir_is_one_line_and_exit_2_from_the_cli(capsys):
+    from ristretto_grid.cli import main
+    rc = main(["simulate", "--cfg", "xao.controller=iir", "xao.delay_frames=2", "xao.iir_gain=[1.5]"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "xao.iir_poles" in err and "unstable at loop gain 1.5 with delay 2" in err
