@@ -267,6 +267,10 @@ class XaoConfig(_Schema):
     iir_gain: List[float] = field(default_factory=lambda: [1.0])   # per bin: multiplier of the loop gain (dimensionless)
     iir_poles: List[List[float]] = field(default_factory=lambda: [[1.0]])   # per bin: real poles of C(z) ([1] integrator, [1 - leak] leaky, [1, 1] double integrator)
     iir_zeros: List[List[float]] = field(default_factory=lambda: [[]])   # per bin: real zeros of C(z) (a double integrator needs one to be stable with a delay)
+    # ---- fusion of the two sensors on the B-WFS modes (control/fusion.py)
+    fusion: str = "split"                # split (the B-WFS alone on its modes after the hand-over) | weighted (per-mode inverse-variance combination of both sensors' compensated estimates)
+    fusion_exclude_rwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes where the R-WFS is left out (a known bias, e.g. the pyramid on petal modes)
+    fusion_exclude_bwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes where the B-WFS is left out
     # ---- the sensors' photons and the R-WFS band (config.derive_sensor_keys)
     flux_split: Optional[float] = None   # fraction of the R-WFS + B-WFS detector fluxes [ph/ms] sent to the R-WFS, the rest to the B-WFS (a beam splitter); null: each detector's own flux_photons_per_ms
     rwfs_band_m: Optional[List[float]] = None   # R-WFS band [centre, width] [m]: sets xao.rwfs.wavelength_m = centre (so the R-WFS row's DAR shift and air index) and xao.rwfs.band_m = centre -/+ width / 2; null: those keys as given
@@ -1038,6 +1042,10 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     for w in ("rwfs", "bwfs"):
         _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
     _check_sensor_split(x, check)
+    check("xao.fusion", x["fusion"] in ("split", "weighted"), "one of split, weighted")
+    for w in ("rwfs", "bwfs"):
+        check(f"xao.fusion_exclude_{w}", all(int(v) >= 1 for v in x[f"fusion_exclude_{w}"]),
+              "1-based modes (only the B-WFS modes are fused: others have no effect)")
 
 
 def _check_sensor_split(x: dict, check: Check) -> None:
@@ -1433,7 +1441,8 @@ OPTIONAL_BLOCKS = ("lwe", "vibration")
 #: Keys added after stores existed: at their schema default they are left out of the hash, so
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
 IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "flux_split"), ("xao", "rwfs_band_m"),
-                         ("xao", "iir_bins"), ("xao", "iir_gain"), ("xao", "iir_poles"), ("xao", "iir_zeros"))
+                         ("xao", "iir_bins"), ("xao", "iir_gain"), ("xao", "iir_poles"), ("xao", "iir_zeros"),
+                         ("xao", "fusion"), ("xao", "fusion_exclude_rwfs"), ("xao", "fusion_exclude_bwfs"))
 
 
 @functools.lru_cache(maxsize=1)

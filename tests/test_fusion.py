@@ -171,3 +171,100 @@ def test_unstable_iir_is_one_line_and_exit_2_from_the_cli(capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1
     assert "xao.iir_poles" in err and "unstable at loop gain 1.5 with delay 2" in err
+
+
+# --------------------------------------------------------------------------- fusion
+from ristretto_grid.control.fusion import Fusion, fused_variance, index_mask, inverse_variance_weights  # noqa: E402
+
+
+def test_two_sensor_toy_fusion_never_worse_than_the_better_sensor():
+    """Two unbiased sensors of known noise per mode (R better on some modes, B on others, equal
+    on some), optical gains compensated: the fused estimate's measured variance is <= the
+    better sensor's on every mode (5-sigma sampling margin) and matches v_R v_B / (v_R + v_B)."""
+    rng = np.random.default_rng(11)
+    n, T = 60, 40000
+    sd_r = np.geomspace(0.2, 5.0, n)                        # R-WFS noise rises with the mode ...
+    sd_b = np.full(n, 1.0)                                  # ... the B-WFS is flat
+    og_r, og_b = np.linspace(0.5, 1.0, n), np.linspace(0.9, 0.6, n)
+    truth = rng.standard_normal((T, n)) * 3.0
+    m_r = og_r * truth + sd_r * og_r * rng.standard_normal((T, n))   # raw estimates, calibration units
+    m_b = og_b * truth + sd_b * og_b * rng.standard_normal((T, n))
+    f = Fusion(slice(0, n), (sd_r * og_r) ** 2, (sd_b * og_b) ** 2, np.zeros(n, bool), np.zeros(n, bool))
+    out = np.empty(n)
+    err = np.empty((T, n))
+    for k in range(T):
+        f.combine(m_r[k], 1 / og_r, m_b[k], 1 / og_b, out)
+        err[k] = out - truth[k]
+    v = err.var(axis=0)
+    v_best = np.minimum(sd_r, sd_b) ** 2
+    theory = (sd_r * sd_b) ** 2 / (sd_r ** 2 + sd_b ** 2)
+    assert np.all(v <= v_best * (1 + 5 * np.sqrt(2 / T)))
+    assert np.allclose(v, theory, rtol=5 * np.sqrt(2 / T))
+    # where the sensors are equal the fusion halves the variance
+    eq = np.argmin(np.abs(sd_r - 1.0))
+    assert v[eq] == pytest.approx(0.5 * sd_r[eq] ** 2, rel=0.05)
+
+
+def test_fusion_exclusion_of_a_biased_sensor():
+    """A sensor with a known bias in some modes (an index set) is left out there: the fused
+    estimate has no bias; elsewhere it is the inverse-variance one. A sensor below its
+    optical-gain gate in a mode (out of its linear range) is left out too."""
+    n = 8
+    var = np.ones(n)
+    ex_r = index_mask([3, 4, 99], 0, n)                     # 1-based modes 3, 4 (99: outside, no effect)
+    assert ex_r.tolist() == [False, False, True, True, False, False, False, False]
+    f = Fusion(slice(0, n), var, var, ex_r, np.zeros(n, bool), gate_r=0.0, gate_b=0.3)
+    out = np.empty(n)
+    truth = np.arange(n, dtype=float)
+    bias = np.where(ex_r, 5.0, 0.0)
+    w = f.combine(truth + bias, 1.0, truth, 1.0, out)
+    assert np.array_equal(out, truth) and w.tolist() == [0.5, 0.5, 0, 0, 0.5, 0.5, 0.5, 0.5]
+    comp_b = np.where(np.arange(n) == 6, 1 / 0.2, 1.0)         # B-WFS optical gain 0.2 < gate 0.3 in mode 7
+    assert f.weights(1.0, comp_b)[6] == 1.0 and f.weights(1.0, comp_b)[5] == 0.5
+    assert fused_variance(var, var, inverse_variance_weights(var, var)).tolist() == [0.5] * n
+    # both excluded: the B-WFS (today's split); a noiseless sensor takes the mode
+    assert inverse_variance_weights([1.0], [1.0], [True], [True])[0] == 0.0
+    assert inverse_variance_weights([0.0], [1.0])[0] == 1.0
+
+
+def test_fused_gain_is_the_weight_blend():
+    ctrl = ModalIntegrator(6, 1, np.full(6, 1.0), np.full(3, 0.5), (0, 3))
+    ctrl.fusion_w_r = np.array([1.0, 0.0, 0.5])
+    g = ctrl.effective_gains(np.ones(6), True, None)
+    assert g.tolist() == [1.0, 0.5, 0.75, 1.0, 1.0, 1.0]
+
+
+# --------------------------------------------------------------------------- the full loop
+E2E = ["condition=p50", "airmass=1.25", "xao.rate_hz=2000", "piaan.enabled=false", "duration_s=0.07",
+       "xao.t_switch_s=0.04", "seed=2"]
+TIMING = {"wall_s", "calibration_s", "ms_per_frame"}
+
+
+@pytest.fixture(scope="module")
+def e2e():
+    from ristretto_grid.simulate import simulate
+    memo = {}
+
+    def run(*ov):
+        if ov not in memo:
+            memo[ov] = simulate(compose(E2E + list(ov)))
+            assert str(memo[ov].status.values) == "ok", str(memo[ov].reason.values)
+        return memo[ov]
+
+    return run
+
+
+def test_iir_integrator_gives_the_integrators_records_e2e(e2e):
+    """The integrator-equivalent IIR law (one bin, pole 1, no zero) and today's integrator:
+    every record variable bit-identical (the B-WFS hand-over included)."""
+    a, b = e2e(), e2e("xao.controller=iir")
+    assert a.t_bwfs_switch_s.values == pytest.approx(0.04, abs=0.011)
+    for v in a.data_vars:
+        if v not in TIMING:
+            assert a[v].identical(b[v]), v
+
+
+def test_weighted_fusion_runs_and_changes_the_b_wfs_modes_e2e(e2e):
+    a, w = e2e(), e2e("xao.fusion=weighted")
+    assert float(w.wfe_nm) != float(a.wfe_nm) and np.isfinite(float(w.wfe_nm))
+    assert w.t_bwfs_switch_s.values == a.t_bwfs_switch_s.values

@@ -63,6 +63,9 @@ class Controller(ABC):
                 raise ValueError(f"gains_b of shape {self.gains_b.shape} for modes {b_modes}")
         self._ring = np.zeros((self.delay_frames, self.n_modes))   # commands waiting to be applied
         self._k = 0                                                  # frames stepped
+        #: weighted fusion (control/fusion.py): the R-WFS weight per B-WFS mode, whose gain is then
+        #: w gains + (1 - w) gains_b; None: gains_b
+        self.fusion_w_r: Optional[np.ndarray] = None
 
     def applied_m(self) -> np.ndarray:
         """The modal command [m OPD RMS] acting during the current frame (read-only view)."""
@@ -74,7 +77,11 @@ class Controller(ABC):
         g = self.gains * gain_scale
         if b_active and self.b_modes is not None:
             b = self.b_modes
-            g[b] = self.gains_b * gain_scale[b]
+            if self.fusion_w_r is None:
+                g[b] = self.gains_b * gain_scale[b]
+            else:
+                w = self.fusion_w_r
+                g[b] = (w * self.gains[b] + (1.0 - w) * self.gains_b) * gain_scale[b]
         if compensation is not None:
             g *= compensation
         return g

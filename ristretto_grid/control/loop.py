@@ -46,6 +46,7 @@ from ..wfs.detector import Detector
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
+from .fusion import Fusion
 from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
 from .laws import make_law
 from .optical_gain import OpticalGainTracker
@@ -223,12 +224,15 @@ class Loop:
     def __init__(self, inst: Any, settings: LoopSettings, sequencer: AcquisitionSequencer, atmosphere: Any,
                  detectors: Detectors, controller: Controller, optical_gains: OpticalGains,
                  disturbances: Sequence[Any] = (), timer: Optional[FrameTimer] = None,
-                 ideal: Optional[Dict[str, Any]] = None, observers: Sequence[Callable[[Any], None]] = ()):
+                 ideal: Optional[Dict[str, Any]] = None, observers: Sequence[Callable[[Any], None]] = (),
+                 fusion: Optional[Fusion] = None, fusion_gains: bool = True):
         self.inst, self.settings, self.seq = inst, settings, sequencer
         self.atm, self.det, self.ctrl, self.og = atmosphere, detectors, controller, optical_gains
         self.disturbances = list(disturbances)
         self.ideal = ideal or {}               # ablation: ideal sensors by channel name
         self.observers = list(observers)
+        self.fusion = fusion                   # weighted fusion on the B-WFS modes (None: split)
+        self._fusion_gains = bool(fusion_gains)   # fused modes at the weight-blended gain (fixed gains)
         self.timer = timer or FrameTimer()
         self.n_frames = sequencer.timing.n_frames
         self.dt = 1.0 / settings.rate_hz
@@ -269,7 +273,8 @@ class Loop:
             rng = np.random.default_rng(np.random.SeedSequence(int(cfg.seed), spawn_key=(7921,)))
             disturbances = build_disturbances(cfg.lwe, cfg.vibration, cfg.xao.rate_hz, inst.pupil, inst.hodm, duration_s, rng)
         return cls(inst, settings, AcquisitionSequencer(timing), atmosphere, detectors, controller,
-                   OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors))
+                   OpticalGains.from_config(cfg, inst), disturbances, timer, ideal_sensors(cfg, inst, detectors),
+                   fusion=Fusion.from_config(cfg, inst, detectors), fusion_gains=cfg.xao.gain_mode == "fixed")
 
     # ------------------------------------------------------------------ one frame's parts
     def _gates(self, res: np.ndarray):
@@ -318,7 +323,8 @@ class Loop:
             ch = inst.rwfs
             # after the hand-over, modes 1..b_hi belong to the B-WFS: their rows are skipped
             b = inst.bwfs.modes if inst.bwfs is not None else None
-            skip = b.stop if (plan.skip_bwfs_rows and b is not None and b.start == 0) else 0
+            fuse = self.fusion is not None and plan.b_active     # weighted fusion reads the R-WFS on every mode
+            skip = b.stop if (plan.skip_bwfs_rows and b is not None and b.start == 0 and not fuse) else 0
             m[:] = self._read(ch, self.det.rwfs, res, "rwfs", skip, out=self._m_r)
             g[:] = plan.ramp
             if plan.n_ramp_modes is not None:
@@ -326,9 +332,17 @@ class Loop:
             comp[:] = self.og.rwfs.compensation if self.og.rwfs is not None else 1.0
         if plan.b_active:
             b = inst.bwfs.modes
-            m[b] = self._read(inst.bwfs, self.det.bwfs, res, "bwfs")
+            m_b = self._read(inst.bwfs, self.det.bwfs, res, "bwfs")
             g[b] = 1.0
-            comp[b] = self.og.bwfs.compensation if self.og.bwfs is not None else 1.0
+            comp_b = self.og.bwfs.compensation if self.og.bwfs is not None else 1.0
+            if self.fusion is None or plan.modulated:
+                m[b] = m_b
+                comp[b] = comp_b
+            else:                              # weighted: both sensors, compensated, per mode
+                w = self.fusion.combine(m[b].copy(), comp[b].copy(), m_b, comp_b, m[b])
+                comp[b] = 1.0
+                if self._fusion_gains:
+                    self.ctrl.fusion_w_r = w
 
     # ------------------------------------------------------------------ the frame sequence
     def run(self, progress: Optional[Callable[[int, int], None]] = None) -> Dict[str, Any]:
