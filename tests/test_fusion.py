@@ -268,3 +268,16 @@ def test_weighted_fusion_runs_and_changes_the_b_wfs_modes_e2e(e2e):
     a, w = e2e(), e2e("xao.fusion=weighted")
     assert float(w.wfe_nm) != float(a.wfe_nm) and np.isfinite(float(w.wfe_nm))
     assert w.t_bwfs_switch_s.values == a.t_bwfs_switch_s.values
+
+
+def test_fourier_iir_integrator_equals_the_integrator_and_bins_act():
+    from ristretto_grid.fourier.model import FourierModel
+    ov = ["xao.rate_hz=2000", "condition=p50", "airmass=1.25"]
+    a = FourierModel(compose(ov)).psd_terms()
+    b = FourierModel(compose(ov + ["xao.controller=iir"])).psd_terms()
+    for name in a:
+        assert np.allclose(a[name], b[name], rtol=1e-10, atol=1e-30 + 1e-10 * np.abs(a[name]).max()), name
+    # a leaky law on modes 201- : more servo lag there, none on the first bin's ring
+    c = FourierModel(compose(ov + ["xao.controller=iir", "xao.iir_bins=[1,201]", "xao.iir_gain=[1.0,1.0]",
+                                   "xao.iir_poles=[[1.0],[0.9]]", "xao.iir_zeros=[[],[]]"])).psd_terms()
+    assert c["servo_lag"].sum() > 1.01 * a["servo_lag"].sum()

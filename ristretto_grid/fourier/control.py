@@ -18,6 +18,12 @@ the temporal integral is closed-form); ``N(k)`` is the per-frame noise PSD befor
 Aliasing and differential refraction are then computed with the gain chosen at each ``k`` (they
 are not part of the optimisation, as in the e2e optimiser, which sees aliasing as signal). This is the Fourier-domain counterpart of Gendron & Lena (1994) per Fourier mode.
 
+IIR laws (``controller=iir``)
+-----------------------------
+Each mode bin of ``xao.iir_bins`` is the ring of spatial frequencies its KL modes sit at (as
+:func:`mode_gains`), controlled by the bin's :class:`ristretto_grid.servo.IIRLaw` (its
+stability is checked by ``config.validate``).
+
 Ideal-predictor bound (``controller=predictive``)
 -------------------------------------------------
 A perfect ``d``-frame predictor removes the loop delay: the command acting in frame k is what a
@@ -44,7 +50,7 @@ from typing import Any, Dict, List, Tuple
 import numpy as np
 
 from ..config import XaoConfig
-from ..servo import DelayCompensated, Integrator, gain_grid
+from ..servo import DelayCompensated, IIRLaw, Integrator, gain_grid
 from .psd import piston_filter
 from .terms import noise_psd
 
@@ -108,6 +114,8 @@ def expand_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], w_open:
     mode, ctl = _keys(model.c.xao)
     if (mode, ctl) == ("fixed", "integrator"):
         return groups
+    if ctl == "iir":
+        return _iir_groups(model, groups)
     out = []
     maps = []
     for dom, wfs, ctrl in groups:
@@ -119,6 +127,30 @@ def expand_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], w_open:
             sub = np.zeros_like(dom)
             sub[dom] = idx == i
             out.append((sub, wfs, laws[int(i)]))
+    model.control_map = maps
+    return out
+
+
+def _iir_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]]) -> List[Tuple[np.ndarray, Any, Any]]:
+    """``xao.controller=iir``: each group's domain split into the rings of its mode bins (mode
+    j, 1-based, at ``sqrt((j-1)/pi)/D <= |k| < sqrt(j/pi)/D``, as :func:`mode_gains`), each
+    ring with its bin's :class:`~ristretto_grid.servo.IIRLaw` at ``iir_gain x`` the group's gain."""
+    x = model.c.xao
+    bins = [int(b) for b in x.iir_bins]
+    k = model.grid.k
+    edges = [np.sqrt((b - 1) / np.pi) / model.diameter_m for b in bins] + [np.inf]
+    out, maps = [], []
+    for dom, wfs, ctrl in groups:
+        gains = np.zeros(int(np.count_nonzero(dom)))
+        for i in range(len(bins)):
+            sub = dom & (k >= edges[i]) & (k < edges[i + 1])
+            if not np.any(sub):
+                continue
+            law = IIRLaw(ctrl.rate_hz, int(ctrl.delay_frames), float(x.iir_gain[i]) * float(ctrl.gain),
+                         tuple(float(v) for v in x.iir_poles[i]), tuple(float(v) for v in x.iir_zeros[i]))
+            gains[sub[dom]] = law.gain
+            out.append((sub, wfs, law))
+        maps.append((dom, gains))
     model.control_map = maps
     return out
 
