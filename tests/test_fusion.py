@@ -281,3 +281,26 @@ def test_fourier_iir_integrator_equals_the_integrator_and_bins_act():
     c = FourierModel(compose(ov + ["xao.controller=iir", "xao.iir_bins=[1,201]", "xao.iir_gain=[1.0,1.0]",
                                    "xao.iir_poles=[[1.0],[0.9]]", "xao.iir_zeros=[[],[]]"])).psd_terms()
     assert c["servo_lag"].sum() > 1.01 * a["servo_lag"].sum()
+
+
+def test_fourier_weighted_fusion_limits():
+    """A noiseless B-WFS takes every fused frequency (weighted = split, every term); a noiseless
+    R-WFS takes them all (no noise left on the B-WFS domain, the R-WFS gain there); with both
+    noisy the fused noise PSD is at most the better sensor's at the same gain."""
+    from ristretto_grid.fourier import control as fcontrol
+    from ristretto_grid.fourier.model import FourierModel
+    ov = ["xao.rate_hz=2000", "condition=p50", "airmass=1.25"]
+    split_b = FourierModel(compose(ov + ["noise.bwfs=false"])).psd_terms()
+    fused_b = FourierModel(compose(ov + ["noise.bwfs=false", "xao.fusion=weighted"])).psd_terms()
+    for name in split_b:
+        assert np.array_equal(split_b[name], fused_b[name]), name
+    m = FourierModel(compose(ov + ["noise.rwfs=false", "xao.fusion=weighted"]))
+    t = m.psd_terms()
+    _, bd, _ = m.domains()
+    assert np.all(t["noise"][:, bd] == 0)
+    # the weights on both noisy sensors: fused noise factor w_R (R dominant) or 1 - w_R, <= 1
+    m = FourierModel(compose(ov + ["xao.fusion=weighted"]))
+    groups = [(m.domains()[2], m.wfs_r, m.ctrl_r), (m.domains()[1], m.wfs_b, m.ctrl_b)]
+    out, factor = fcontrol.fuse_groups(m, groups, {id(m.wfs_r): True, id(m.wfs_b): True})
+    assert np.all(factor[bd] <= 1.0) and np.all(factor[bd] >= 0.5) and np.all(factor[~bd] == 1.0)
+    assert len(out) > 2

@@ -18,6 +18,11 @@ the temporal integral is closed-form); ``N(k)`` is the per-frame noise PSD befor
 Aliasing and differential refraction are then computed with the gain chosen at each ``k`` (they
 are not part of the optimisation, as in the e2e optimiser, which sees aliasing as signal). This is the Fourier-domain counterpart of Gendron & Lena (1994) per Fourier mode.
 
+Weighted fusion (``xao.fusion=weighted``)
+-----------------------------------------
+:func:`fuse_groups`: on the B-WFS domain the per-frequency inverse-variance weights of the two
+sensors' noise, the fused noise and the weight-blended gain (then the law of ``controller``).
+
 IIR laws (``controller=iir``)
 -----------------------------
 Each mode bin of ``xao.iir_bins`` is the ring of spatial frequencies its KL modes sit at (as
@@ -153,6 +158,53 @@ def _iir_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]]) -> List[T
         maps.append((dom, gains))
     model.control_map = maps
     return out
+
+
+#: gains of the fused B-WFS domain, quantised to this many values between the two sensors' gains
+N_FUSED_GAINS = 17
+
+
+def fuse_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], noise_on: Dict[int, bool]
+                ) -> Tuple[List[Tuple[np.ndarray, Any, Any]], np.ndarray]:
+    """``xao.fusion=weighted`` (control/fusion.py) on the B-WFS domain: per spatial frequency
+    the inverse-variance weight ``w_R = N_B / (N_R + N_B)`` of the two sensors' per-frame noise
+    PSDs ``N_S`` (0 for a sensor without noise); the fused noise is ``w_R N_R``, the loop gain
+    ``w_R g_R + (1 - w_R) g_B`` (quantised to :data:`N_FUSED_GAINS` values). Aliasing,
+    refraction and chromatism stay those of the sensor of the larger weight (an approximation:
+    the e2e loop mixes the two sensors' aliased signals with the same weights).
+
+    Returns the new groups (the B-WFS group split by dominant sensor and gain) and the factor
+    on the noise PSD of each point (``w_R`` or ``1 - w_R`` in the fused domain, 1 elsewhere)."""
+    factor = np.ones(model.grid.k.shape)
+    if str(model.c.xao.fusion) != "weighted" or len(groups) < 2:
+        return groups, factor
+    (rd, wfs_r, ctrl_r), (bd, wfs_b, ctrl_b) = groups[0], groups[1]
+    g = model.grid
+    pf = piston_filter(g.k, model.diameter_m)
+
+    def unit_noise(wfs: Any) -> np.ndarray:
+        if not noise_on[id(wfs)]:
+            return np.zeros(int(np.count_nonzero(bd)))
+        return noise_psd(g, bd, wfs, _UnitNoise(), piston=pf)[bd]
+
+    n_r, n_b = unit_noise(wfs_r), unit_noise(wfs_b)
+    tot = n_r + n_b
+    w = np.where(tot > 0, n_b / np.where(tot > 0, tot, 1.0), 0.5)
+    levels = np.linspace(0.0, 1.0, N_FUSED_GAINS)
+    wq = levels[np.abs(w[:, None] - levels[None, :]).argmin(axis=1)]
+    r_dom = w >= 0.5
+    factor[bd] = np.where(r_dom, w, 1.0 - w)
+    out = [groups[0]]
+    for lvl in np.unique(wq):
+        gain = lvl * float(ctrl_r.gain) + (1.0 - lvl) * float(ctrl_b.gain)
+        law = Integrator(ctrl_b.rate_hz, int(ctrl_b.delay_frames), gain, float(ctrl_b.leak))
+        for dominant, wfs in ((True, wfs_r), (False, wfs_b)):
+            sel = (wq == lvl) & (r_dom == dominant)
+            if np.any(sel):
+                sub = np.zeros_like(bd)
+                sub[bd] = sel
+                out.append((sub, wfs, law))
+    return out + list(groups[2:]), factor
 
 
 def control_info(model: Any) -> Dict[str, Any]:

@@ -206,7 +206,8 @@ class FourierModel:
         groups = [(rd, self.wfs_r, self.ctrl_r)]
         if self.bwfs_on and np.any(bd):
             groups.append((bd, self.wfs_b, self.ctrl_b))
-        groups = fcontrol.expand_groups(self, groups, w_open)   # optimized gains / predictor
+        groups, noise_factor = fcontrol.fuse_groups(self, groups, noise_of)   # weighted fusion
+        groups = fcontrol.expand_groups(self, groups, w_open)   # optimized gains / predictor / IIR
         shape = (nw,) + g.k.shape
         out = {name: np.zeros(shape) for name in TERMS}
         out["fitting"][:] = terms.fitting_psd(w_open, controlled)
@@ -235,6 +236,8 @@ class FourierModel:
                         out["chromatism"][i] += terms.chromatism_psd(w_open, dom, n_wfs, inputs.refractivity(lam, atm))
             if noise_of.get(id(wfs), noise_on):
                 out["noise"][:] += terms.noise_psd(g, dom, wfs, ctl, piston=pf)
+        if self.c.xao.fusion == "weighted":
+            out["noise"] *= noise_factor
         return out
 
     def evaluate(self) -> FourierResult:
