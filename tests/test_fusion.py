@@ -304,3 +304,32 @@ def test_fourier_weighted_fusion_limits():
     out, factor = fcontrol.fuse_groups(m, groups, {id(m.wfs_r): True, id(m.wfs_b): True})
     assert np.all(factor[bd] <= 1.0) and np.all(factor[bd] >= 0.5) and np.all(factor[~bd] == 1.0)
     assert len(out) > 2
+
+
+def test_fusion_telemetry_measures_each_sensors_noise():
+    """POL of two sensors = a common red turbulence + white noise of known variance per mode:
+    the telemetry's plateau variances within 15 % (window 400 frames, 100 modes pooled per
+    check) and the weights they give."""
+    from ristretto_grid.control.fusion import FusionTelemetry
+    rng = np.random.default_rng(4)
+    n, rate = 20, 2000.0
+    sd_r, sd_b = np.full(n, 2.0), np.full(n, 1.0)
+    tel = FusionTelemetry(n, rate, window_frames=400, update_frames=100)
+    turb = np.zeros(n)
+    got = None
+    for k in range(400):
+        turb = 0.99 * turb + 0.1 * rng.standard_normal(n)          # red: little power near Nyquist
+        v = tel.push(turb + sd_r * rng.standard_normal(n), turb + sd_b * rng.standard_normal(n))
+        assert (v is None) == (k != 399)
+        got = v if v is not None else got
+    assert np.mean(got[0]) == pytest.approx(4.0, rel=0.15) and np.mean(got[1]) == pytest.approx(1.0, rel=0.15)
+    f = Fusion(slice(0, n), np.ones(n), np.ones(n), np.zeros(n, bool), np.zeros(n, bool), measured=got)
+    assert np.mean(f.weights(1.0, 1.0)) == pytest.approx(0.2, abs=0.05)       # 1 / (4 + 1)
+
+
+def test_weighted_fusion_with_optimized_gains_e2e(e2e):
+    """Optimized gains: the fusion's variances from the telemetry (windows short enough to
+    update after the hand-over); the run completes with the B-WFS on."""
+    w = e2e("xao.fusion=weighted", "xao.gain_mode=optimized", "xao.gain_update_s=0.01", "xao.gain_window_s=0.02",
+            "xao.control_settle_s=0.002")
+    assert np.isfinite(float(w.wfe_nm)) and np.isfinite(float(w.t_bwfs_switch_s))

@@ -19,6 +19,13 @@ and every mode whose optical gain is below the sensor's hand-over gate
 (``xao.rwfs_min_optical_gain``, ``xao.bwfs.min_optical_gain``; 0: no gate): out of its linear
 range. Both excluded: the B-WFS (today's split).
 
+With optimized gains (``xao.gain_mode=optimized``) the variances come from the loop's telemetry
+once it has a window: every ``xao.gain_update_s`` the white-noise plateau (top 30 % below
+Nyquist, control/modal_gains.py ``pol_statistics``) of each sensor's own compensated
+pseudo-open-loop series ``c_S m_S + applied`` over the last ``xao.gain_window_s`` of steady
+loop; that plateau holds every high-frequency measurement error of the sensor (detector noise,
+aliasing), not only the noise model's.
+
 Loop gain of a fused mode (fixed gains): ``w_R g_R + (1 - w_R) g_B``, so a mode the B-WFS
 dominates keeps the B-WFS gain and one the R-WFS dominates the R-WFS gain
 (:attr:`~.controllers.Controller.fusion_w_r`). With optimized gains the fused modes run at
@@ -77,6 +84,17 @@ class Fusion:
     exclude_b: np.ndarray
     gate_r: float = 0.0
     gate_b: float = 0.0
+    telemetry: Optional["FusionTelemetry"] = None
+    #: variances of the compensated estimates measured from the telemetry (None: the noise model)
+    measured: Optional[tuple] = None
+
+    def observe(self, m_r: np.ndarray, comp_r: Any, m_b: np.ndarray, comp_b: Any, applied_m: np.ndarray) -> None:
+        """Record the frame's POL of both sensors on the fused modes (with telemetry); on an
+        update frame replace the variances by the measured ones."""
+        if self.telemetry is not None:
+            v = self.telemetry.push(comp_r * m_r + applied_m, comp_b * m_b + applied_m)
+            if v is not None:
+                self.measured = v
 
     def weights(self, comp_r: Any, comp_b: Any) -> np.ndarray:
         """``w_R`` per B-WFS mode for the compensations ``comp_r`` / ``comp_b`` (1 / og; arrays on
@@ -88,6 +106,8 @@ class Fusion:
             ex_r = ex_r | (1.0 / cr < self.gate_r)
         if self.gate_b > 0:
             ex_b = ex_b | (1.0 / cb < self.gate_b)
+        if self.measured is not None:
+            return inverse_variance_weights(self.measured[0], self.measured[1], ex_r, ex_b)
         return inverse_variance_weights(cr * cr * self.var_r_m2, cb * cb * self.var_b_m2, ex_r, ex_b)
 
     def combine(self, m_r: np.ndarray, comp_r: Any, m_b: np.ndarray, comp_b: Any, out: np.ndarray) -> np.ndarray:
@@ -116,8 +136,41 @@ class Fusion:
             v = wfs_modal_noise_variance_m2(ch.sensor, ch.reconstructor, det)
             return np.asarray(v[rows], dtype=np.float64)
 
-        return cls(modes=b, var_r_m2=var(inst.rwfs, detectors.rwfs, b),
+        tel = None
+        if str(x.gain_mode) == "optimized":
+            rate = float(x.rate_hz)
+            tel = FusionTelemetry(b.stop - b.start, rate, max(32, int(round(float(x.gain_window_s) * rate))),
+                                  max(1, int(round(float(x.gain_update_s) * rate))),
+                                  int(round(float(x.control_settle_s) * rate)))
+        return cls(modes=b, var_r_m2=var(inst.rwfs, detectors.rwfs, b), telemetry=tel,
                    var_b_m2=var(inst.bwfs, detectors.bwfs, slice(0, b.stop - b.start)),
                    exclude_r=index_mask(x.fusion_exclude_rwfs, b.start, b.stop),
                    exclude_b=index_mask(x.fusion_exclude_bwfs, b.start, b.stop),
                    gate_r=float(x.rwfs_min_optical_gain), gate_b=float(x.bwfs.min_optical_gain))
+
+
+class FusionTelemetry:
+    """The two sensors' compensated POL on the fused modes over a sliding window, and their
+    white-noise variances every ``update_frames`` once the window is full (module docstring)."""
+
+    def __init__(self, n_modes: int, rate_hz: float, window_frames: int, update_frames: int, settle_frames: int = 0):
+        from .telemetry import PolTelemetry
+
+        self.rate_hz = float(rate_hz)
+        self.update_frames = int(update_frames)
+        self.r = PolTelemetry(n_modes, window_frames, settle_frames)
+        self.b = PolTelemetry(n_modes, window_frames, settle_frames)
+        self._ones = np.ones(n_modes)
+        self._since = 0
+
+    def push(self, pol_r: np.ndarray, pol_b: np.ndarray) -> Optional[tuple]:
+        """Record one frame; ``(var_r, var_b)`` per mode [m^2] on an update frame, else None."""
+        from .modal_gains import pol_statistics
+
+        self.r.push(pol_r, self._ones, True)
+        self.b.push(pol_b, self._ones, True)
+        self._since += 1
+        if self._since < self.update_frames or not (self.r.full and self.b.full):
+            return None
+        self._since = 0
+        return (pol_statistics(self.r.series(), self.rate_hz)[2], pol_statistics(self.b.series(), self.rate_hz)[2])

@@ -339,7 +339,9 @@ class Loop:
                 m[b] = m_b
                 comp[b] = comp_b
             else:                              # weighted: both sensors, compensated, per mode
-                w = self.fusion.combine(m[b].copy(), comp[b].copy(), m_b, comp_b, m[b])
+                m_r, comp_r = m[b].copy(), comp[b].copy()
+                self.fusion.observe(m_r, comp_r, m_b, comp_b, self.ctrl.applied_m()[b])
+                w = self.fusion.combine(m_r, comp_r, m_b, comp_b, m[b])
                 comp[b] = 1.0
                 if self._fusion_gains:
                     self.ctrl.fusion_w_r = w
