@@ -1042,6 +1042,8 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     for w in ("rwfs", "bwfs"):
         _check_detector(f"xao.{w}.detector", x[w]["detector"], check)
     _check_sensor_split(x, check)
+    if x["controller"] == "iir":
+        check("xao.iir_bins", all(1 <= int(v) <= n_modes for v in x["iir_bins"]), "first modes within 1..fidelity.n_modes")
     check("xao.fusion", x["fusion"] in ("split", "weighted"), "one of split, weighted")
     for w in ("rwfs", "bwfs"):
         check(f"xao.fusion_exclude_{w}", all(int(v) >= 1 for v in x[f"fusion_exclude_{w}"]),

@@ -160,6 +160,9 @@ def test_iir_law_from_config_and_stability_refusal():
     for bad, needle in ((["xao.iir_poles=[[1.0,1.0]]"], "unstable"),              # double integrator, no zero
                         (["xao.gain=2.5"], "unstable"),                             # above g_max = 2 at d = 1
                         (["xao.iir_bins=[1,50]"], "one entry per bin"),
+                        (["xao.iir_bins=[1,5000]", "xao.iir_gain=[1.0,1.0]", "xao.iir_poles=[[1.0],[1.0]]",
+                          "xao.iir_zeros=[[],[]]"], "within 1..fidelity.n_modes"),
+                        (["xao.fusion=mixed"], "xao.fusion"),
                         (["xao.gain_mode=optimized"], "xao.gain_mode")):
         with pytest.raises(ConfigError, match=needle):
             compose(["xao.controller=iir"] + bad)
