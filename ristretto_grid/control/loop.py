@@ -18,7 +18,8 @@ frame k:
    modulated bootstrap sensor during an acquisition) and, after the B-WFS hand-over, the B-WFS
    measure the residual; the controller updates the modal state
    c <- (1 - leak) c + G_R R_R s_R + G_B R_B s_B (G: loop gain x ramp x optical-gain
-   compensation per mode; the B-WFS owns modes ``first_mode..last_mode``); every
+   compensation per mode; the B-WFS owns modes ``first_mode..last_mode``, or with
+   ``xao.fusion=weighted`` both sensors' estimates are combined there, control/fusion.py); every
    1 / ``offload_rate_hz`` the HODM's first ``offload_modes`` modes are offloaded to the LODM;
 4. the residual RMS at 1600 nm goes to the sequencer (loss of lock -> re-acquisition from a flat
    HODM; divergence -> :class:`Divergence`);
