@@ -22,8 +22,10 @@ BINS = [(0, 10), (10, 30), (30, 100), (100, 1000)]
 def label(cfg: dict) -> tuple:
     x = cfg["xao"]
     law = x["controller"] if x["controller"] != "iir" else "iir" + str(x["iir_gain"])
+    ex = x.get("fusion_exclude_rwfs") or []
+    fusion = x.get("fusion", "split") + (f"-R{min(ex)}..{max(ex)}" if ex else "")
     return (cfg["condition"]["name"] if "name" in cfg["condition"] else str(cfg["condition"]),
-            x["rate_hz"], x["bwfs"]["enabled"], x.get("fusion", "split"), x.get("flux_split"), law)
+            x["rate_hz"], x["bwfs"]["enabled"], fusion, x.get("flux_split"), law)
 
 
 def main(paths) -> None:
@@ -38,7 +40,7 @@ def main(paths) -> None:
                                                                  np.asarray(ds.mode_residual_var.values[i]))
     base = next((k for k in rows if k[0] == "p50" and k[1] == 2000.0 and k[2] and k[3] == "split"
                  and k[4] is None and k[5] == "integrator"), None)
-    print("condition rate_hz bwfs fusion flux_split law | rho_star mean +- SE (n) | paired diff vs baseline +- SE"
+    print("condition rate_hz bwfs fusion(-R: R-WFS excluded on) flux_split law | rho_star mean +- SE (n) | paired diff vs baseline +- SE"
           " | mode-bin variance ratio vs baseline (1-10, 11-30, 31-100, 101-)")
     for k, seeds in sorted(rows.items(), key=lambda kv: str(kv[0])):
         v = np.array([s[0] for s in seeds.values()])

@@ -261,19 +261,24 @@ class XaoConfig(_Schema):
     predictor_regularisation: float = 1e-6   # ridge, relative to the mean regressor power
     predictor_guard_ratio: float = 1.2   # hand a mode back when its prediction error > this x the integrator's
     predictor_guard_tau_s: float = 0.01  # time constant of the guard's running mean [s]
-    # ---- the IIR law (xao.controller=iir, control/controllers.py ModalIIR, servo.py): modes in bins,
-    # per bin C(z) = g prod(1 - zeros / z) / prod(1 - poles / z), g = iir_gain x xao.gain (x xao.bwfs.gain / xao.gain on the B-WFS modes)
-    iir_bins: List[int] = field(default_factory=lambda: [1])   # first mode (1-based) of each IIR mode bin, increasing from 1; a bin ends where the next begins
-    iir_gain: List[float] = field(default_factory=lambda: [1.0])   # per bin: multiplier of the loop gain (dimensionless)
-    iir_poles: List[List[float]] = field(default_factory=lambda: [[1.0]])   # per bin: real poles of C(z) ([1] integrator, [1 - leak] leaky, [1, 1] double integrator)
-    iir_zeros: List[List[float]] = field(default_factory=lambda: [[]])   # per bin: real zeros of C(z) (a double integrator needs one to be stable with a delay)
+    # ---- the IIR law (xao.controller=iir; control/controllers.py ModalIIR, servo.py): per mode bin
+    # C(z) = g prod(1 - zeros / z) / prod(1 - poles / z), g = iir_gain x xao.gain (xao.bwfs.gain on the
+    # B-WFS modes); poles [1]: integrator, [1 - leak]: leaky, [1, 1] + a zero: double integrator
+    iir_bins: List[int] = field(default_factory=lambda: [1])   # first mode (1-based) of each bin, increasing from 1
+    iir_gain: List[float] = field(default_factory=lambda: [1.0])   # per bin: loop-gain multiplier (dimensionless)
+    iir_poles: List[List[float]] = field(default_factory=lambda: [[1.0]])   # per bin: real poles of C(z)
+    iir_zeros: List[List[float]] = field(default_factory=lambda: [[]])   # per bin: real zeros of C(z)
     # ---- fusion of the two sensors on the B-WFS modes (control/fusion.py)
-    fusion: str = "split"                # split (the B-WFS alone on its modes after the hand-over) | weighted (per-mode inverse-variance combination of both sensors' compensated estimates)
-    fusion_exclude_rwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes where the R-WFS is left out (a known bias, e.g. the pyramid on petal modes)
-    fusion_exclude_bwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes where the B-WFS is left out
-    # ---- the sensors' photons and the R-WFS band (config.derive_sensor_keys)
-    flux_split: Optional[float] = None   # fraction of the R-WFS + B-WFS detector fluxes [ph/ms] sent to the R-WFS, the rest to the B-WFS (a beam splitter); null: each detector's own flux_photons_per_ms
-    rwfs_band_m: Optional[List[float]] = None   # R-WFS band [centre, width] [m]: sets xao.rwfs.wavelength_m = centre (so the R-WFS row's DAR shift and air index) and xao.rwfs.band_m = centre -/+ width / 2; null: those keys as given
+    # split: the B-WFS alone on its modes after the hand-over; weighted: there, the per-mode
+    # inverse-variance combination of both sensors' compensated estimates
+    fusion: str = "split"                # split | weighted
+    fusion_exclude_rwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes without the R-WFS (a known bias)
+    fusion_exclude_bwfs: List[int] = field(default_factory=list)   # weighted: 1-based modes without the B-WFS (a known bias)
+    # ---- the sensors' photons and the R-WFS band (config.derive_sensor_keys): the beam splitter
+    # sends flux_split of the two detectors' summed flux_photons_per_ms to the R-WFS, the rest to the
+    # B-WFS; rwfs_band_m sets xao.rwfs.wavelength_m = centre and xao.rwfs.band_m = centre -/+ width / 2
+    flux_split: Optional[float] = None   # fraction of the photons to the R-WFS, in (0, 1); null: each detector's own flux
+    rwfs_band_m: Optional[List[float]] = None   # R-WFS band [centre, width] [m]; null: xao.rwfs.wavelength_m, band_m as given
 
 
 @dataclass
