@@ -3,8 +3,8 @@
     PYTHONPATH=. python3 pipelines/fusion_table.py STORE [STORE ...]
 
 Per point (the varying coordinates): rho_star mean +- standard error over its ok seeds; per point
-against the baseline point (the first listed by `--base KEY=VALUE ...`, default fusion=split,
-B-WFS on, today's flux, integrator, p50, 2 kHz) the paired difference over the seeds both have
+against the baseline of its condition and rate (fixed split, B-WFS on, today's flux,
+integrator) the paired difference over the seeds both have
 (same seed = same turbulence and noise streams); and the per-mode residual variance of the
 mode bins 1-10, 11-30, 31-100, 101-1000 relative to the baseline's (paired ratio of sums).
 """
@@ -38,14 +38,14 @@ def main(paths) -> None:
             cfg = yaml.safe_load(str(ds.config_yaml.values[i]))
             rows.setdefault(label(cfg), {})[int(cfg["seed"])] = (float(ds.rho_star_mean.values[i]),
                                                                  np.asarray(ds.mode_residual_var.values[i]))
-    base = next((k for k in rows if k[0] == "p50" and k[1] == 2000.0 and k[2] and k[3] == "split"
-                 and k[4] is None and k[5] == "integrator"), None)
+    bases = {(k[0], k[1]): k for k in rows if k[2] and k[3] == "split" and k[4] is None and k[5] == "integrator"}
     print("condition rate_hz bwfs fusion(-R: R-WFS excluded on) flux_split law | rho_star mean +- SE (n) | paired diff vs baseline +- SE"
           " | mode-bin variance ratio vs baseline (1-10, 11-30, 31-100, 101-)")
     for k, seeds in sorted(rows.items(), key=lambda kv: str(kv[0])):
         v = np.array([s[0] for s in seeds.values()])
         se = v.std(ddof=1) / np.sqrt(v.size) if v.size > 1 else float("nan")
         out = f"{k} | {v.mean():.3e} +- {se:.2e} ({v.size})"
+        base = bases.get((k[0], k[1]))
         if base is not None and k != base:
             common = sorted(set(seeds) & set(rows[base]))
             if len(common) >= 2:
