@@ -30,6 +30,7 @@ from .config import ConfigLike, RunConfig, RunSpec, WFSConfig, instrument_dict, 
 from .control.calibration import calibrate_wfs
 from .control.reconstructor import LoopMatrix
 from .optics.dm import HODM, LODM
+from .optics.coronagraph import FocalPlane
 from .optics.modes import kl_basis, low_order_filter
 from .optics.pupil import make_pupil
 from .piaan import PiaanIFU
@@ -231,6 +232,7 @@ class Instrument:
     rows: WavelengthRows
     ifu: Optional[Any]               # piaan.PiaanIFU or None
     psf: Psf730
+    focal: FocalPlane                # PSF and perfect-coronagraph PSF at the science wavelengths
     calibration_parts_s: Dict[str, float]
 
     # ------------------------------------------------------------------ build
@@ -281,6 +283,7 @@ class Instrument:
         self._build_channels(cfg)
         self.ifu = PiaanIFU.from_config(cfg.piaan, pupil) if cfg.piaan.enabled else None
         self.psf = Psf730(pupil, self.rows.wavelengths_m[self.rows.psf])
+        self.focal = FocalPlane(pupil, self.rows.science_wavelengths_m)
         self.projection = ModalProjection(self.modes, self.pupil_weights, str(f.reconstructor_dtype))
         return self
 

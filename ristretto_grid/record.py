@@ -10,6 +10,10 @@ Dimensions
 ``time``        decimated time series [s]
 ``mode``        controlled KL modes (1-based index)
 ``psf_y``, ``psf_x``  long-exposure PSF pixels [lambda/D at 730 nm]
+``focal_y``, ``focal_x``  science focal-plane pixels [lambda0/D, lambda0 = 730 nm], one grid
+                for every wavelength (fixed in angle; optics/coronagraph.py)
+``separation``  separation of the contrast curves' annuli [lambda0/D]; at wavelength lambda it
+                is separation * lambda0 / lambda in lambda/D
 
 Status values: ``ok``, ``diverged``, ``failed`` (raised an error). A run that is not ``ok``
 carries NaN in every number; its ``reason`` says why.
@@ -46,6 +50,12 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "wfe_low_order_nm_t": (("time",), "nm", "low-order residual wavefront error RMS (decimated time series)"),
     "mode_residual_var": (("mode",), "nm2", "residual variance per controlled KL mode after convergence"),
     "psf_730": (("psf_y", "psf_x"), "1", "long-exposure PSF at 730 nm, normalised to the peak of the unaberrated PSF"),
+    "psf": (("wavelength", "focal_y", "focal_x"), "1", "long-exposure PSF per science wavelength on the common angular grid, normalised to the peak of that wavelength's unaberrated PSF"),
+    "psf_coronagraph": (("wavelength", "focal_y", "focal_x"), "1", "long-exposure perfect-coronagraph PSF (each frame's field minus its projection on the unaberrated pupil field) per science wavelength, normalised to the peak of that wavelength's unaberrated PSF"),
+    "contrast_mean": (("wavelength", "separation"), "1", "azimuthal mean of psf_coronagraph in annuli of 0.5 lambda0/D (raw contrast)"),
+    "contrast_std": (("wavelength", "separation"), "1", "azimuthal standard deviation of psf_coronagraph in annuli of 0.5 lambda0/D"),
+    "contrast_max": (("wavelength", "separation"), "1", "azimuthal maximum of psf_coronagraph in annuli of 0.5 lambda0/D"),
+    "contrast_2lod": ((), "1", "contrast_mean at the fibers' 2 lambda0/D, averaged over the science wavelengths"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
     "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
@@ -73,6 +83,11 @@ COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     # units "1": lambda/D is not a unit CF tools (UDUNITS) accept; the long_name says it
     "psf_y": (("psf_y",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
     "psf_x": (("psf_x",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
+    "focal_y": (("focal_y",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
+    "focal_x": (("focal_x",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
+    "focal_mas": (("focal_x",), "mas", "science focal-plane coordinate (focal_x and focal_y) in milliarcseconds"),
+    "separation": (("separation",), "1", "separation from the star of the contrast curves, in units of lambda0/D (730 nm / 8 m)"),
+    "separation_mas": (("separation",), "mas", "separation from the star of the contrast curves in milliarcseconds"),
 }
 
 #: Variables every record has (the rest are optional extras of the e2e model).

@@ -106,6 +106,12 @@ def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: f
         ax = inst.psf.axis_lod
         coords["psf_y"] = ax
         coords["psf_x"] = ax
+    if "psf_coronagraph" in out:
+        fp = inst.focal
+        coords.update(focal_y=fp.axis_lod0, focal_x=fp.axis_lod0, focal_mas=("focal_x", fp.axis_mas))
+    if "_separation_lod0" in out:
+        sep = out.pop("_separation_lod0")
+        coords.update(separation=sep, separation_mas=("separation", sep * inst.focal.axis_mas[1] / inst.focal.axis_lod0[1]))
     attrs.update({"start_time": t_start, "end_time": time.time(),
                   "breakdown_ms": str(timer.breakdown_ms())})
     return record.make_record(out, wl_sci, coords=coords, attrs=attrs)

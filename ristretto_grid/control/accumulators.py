@@ -10,6 +10,8 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
   ``science_every`` frames), residual variance per
   KL mode every 5 ms, HODM clipping, and the decimated time series;
 - :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
+- :class:`FocalPlaneAccumulator`: the long-exposure PSF and perfect-coronagraph PSF at every
+  science wavelength, one wavelength in turn every ~5 ms, and the contrast curves;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
   wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
   stride; the mean of the instantaneous couplings).
@@ -27,6 +29,7 @@ from typing import Any, Dict, List
 
 import numpy as np
 
+from ..optics.coronagraph import azimuthal_profile, radial_bins
 from ..record import N_FIBERS
 
 
@@ -181,3 +184,57 @@ class CouplingAccumulator:
         planet = self.planet / self.n
         planet[0] = np.nan                # no planet in the central fiber
         return {"rho_star": self.star / self.n, "rho_planet": planet}
+
+
+class FocalPlaneAccumulator:
+    """Long-exposure PSF and perfect-coronagraph PSF at every science wavelength
+    (``inst.focal``, optics/coronagraph.py) and their contrast curves.
+
+    One wavelength per sample, in turn, every ``every`` frames (a stride coprime with the LODM
+    offload period, so that each wavelength still visits every phase of the offload cycle):
+    one transform per sample keeps the cost a few per cent of a frame.
+    """
+
+    SEPARATION_STEP_LOD0 = 0.5       # width of the contrast curves' annuli [lambda0/D]
+    FIBER_SEPARATION_LOD0 = 2.0      # the outer fibers' separation [lambda0/D]
+
+    def __init__(self, inst: Any, every: int):
+        self.focal = inst.focal
+        rows = inst.rows
+        self.sci = rows.science
+        self.k_phase = (2 * np.pi / np.asarray(rows.wavelengths_m))[self.sci]   # float64 [rad/m]
+        self.every = max(1, int(every))
+        nw = rows.n_science
+        self.acc_psf = np.zeros((nw,) + self.focal.shape)
+        self.acc_coro = np.zeros((nw,) + self.focal.shape)
+        self.n = np.zeros(nw, dtype=np.int64)
+        self.n_samples = 0
+
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the focal-plane images need their science rows")
+            i = self.n_samples % len(self.n)
+            self.n_samples += 1
+            psf, coro = self.focal.images_fast(i, f.residual_m[self.sci.start + i] * self.k_phase[i])
+            self.acc_psf[i] += psf
+            self.acc_coro[i] += coro
+            self.n[i] += 1
+
+    def result(self) -> Dict[str, Any]:
+        if not np.all(self.n):
+            return {}
+        psf = (self.acc_psf / self.n[:, None, None]).astype(np.float32)
+        coro = (self.acc_coro / self.n[:, None, None]).astype(np.float32)
+        fp = self.focal
+        max_lod0 = float(fp.axis_lod0[-1]) - self.SEPARATION_STEP_LOD0 / 2
+        centres, idx = radial_bins(fp.separation_lod0(), self.SEPARATION_STEP_LOD0, max_lod0)
+        prof = np.array([azimuthal_profile(c, idx, len(centres)) for c in coro])   # (nw, 3, n_sep)
+        j2 = int(np.argmin(np.abs(centres - self.FIBER_SEPARATION_LOD0)))
+        return {"psf": psf, "psf_coronagraph": coro,
+                "contrast_mean": prof[:, 0], "contrast_std": prof[:, 1], "contrast_max": prof[:, 2],
+                "contrast_2lod": float(np.mean(prof[:, 0, j2])),
+                "_separation_lod0": centres}

@@ -1,0 +1,72 @@
+"""The science focal plane (optics/coronagraph.py): geometry, perfect coronagraph, speckles."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ristretto_grid.config import SCIENCE_WAVELENGTHS_M
+from ristretto_grid.optics.coronagraph import FocalPlane, azimuthal_profile, radial_bins
+from ristretto_grid.optics.pupil import make_pupil
+
+
+@pytest.fixture(scope="module")
+def pupil():
+    return make_pupil(96)
+
+
+@pytest.fixture(scope="module")
+def focal(pupil):
+    return FocalPlane(pupil, SCIENCE_WAVELENGTHS_M)
+
+
+def test_grid_reaches_30_lod_at_840nm_and_nyquist_at_620nm(focal):
+    edge_lod_840 = focal.axis_lod0[-1] * 730e-9 / 840e-9
+    assert edge_lod_840 >= 30.0
+    assert focal.pixel_lod0 <= 0.5 * 620e-9 / 730e-9
+    assert focal.axis_lod0[focal.n_focal // 2] == 0.0          # a pixel on the star
+    # lambda0/D = 730 nm / 8 m = 18.82 mas
+    assert focal.axis_mas[1] - focal.axis_mas[0] == pytest.approx(0.4 * 18.822, rel=1e-3)
+
+
+@pytest.mark.parametrize("piston_rad", [0.0, 1.3])
+def test_flat_wavefront_leaves_nothing_through_the_coronagraph(focal, pupil, piston_rad):
+    # <= 1e-10 of the unaberrated peak everywhere, every wavelength, with the spiders
+    ph = np.full(pupil.n_px ** 2, piston_rad)
+    for i in range(focal.n_wavelengths):
+        for psf, coro in (focal.images(i, ph), focal.images_fast(i, ph)):
+            assert psf.max() == pytest.approx(1.0, rel=1e-5)
+            assert coro.max() <= 1e-10
+
+
+def test_fast_images_are_the_mft_images(focal, pupil):
+    ph = np.random.default_rng(0).normal(0.0, 0.3, pupil.n_px ** 2)
+    for i in (0, focal.n_wavelengths - 1):
+        (p, c), (pf, cf) = focal.images(i, ph), focal.images_fast(i, ph)
+        assert np.abs(pf - p).max() < 1e-5 * p.max()
+        assert np.abs(cf - c).max() < 1e-4 * c.max()
+
+
+@pytest.mark.parametrize("wavelength_m,f_cycles", [(620e-9, 6), (730e-9, 12), (840e-9, 18)])
+def test_sinusoidal_ripple_gives_two_speckles_of_contrast_pi_a_over_lambda_squared(pupil, wavelength_m, f_cycles):
+    # OPD a cos(2 pi f x / D): speckles at +-f lambda/D of contrast (pi a / lambda)^2, within 5 %
+    a_m = 3e-9
+    fp = FocalPlane(pupil, [wavelength_m], lambda0_m=wavelength_m, pixel_lod0=0.5, half_width_lod0=22.0)
+    x = np.asarray(pupil.grid.x)
+    ph = 2 * np.pi / wavelength_m * a_m * np.cos(2 * np.pi * f_cycles * x / pupil.diameter_m)
+    expected = (np.pi * a_m / wavelength_m) ** 2
+    c0 = fp.n_focal // 2
+    for _, coro in (fp.images(0, ph), fp.images_fast(0, ph)):
+        for j in (c0 - 2 * f_cycles, c0 + 2 * f_cycles):
+            assert coro[c0, j] == pytest.approx(expected, rel=0.05)
+        # and nothing comparable elsewhere (the coronagraph removed the star)
+        assert coro[c0, c0] < 1e-3 * expected
+
+
+def test_azimuthal_profile_of_a_radial_image(focal):
+    r = focal.separation_lod0()
+    centres, idx = radial_bins(r, 0.5, 30.0)
+    mean, std, mx = azimuthal_profile(r, idx, len(centres))
+    assert centres[4] == 2.0
+    assert np.allclose(mean[2:], centres[2:], atol=0.05)     # annulus mean radius = its centre (0.4 px)
+    assert np.all(std[1:] <= 0.5 / np.sqrt(12) + 0.02)         # uniform within +-0.25
+    assert np.all(mx[1:] <= centres[1:] + 0.25)
