@@ -12,6 +12,9 @@ Dimensions
 ``psf_y``, ``psf_x``  long-exposure PSF pixels [lambda/D at 730 nm]
 ``focal_y``, ``focal_x``  science focal-plane pixels [lambda0/D, lambda0 = 730 nm], one grid
                 for every wavelength (fixed in angle; optics/coronagraph.py)
+``spatial_freq``  spatial frequency of the residual PSDs [cycles per pupil]; ``psd_kx``,
+                ``psd_ky`` those of the 2-D PSD; ``psd_wavelength`` their wavelength rows [m]
+``psd_term``    the Fourier model's error terms and their total
 ``separation``  separation of the contrast curves' annuli [lambda0/D]; at wavelength lambda it
                 is separation * lambda0 / lambda in lambda/D
 
@@ -56,6 +59,9 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "contrast_std": (("wavelength", "separation"), "1", "azimuthal standard deviation of psf_coronagraph in annuli of 0.5 lambda0/D"),
     "contrast_max": (("wavelength", "separation"), "1", "azimuthal maximum of psf_coronagraph in annuli of 0.5 lambda0/D"),
     "contrast_2lod": ((), "1", "contrast_mean at the fibers' 2 lambda0/D, averaged over the science wavelengths"),
+    "residual_psd": (("psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the long-exposure spatial PSD of the residual OPD, in m^2 per (cycles/m)^2 (optics/spatial_psd.py)"),
+    "residual_psd_2d": (("psd_wavelength", "psd_ky", "psd_kx"), "m4", "long-exposure 2-D spatial PSD of the residual OPD, in m^2 per (cycles/m)^2, |kx|, |ky| <= 32 cycles per pupil"),
+    "fourier_psd": (("psd_term", "psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the Fourier model's OPD PSD per error term of the same configuration (psd_term: fitting, aliasing, servo_lag, noise, dar, chromatism, servo_dar, total), in m^2 per (cycles/m)^2, on the axis of residual_psd"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
     "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
@@ -86,6 +92,11 @@ COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "focal_y": (("focal_y",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
     "focal_x": (("focal_x",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
     "focal_mas": (("focal_x",), "mas", "science focal-plane coordinate (focal_x and focal_y) in milliarcseconds"),
+    "spatial_freq": (("spatial_freq",), "1", "spatial frequency of the residual PSDs, in cycles per pupil (8 m)"),
+    "psd_wavelength": (("psd_wavelength",), "m", "wavelength row of the residual PSDs: the R-WFS one and the science one closest to 730 nm"),
+    "psd_kx": (("psd_kx",), "1", "spatial frequency along x of residual_psd_2d, in cycles per pupil"),
+    "psd_ky": (("psd_ky",), "1", "spatial frequency along y of residual_psd_2d, in cycles per pupil"),
+    "psd_term": (("psd_term",), "", "error term of the Fourier model (total: their sum)"),
     "separation": (("separation",), "1", "separation from the star of the contrast curves, in units of lambda0/D (730 nm / 8 m)"),
     "separation_mas": (("separation",), "mas", "separation from the star of the contrast curves in milliarcseconds"),
 }

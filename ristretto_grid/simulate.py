@@ -112,9 +112,26 @@ def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: f
     if "_separation_lod0" in out:
         sep = out.pop("_separation_lod0")
         coords.update(separation=sep, separation_mas=("separation", sep * inst.focal.axis_mas[1] / inst.focal.axis_lod0[1]))
+    if "_psd_k_cycles" in out:
+        _add_psd_axes(spec, out, coords)
     attrs.update({"start_time": t_start, "end_time": time.time(),
                   "breakdown_ms": str(timer.breakdown_ms())})
     return record.make_record(out, wl_sci, coords=coords, attrs=attrs)
+
+
+def _add_psd_axes(spec: RunSpec, out: Dict[str, Any], coords: Dict[str, Any]) -> None:
+    """The residual PSD's axes, and beside it the Fourier model's per-term PSDs of the same
+    configuration on the same axis (``fourier_psd``)."""
+    from .fourier.model import PSD_TERMS, term_psd_profiles   # local: the Fourier model is a heavier import (numba)
+
+    k = out.pop("_psd_k_cycles")
+    wl = out.pop("_psd_wavelength_m")
+    k2 = out.pop("_psd_k2d_cycles")
+    kf, prof = term_psd_profiles(spec, wl)
+    if kf.shape == k.shape and np.allclose(kf, k):
+        out["fourier_psd"] = prof
+        coords["psd_term"] = np.array(PSD_TERMS)
+    coords.update(spatial_freq=k, psd_wavelength=wl, psd_ky=k2, psd_kx=k2)
 
 
 def summary_dict(ds: xr.Dataset) -> Dict[str, Any]:

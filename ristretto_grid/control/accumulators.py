@@ -12,6 +12,8 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
 - :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
 - :class:`FocalPlaneAccumulator`: the long-exposure PSF and perfect-coronagraph PSF at every
   science wavelength, one wavelength in turn every ~5 ms, and the contrast curves;
+- :class:`ResidualPsdAccumulator`: the spatial PSD of the residual OPD at the R-WFS wavelength
+  and at 730 nm, on the focal-plane stride;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
   wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
   stride; the mean of the instantaneous couplings).
@@ -30,6 +32,7 @@ from typing import Any, Dict, List
 import numpy as np
 
 from ..optics.coronagraph import azimuthal_profile, radial_bins
+from ..optics.spatial_psd import SpatialPsd, azimuthal_average
 from ..record import N_FIBERS
 
 
@@ -238,3 +241,42 @@ class FocalPlaneAccumulator:
                 "contrast_mean": prof[:, 0], "contrast_std": prof[:, 1], "contrast_max": prof[:, 2],
                 "contrast_2lod": float(np.mean(prof[:, 0, j2])),
                 "_separation_lod0": centres}
+
+
+class ResidualPsdAccumulator:
+    """Long-exposure spatial PSD of the residual OPD (optics/spatial_psd.py) at the R-WFS
+    wavelength row and at the science row closest to 730 nm, every ``every`` frames."""
+
+    STEP_CYCLES = 0.5            # annuli of the azimuthal average [cycles per pupil]
+    HALF_WIDTH_2D_CYCLES = 32.0  # the stored 2-D PSD: |kx|, |ky| <= this [cycles per pupil]
+
+    def __init__(self, inst: Any, every: int):
+        rows = inst.rows
+        self.rows = (rows.rwfs, rows.psf)
+        self.wavelengths_m = tuple(rows.wavelengths_m[r] for r in self.rows)
+        self.every = max(1, int(every))
+        self.est = [SpatialPsd(inst.pupil) for _ in self.rows]
+
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the residual PSD needs its science rows")
+            for r, e in zip(self.rows, self.est):
+                e.add(f.residual_m[r])
+
+    def result(self) -> Dict[str, Any]:
+        if not self.est[0].count:
+            return {}
+        e0 = self.est[0]
+        kc = e0.k_cycles_per_pupil()
+        maps = [e.mean_psd for e in self.est]
+        k, _ = azimuthal_average(maps[0], kc, self.STEP_CYCLES)
+        prof = np.array([azimuthal_average(m, kc, self.STEP_CYCLES)[1] for m in maps])
+        k1 = (np.arange(e0.n) - e0.n // 2) * e0.dk * e0.diameter_m
+        keep = np.abs(k1) <= self.HALF_WIDTH_2D_CYCLES + 1e-9
+        return {"residual_psd": prof,
+                "residual_psd_2d": np.array([m[np.ix_(keep, keep)] for m in maps], dtype=np.float32),
+                "_psd_k_cycles": k, "_psd_k2d_cycles": k1[keep], "_psd_wavelength_m": np.array(self.wavelengths_m)}

@@ -43,7 +43,8 @@ from ..optics.atmosphere import Atmosphere
 from ..optics.disturbances import build_disturbances
 from ..threads import one_blas_thread
 from ..wfs.detector import Detector
-from .accumulators import CouplingAccumulator, FocalPlaneAccumulator, Frame, PsfAccumulator, ResidualStatistics
+from .accumulators import (CouplingAccumulator, FocalPlaneAccumulator, Frame, PsfAccumulator, ResidualPsdAccumulator,
+                           ResidualStatistics)
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
 from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
@@ -64,7 +65,8 @@ class FrameTimer:
     ``parts`` has the keys of SPEC section 10 (atmosphere, dm, rwfs, bwfs, reconstruction,
     control, piaan) and sums to the frame; ``details`` splits some of them further (they overlap
     the parts): ``optical_gain_probes`` (the gates' and the periodic optical-gain probes, in
-    control), ``statistics``, ``psf`` and ``focal_plane`` (the accumulators, in control), and
+    control), ``statistics``, ``psf`` and ``focal_plane`` (the accumulators, in control; ``focal_plane``
+    includes the residual's spatial PSD), and
     ``modulated_frames`` (the whole frames run on the modulated bootstrap sensor, with their
     count in ``n_modulated``).
     """
@@ -352,8 +354,10 @@ class Loop:
         stats = ResidualStatistics(inst, s.rate_hz, self.n_frames, s.science_every)
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.coupling_every) if inst.ifu is not None else None
-        focal = FocalPlaneAccumulator(inst, science_stride(FOCAL_SAMPLE_S, s.rate_hz, s.offload_every))
-        science_users = [a for a in (stats, psf, couplings, focal) if a is not None]
+        focal_every = science_stride(FOCAL_SAMPLE_S, s.rate_hz, s.offload_every)
+        focal = FocalPlaneAccumulator(inst, focal_every)
+        spsd = ResidualPsdAccumulator(inst, focal_every)
+        science_users = [a for a in (stats, psf, couplings, focal, spsd) if a is not None]
         n_sensor = rows.science.start                           # rows before the science rows
         every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows
         gates = self._gates(res)
@@ -409,6 +413,7 @@ class Loop:
             psf.add(frame)
             t_focal = pc()
             focal.add(frame)
+            spsd.add(frame)
             t7 = pc(); T.add("control", t7 - t6); T.add_detail("psf", t_focal - t_psf)   # statistics count as control
             T.add_detail("focal_plane", t7 - t_focal)
             if couplings is not None:                               # 5. PIAAN couplings
@@ -423,7 +428,7 @@ class Loop:
             if progress is not None:
                 progress(k + 1, self.n_frames)
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
-        return self._result((stats, psf, couplings, focal), pc() - t_wall0)
+        return self._result((stats, psf, couplings, focal, spsd), pc() - t_wall0)
 
     def _disturbed_opd(self, t: float, turb: np.ndarray, n_rows: Optional[int] = None) -> np.ndarray:
         """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m];

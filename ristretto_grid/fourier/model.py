@@ -39,6 +39,7 @@ Public API
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -55,6 +56,7 @@ from ..cache import cached_arrays
 from ..config import (ConfigError, ConfigLike, PiaanConfig, RunConfig, WFSConfig, as_structured, resolve,
                       to_plain, validate)
 from ..optics.pupil import VLT_DIAMETER_M, VLT_OBSTRUCTION_M, make_pupil
+from ..optics.spatial_psd import azimuthal_average
 from ..piaan import PiaanIFU
 from ..servo import Integrator
 from . import control as fcontrol
@@ -303,6 +305,36 @@ class FourierModel:
             wfe_low_order_nm=to_nm(var_lo), wfe_open_loop_nm=float(to_nm(var_ol)),
             strehl=strehl, gamma=gam, rho_star=rho_s, rho_planet=rho_p, psf_730=psf,
             psf_axis_lod=axis, info=info)
+
+
+# ---------------------------------------------------------------------- per-term PSD profiles
+#: Names along the record's ``psd_term``: the model's terms and their sum.
+PSD_TERMS = TERMS + ("total",)
+
+
+def term_psd_profiles(config: ConfigLike, wavelengths_m: Any, step_cycles: float = 0.5) -> Tuple[np.ndarray, np.ndarray]:
+    """(k [cycles per pupil], (len(PSD_TERMS), n_wl, n_k) azimuthal averages of each term's OPD
+    PSD [m^2 / (cycles/m)^2]) of ``config`` at ``wavelengths_m`` (the R-WFS one included: its DAR
+    and chromatism are 0), on the axis of :class:`~ristretto_grid.optics.spatial_psd.SpatialPsd`
+    (same grid, same annuli).
+
+    The model of the same configuration as the end-to-end run: with ``ablation.ideal_sensor``
+    the sensors have no aliasing (the term is 0) and, without ``ablation.ideal_sensor_noise``,
+    no noise; the other ablations are not modelled."""
+    c = resolve(config).config
+    c = dataclasses.replace(c, piaan=dataclasses.replace(c.piaan, wavelengths_m=[float(w) for w in wavelengths_m]))
+    model = FourierModel(c, _validated=True)            # psd_terms needs no PIAAN coupling
+    tps = model.psd_terms()
+    if c.ablation.ideal_sensor:
+        tps["aliasing"][:] = 0.0
+        if not c.ablation.ideal_sensor_noise:
+            tps["noise"][:] = 0.0
+    tps["total"] = sum(tps[name] for name in TERMS)
+    kc = model.grid.k * model.diameter_m
+    k, _ = azimuthal_average(tps["total"][0], kc, step_cycles)
+    prof = np.array([[azimuthal_average(tps[name][i], kc, step_cycles)[1] for i in range(len(wavelengths_m))]
+                     for name in PSD_TERMS])
+    return k, prof
 
 
 # ---------------------------------------------------------------------- instrument part

@@ -1,45 +1,36 @@
 """Spatial power spectral density of a pupil-plane OPD (the end-to-end residual's PSD).
 
-The estimate is the periodogram of the OPD windowed by a smooth taper ``w`` (piston removed
-with the same weights), zero-padded ``pad`` times:
+The estimate is pre-whitened: the periodograms of the OPD's first differences along x and
+along y, each windowed by the pupil's amplitude transmission (``min`` of the two pixels'),
+mean removed, zero-padded ``pad`` times, summed and divided by the differences' response
+``4 (sin^2(pi kx dx) + sin^2(pi ky dx))``:
 
-    P(k) = |sum_x w(x) opd(x) e^{-2 pi i k.x} dx^2|^2 / (sum_x w(x)^2 dx^2)      [m^2 / (cycles/m)^2],
+    P(k) = sum_a |sum_x w_a d_a(x) e^{-2 pi i k.x} dx^2|^2 / (sum_x w_a^2 dx^2) / |H(k)|^2
+                                                                   [m^2 / (cycles/m)^2],
 
-so that ``sum_k P(k) dk^2`` is the pupil-weighted mean square of the OPD (Parseval). With
-``pad = 2`` the frequency grid is the Fourier model's (:class:`ristretto_grid.fourier.psd.
-FrequencyGrid`: ``n = 2 n_px``, ``dk = 1 / (2 D)``, zero frequency at ``n // 2``), so the
+Why pre-whitened: a periodogram of the OPD itself leaks the strong low-frequency power (tip,
+tilt, focus) through the pupil edge's |FT|^2 tail (~k^-3, shallower than the turbulence's
+k^-11/3): on open-loop screens it overestimates 1.5x at 2 and 4x at 20 cycles per pupil, and
+a smooth taper instead widens the spectral response enough to bias 2-8 cycles by 1.2-1.9x.
+The differences' spectrum (~k^-5/3) is flatter than the window's tail, so neither happens:
+on von Karman FFT screens the estimate is within 5 % of the PSD from 2 to 40 cycles per
+pupil, 0.82 of it in 1-2 cycles (the pupil's own spectral resolution;
+docs/findings/psf-psd.md).
+
+With ``pad = 2`` the frequency grid is the Fourier model's (:class:`ristretto_grid.fourier.
+psd.FrequencyGrid`: ``n = 2 n_px``, ``dk = 1 / (2 D)``, zero frequency at ``n // 2``), so the
 two compare pixel by pixel.
-
-Why a taper and not the pupil's transmission: the hard edge of the pupil leaks the strong
-low-frequency power (tip, tilt, focus) into every frequency through the edge's |FT|^2 tail
-(~k^-3, shallower than the turbulence's k^-11/3): on an open-loop screen the transmission
-window overestimates the PSD 1.5x at 2 and 4x at 20 cycles per pupil. The taper is
-``(1 - r^2)^2`` on the disc of diameter D (r in units of the pupil radius), times a smooth
-(sin^2) rise from 0 at the central obstruction's radius to 1 at twice it, so that the
-unsensed OPD behind the obstruction does not enter; the spiders' thin shadows are kept (the
-DMs are continuous there). The taper's spectral width (~2 cycles per pupil) smooths the
-estimate below ~2 cycles per pupil (docs/findings/psf-psd.md).
 """
 from __future__ import annotations
 
-from typing import Any, Tuple
+from typing import Any, Optional, Tuple
 
 import numpy as np
 
-from .pupil import VLT_OBSTRUCTION_M
-
-
-def psd_window(pupil: Any, obstruction_m: float = VLT_OBSTRUCTION_M) -> np.ndarray:
-    """(N,) taper of the estimate (module docstring)."""
-    r = np.hypot(np.asarray(pupil.grid.x), np.asarray(pupil.grid.y)) / (0.5 * float(pupil.diameter_m))
-    ro = obstruction_m / float(pupil.diameter_m)
-    rise = np.where(r < ro, 0.0, np.where(r < 2 * ro, np.sin(0.5 * np.pi * (r - ro) / ro) ** 2, 1.0))
-    return np.clip(1.0 - r * r, 0.0, None) ** 2 * rise
-
 
 class SpatialPsd:
-    """Periodogram of OPD maps on ``pupil`` (module docstring); :meth:`add` accumulates, the
-    2-D mean is :attr:`mean_psd`, its azimuthal average :meth:`azimuthal`."""
+    """Pre-whitened periodogram of OPD maps on ``pupil`` (module docstring); :meth:`add`
+    accumulates, :attr:`mean_psd` is the centred 2-D mean, :func:`azimuthal_average` its profile."""
 
     def __init__(self, pupil: Any, pad: int = 2):
         n = int(pupil.n_px)
@@ -48,20 +39,29 @@ class SpatialPsd:
         self.diameter_m = float(pupil.diameter_m)
         self.dx = self.diameter_m / n
         self.dk = 1.0 / (self.n * self.dx)                     # [cycles/m]
-        self.w = psd_window(pupil)
-        self.w_mean = self.w / np.sum(self.w)
-        self.norm = self.dx ** 4 / (np.sum(self.w ** 2) * self.dx ** 2)
+        t = np.asarray(pupil.transmission, dtype=np.float64).reshape(n, n)
+        self.w = (np.minimum(t[:-1, :], t[1:, :]), np.minimum(t[:, :-1], t[:, 1:]))   # windows of d/dy, d/dx
+        self.w_mean = tuple(w / np.sum(w) for w in self.w)
+        self.norm = tuple(self.dx ** 2 / np.sum(w ** 2) for w in self.w)
+        k1 = (np.arange(self.n) - self.n // 2) * self.dk
+        h = 4.0 * (np.sin(np.pi * k1[None, :] * self.dx) ** 2 + np.sin(np.pi * k1[:, None] * self.dx) ** 2)
+        h[self.n // 2, self.n // 2] = np.inf                   # no estimate at k = 0
+        self.inv_h = 1.0 / h
         self._buf = np.zeros((self.n, self.n))
         self._acc = np.zeros((self.n, self.n))
         self.count = 0
 
     def periodogram(self, opd_m: np.ndarray) -> np.ndarray:
-        """(n, n) periodogram of one OPD map (N,) [m], centred (zero frequency at ``n // 2``)."""
-        o = np.asarray(opd_m, dtype=np.float64)
-        n = self.n_px
-        self._buf[:n, :n] = ((o - self.w_mean @ o) * self.w).reshape(n, n)
-        f = np.fft.fftshift(np.fft.fft2(self._buf))
-        return (f.real ** 2 + f.imag ** 2) * self.norm
+        """(n, n) PSD estimate of one OPD map (N,) [m], centred (zero frequency at ``n // 2``)."""
+        o = np.asarray(opd_m, dtype=np.float64).reshape(self.n_px, self.n_px)
+        out = np.zeros((self.n, self.n))
+        for axis, w, wm, norm in zip((0, 1), self.w, self.w_mean, self.norm):
+            d = np.diff(o, axis=axis)
+            self._buf[:] = 0.0
+            self._buf[: d.shape[0], : d.shape[1]] = (d - np.sum(wm * d)) * w
+            f = np.fft.fft2(self._buf)
+            out += (f.real ** 2 + f.imag ** 2) * norm
+        return np.fft.fftshift(out) * self.inv_h
 
     def add(self, opd_m: np.ndarray) -> None:
         self._acc += self.periodogram(opd_m)
@@ -79,9 +79,10 @@ class SpatialPsd:
 
 
 def azimuthal_average(psd_2d: np.ndarray, k_cycles_per_pupil: np.ndarray, step: float = 0.5,
-                      k_max: float = None) -> Tuple[np.ndarray, np.ndarray]:
+                      k_max: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
     """(bin centres [cycles per pupil], mean of ``psd_2d`` in each annulus): annuli of ``step``
-    centred on multiples of it, out to ``k_max`` (default: the grid's Nyquist radius)."""
+    centred on multiples of it, out to ``k_max`` (default: the grid's Nyquist radius); the
+    first bin (a disc around k = 0, where the estimate is 0) is NaN."""
     k = np.asarray(k_cycles_per_pupil)
     if k_max is None:
         k_max = float(np.max(np.abs(k[k.shape[0] // 2])))
@@ -92,4 +93,6 @@ def azimuthal_average(psd_2d: np.ndarray, k_cycles_per_pupil: np.ndarray, step: 
     cnt = np.bincount(idx[keep], minlength=n_bins).astype(float)
     s = np.bincount(idx[keep], weights=np.asarray(psd_2d, dtype=float).reshape(-1)[keep], minlength=n_bins)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return centres, s / cnt
+        prof = s / cnt
+    prof[0] = np.nan
+    return centres, prof
