@@ -26,7 +26,9 @@ loop reconstructor's bytes, and the PIAAN coupling of a flat phase once per coup
 
 ``run_simulate_bench`` (``bench --run``) times a whole ``simulate`` of the config (default
 duration) instead and splits its wall time: calibration load, the modulated bootstrap frames,
-the optical-gain probes, statistics, PSF, the rest of the frames, and the record assembly.
+the optical-gain probes, statistics, PSF, the focal plane (PSFs and coronagraphic PSFs per
+wavelength, and the residual's spatial PSD), the rest of the frames, the record assembly and
+the Fourier model's per-term PSDs that simulate adds beside the residual's.
 """
 from __future__ import annotations
 
@@ -197,6 +199,12 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
         record.make_record({**vals, "status": "ok", "reason": ""}, list(cfg.piaan.wavelengths_m),
                            coords={"time": out["_time"]})
         record_s = time.perf_counter() - rec_t0
+        fourier_s = 0.0
+        if "_psd_wavelength_m" in out:                # simulate's Fourier per-term PSDs beside the residual's
+            from .fourier.model import term_psd_profiles   # local: the Fourier model is a heavier import (numba)
+            t_f = time.perf_counter()
+            term_psd_profiles(cfg, out["_psd_wavelength_m"])
+            fourier_s = time.perf_counter() - t_f
         floor = machine_floor_ms(inst, loop.settings.coupling_every)
     n = loop.n_frames
     d = timer.details
@@ -204,13 +212,15 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
     loop_s = t3 - t2
     split = {"calibration_load": t1 - t0, "loop_setup": t2 - t1, "bootstrap_frames": mod_s,
              "optical_gain_probes": d.get("optical_gain_probes", 0.0), "statistics": d.get("statistics", 0.0),
-             "psf": d.get("psf", 0.0), "record": record_s}
-    split["other_frames"] = loop_s - mod_s - split["optical_gain_probes"] - split["statistics"] - split["psf"]
+             "psf": d.get("psf", 0.0), "focal_plane": d.get("focal_plane", 0.0), "record": record_s,
+             "fourier_psd": fourier_s}
+    split["other_frames"] = (loop_s - mod_s - split["optical_gain_probes"] - split["statistics"] - split["psf"]
+                             - split["focal_plane"])
     ms = 1e3 * loop_s / n
     return {
         "mode": "run", "duration_s": dur, "frames": n, "ms_per_frame": round(ms, 4),
         "stored_ms_per_frame": round(float(out["ms_per_frame"]), 4),
-        "wall_s": round(t3 - t0 + record_s, 3),
+        "wall_s": round(t3 - t0 + record_s + fourier_s, 3),
         "split_s": {k: round(v, 3) for k, v in split.items()},
         "bootstrap_ms_per_frame": round(1e3 * mod_s / timer.n_modulated, 4) if timer.n_modulated else None,
         "unmodulated_ms_per_frame": round(1e3 * (loop_s - mod_s) / max(n - timer.n_modulated, 1), 4),

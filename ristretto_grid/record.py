@@ -38,6 +38,9 @@ STATUSES = (STATUS_OK, STATUS_DIVERGED, STATUS_FAILED)
 RHO_STAR_REQUIREMENT = 1e-4
 RHO_PLANET_REQUIREMENT = 0.5
 
+#: Along ``psd_term`` of ``fourier_psd``: the Fourier model's error terms and their sum.
+PSD_TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism", "servo_dar", "total")
+
 # name: (dims, units, long_name)
 VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "rho_star": (("fiber", "wavelength"), "1", "fraction of the star's light coupled into the fiber (long exposure)"),

@@ -46,7 +46,7 @@ def test_bench_run_splits_a_whole_simulate():
     assert r["frames"] == 200 and r["n_modulated_frames"] == 40        # 10 ms bootstrap at 4 kHz
     s = r["split_s"]
     assert set(s) == {"calibration_load", "loop_setup", "bootstrap_frames", "optical_gain_probes", "statistics",
-                      "psf", "record", "other_frames"}
+                      "psf", "focal_plane", "record", "fourier_psd", "other_frames"}
     assert all(v >= 0 for v in s.values())
     assert s["optical_gain_probes"] > 0                                 # the hand-over probes ran
     assert r["bootstrap_ms_per_frame"] > 0 and r["unmodulated_ms_per_frame"] > 0

@@ -49,7 +49,7 @@ def test_estimate_of_independent_fft_screens_matches_von_karman(pupil):
 
 def test_open_loop_screens_of_the_simulator_match_von_karman(pupil):
     # the simulator's frozen-flow screens (all layers, 1600 nm row): each octave of 4-20 cycles
-    # per pupil within 10 % (2-4 is at 0.90 over 8 seeds: docs/findings/psf-psd.md)
+    # per pupil within 10 % (docs/findings/psf-psd.md)
     cfg = resolve(compose([])).config
     est = SpatialPsd(pupil)
     for seed in (1, 2, 3):

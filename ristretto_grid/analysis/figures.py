@@ -33,7 +33,7 @@ from matplotlib import colormaps
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Rectangle
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
 from .. import record as rrec
@@ -743,9 +743,174 @@ def fourier_comparison(ds: xr.Dataset) -> xr.Dataset:
         return compare_with_fourier(ds.isel(run=np.flatnonzero(mask)))
 
 
+# --------------------------------------------------------------------------- focal plane and PSD
+def _config_of(ds: xr.Dataset, run: str) -> Dict[str, Any]:
+    i = str_values(ds["run"].values).index(run)
+    return load_config_yaml(str_values(ds["config_yaml"].values)[i])
+
+
+def _control_radius_lod(ds: xr.Dataset, run: str) -> float:
+    """The HODM's control radius [lambda/D]: (actuators across - 1) / 2."""
+    try:
+        return 0.5 * (int(_config_of(ds, run)["fidelity"]["hodm_actuators"]) - 1)
+    except (KeyError, ValueError, TypeError, IndexError):
+        return 20.0
+
+
+def _point_stack(ds: xr.Dataset, members: Sequence[str], name: str) -> np.ndarray:
+    """(n_seeds, ...) values of ``name`` of the ok seeds ``members`` (NaN-free ones)."""
+    return np.stack([np.asarray(ds[name].sel(run=r).values, float) for r in members])
+
+
+def coronagraph_psf(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
+    """Long-exposure perfect-coronagraph PSF at every science wavelength of one grid point
+    (log scale, normalised to the unaberrated peak, axes in lambda/D of each wavelength), the
+    HODM's control region (square, (n_act - 1)/2 lambda/D) and the fibers' ring (2 lambda0/D)
+    marked; the mean over the point's ok seeds."""
+    if "psf_coronagraph" not in ds:
+        raise FigureSkipped("the store has no psf_coronagraph")
+    run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run, frame)
+    one = ds.sel(run=members[0])
+    ax0 = _psf_axis(ds, one, "focal_x")
+    wl = np.asarray(ds["wavelength"].values, float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        img = np.nanmean(_point_stack(ds, members, "psf_coronagraph"), axis=0)      # (wavelength, y, x)
+    nw = wl.size
+    fig, axes = _figure(nw, width=3.4, height=3.2, ncols=min(nw, 5))
+    axes = np.atleast_1d(axes).ravel()
+    fig.suptitle(_run_title("long-exposure perfect-coronagraph PSF", ds, run, seeds), fontsize=10)
+    rc = _control_radius_lod(ds, run)
+    sep0 = _fiber_separation_lod(ds, run)
+    lam0 = 730e-9
+    if not np.isfinite(img).any():
+        for ax in axes[:nw]:
+            _no_data(ax, "no coronagraphic PSF")
+        return fig
+    pos = img[np.isfinite(img) & (img > 0)]
+    vmax = math.log10(pos.max())
+    vmin = max(vmax - 5.0, math.log10(pos.min()))
+    for i, ax in enumerate(axes[:nw]):
+        s = lam0 / wl[i]                                   # lambda0/D -> lambda/D at wl[i]
+        x = ax0 * s
+        d = (x[1] - x[0]) if x.size > 1 else 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            im = ax.imshow(np.log10(img[i]), origin="lower", cmap="inferno", vmin=vmin, vmax=vmax,
+                           extent=(x[0] - d / 2, x[-1] + d / 2, x[0] - d / 2, x[-1] + d / 2))
+        ax.add_patch(Rectangle((-rc, -rc), 2 * rc, 2 * rc, fill=False, ec="w", ls=":", lw=1))
+        ax.add_patch(Circle((0, 0), sep0 * s, fill=False, ec="c", ls="--", lw=1))
+        ax.set_title(f"{wl[i] * 1e9:.0f} nm", fontsize=9)
+        ax.set_xlabel(f"x [lambda/D at {wl[i] * 1e9:.0f} nm]", fontsize=8)
+        if i == 0:
+            ax.set_ylabel("y [lambda/D]", fontsize=8)
+    cb = fig.colorbar(im, ax=list(axes[:nw]), shrink=0.8)
+    cb.set_label("log10 PSF / unaberrated peak")
+    axes[0].text(0.02, 0.02, f"dotted: control region +-{rc:g} lambda/D\ndashed: fibers ({sep0:g} lambda0/D)",
+                 transform=axes[0].transAxes, color="w", fontsize=6, va="bottom")
+    return fig
+
+
+def contrast_curves(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
+    """Raw contrast (azimuthal mean of the coronagraphic PSF / unaberrated peak) against
+    separation per science wavelength of one grid point: the mean over its ok seeds with the
+    standard error as a band, the azimuthal maximum dotted, the rho_star requirement (1e-4)
+    and the fibers' separation marked."""
+    if "contrast_mean" not in ds:
+        raise FigureSkipped("the store has no contrast_mean")
+    run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run, frame)
+    one = ds.sel(run=members[0])
+    sep = _psf_axis(ds, one, "separation")
+    wl = np.asarray(ds["wavelength"].values, float)
+    m, se, _ = _seed_mean(_point_stack(ds, members, "contrast_mean"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mx = np.nanmean(_point_stack(ds, members, "contrast_max"), axis=0)
+    fig, (a1,) = _figure(1, width=6.4, height=4.4)
+    fig.suptitle(_run_title("contrast (perfect coronagraph)", ds, run, seeds), fontsize=8)
+    if not np.isfinite(m).any():
+        _no_data(a1, "no contrast curve")
+        return fig
+    cols = _colors(wl.size)
+    for i in range(wl.size):
+        a1.plot(sep, m[i], color=cols[i], lw=1.3, label=f"{wl[i] * 1e9:.0f} nm")
+        if _has_se(se[i]):
+            a1.fill_between(sep, m[i] - np.nan_to_num(se[i]), m[i] + np.nan_to_num(se[i]), color=cols[i], alpha=0.25, lw=0)
+        a1.plot(sep, mx[i], color=cols[i], lw=0.6, ls=":")
+    a1.axhline(rrec.RHO_STAR_REQUIREMENT, color="r", ls="--", lw=1, label="requirement (1e-4)")
+    sep0 = _fiber_separation_lod(ds, run)
+    a1.axvline(sep0, color="c", ls="--", lw=1, label=f"fibers ({sep0:g} lambda0/D)")
+    rc = _control_radius_lod(ds, run)
+    a1.axvline(rc, color="0.5", ls=":", lw=1, label=f"control radius ({rc:g} lambda0/D at 730 nm)")
+    a1.set_yscale("log")
+    a1.set_xlim(0, float(np.nanmax(sep)))
+    a1.set_xlabel("separation [lambda0/D, lambda0 = 730 nm]")
+    a1.set_ylabel("contrast [1] (solid: azimuthal mean, dotted: max)")
+    top = a1.secondary_xaxis("top", functions=(lambda v: v * 18.8219, lambda v: v / 18.8219))
+    top.set_xlabel("separation [mas]")
+    a1.legend(fontsize=7, ncol=2)
+    return fig
+
+
+def residual_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
+    """Azimuthal spatial PSD of the residual OPD (end to end, mean over the point's ok seeds)
+    at the R-WFS wavelength and at 730 nm, beside the Fourier model's terms of the same
+    configuration: the figure from which the dominant term at each frequency is read."""
+    if "residual_psd" not in ds:
+        raise FigureSkipped("the store has no residual_psd")
+    run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run, frame)
+    one = ds.sel(run=members[0])
+    k = _psf_axis(ds, one, "spatial_freq")
+    e2e, e2e_se, _ = _seed_mean(_point_stack(ds, members, "residual_psd"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        four = np.nanmean(_point_stack(ds, members, "fourier_psd"), axis=0) if "fourier_psd" in ds else None
+    wl_psd = _psf_axis(ds, one, "psd_wavelength")
+    n = e2e.shape[0]
+    fig, axes = _figure(n, width=5.0, height=4.2)
+    axes = np.atleast_1d(axes).ravel()
+    fig.suptitle(_run_title("residual OPD PSD: end to end vs Fourier terms", ds, run, seeds), fontsize=10)
+    styles = {"fitting": ("tab:gray", "-"), "aliasing": ("tab:purple", "-"), "servo_lag": ("tab:blue", "-"),
+              "noise": ("tab:green", "-"), "dar": ("tab:orange", "-"), "chromatism": ("tab:brown", "-"),
+              "servo_dar": ("tab:pink", ":"), "total": ("k", "--")}
+    rc = _control_radius_lod(ds, run)
+    good = k > 0
+    if not np.isfinite(e2e).any():
+        for ax in axes[:n]:
+            _no_data(ax, "no residual PSD")
+        return fig
+    for j, ax in enumerate(axes[:n]):
+        ax.plot(k[good], e2e[j][good], color="r", lw=1.6, label="end to end")
+        if _has_se(e2e_se[j]):
+            ax.fill_between(k[good], (e2e[j] - np.nan_to_num(e2e_se[j]))[good], (e2e[j] + np.nan_to_num(e2e_se[j]))[good],
+                            color="r", alpha=0.25, lw=0)
+        if four is not None:
+            for t, name in enumerate(rrec.PSD_TERMS):
+                v = four[t, j][good]
+                if name == "servo_dar":
+                    v = np.abs(v)
+                if np.isfinite(v).any() and np.nanmax(v) > 0:
+                    c, ls = styles[name]
+                    ax.plot(k[good], v, color=c, ls=ls, lw=1.0, label=("|servo_dar|" if name == "servo_dar" else name))
+        ax.axvspan(1.5, 2.5, color="c", alpha=0.12, lw=0, label="rho_star band (1.5-2.5)")
+        ax.axvline(rc, color="0.5", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("spatial frequency [cycles per pupil]")
+        ax.set_ylabel("OPD PSD [m^2 / (cycles/m)^2]")
+        ax.set_title(f"{wl_psd[j] * 1e9:.0f} nm", fontsize=9)
+        pos = e2e[j][good][np.isfinite(e2e[j][good]) & (e2e[j][good] > 0)]
+        if pos.size:
+            ax.set_ylim(pos.min() * 1e-2, pos.max() * 10)
+    axes[0].legend(fontsize=6, ncol=2)
+    return fig
+
+
 # --------------------------------------------------------------------------- all of them
 FIGURES = ("rho_star_vs_seeing", "rho_planet_vs_strehl", "point_couplings", "integration_time_map",
-           "psf_730", "e2e_vs_fourier")
+           "psf_730", "e2e_vs_fourier", "coronagraph_psf", "contrast_curves", "residual_psd")
 
 
 def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
@@ -769,6 +934,9 @@ def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
         "integration_time_map": lambda: integration_time_map(ds, frame),
         "psf_730": lambda: psf(ds, chosen, frame),
         "e2e_vs_fourier": lambda: e2e_vs_fourier(ds),
+        "coronagraph_psf": lambda: coronagraph_psf(ds, chosen, frame),
+        "contrast_curves": lambda: contrast_curves(ds, chosen, frame),
+        "residual_psd": lambda: residual_psd(ds, chosen, frame),
     }
     result: Dict[str, str] = {}
     for name in only or FIGURES:

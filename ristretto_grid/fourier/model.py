@@ -309,7 +309,8 @@ class FourierModel:
 
 # ---------------------------------------------------------------------- per-term PSD profiles
 #: Names along the record's ``psd_term``: the model's terms and their sum.
-PSD_TERMS = TERMS + ("total",)
+PSD_TERMS = record.PSD_TERMS
+assert PSD_TERMS == TERMS + ("total",), "record.PSD_TERMS must list fourier.model.TERMS, then total"
 
 
 def term_psd_profiles(config: ConfigLike, wavelengths_m: Any, step_cycles: float = 0.5) -> Tuple[np.ndarray, np.ndarray]:

@@ -1,21 +1,25 @@
 """Spatial power spectral density of a pupil-plane OPD (the end-to-end residual's PSD).
 
 The estimate is pre-whitened: the periodograms of the OPD's first differences along x and
-along y, each windowed by the pupil's amplitude transmission (``min`` of the two pixels'),
-mean removed, zero-padded ``pad`` times, summed and divided by the differences' response
-``4 (sin^2(pi kx dx) + sin^2(pi ky dx))``:
+along y, each windowed by a smooth taper ``w`` (``min`` of the two pixels'), mean removed,
+zero-padded ``pad`` times, summed and divided by the differences' response
+``|H|^2 = 4 (sin^2(pi kx dx) + sin^2(pi ky dx))``:
 
     P(k) = sum_a |sum_x w_a d_a(x) e^{-2 pi i k.x} dx^2|^2 / (sum_x w_a^2 dx^2) / |H(k)|^2
-                                                                   [m^2 / (cycles/m)^2],
+                                                                   [m^2 / (cycles/m)^2].
 
-Why pre-whitened: a periodogram of the OPD itself leaks the strong low-frequency power (tip,
-tilt, focus) through the pupil edge's |FT|^2 tail (~k^-3, shallower than the turbulence's
-k^-11/3): on open-loop screens it overestimates 1.5x at 2 and 4x at 20 cycles per pupil, and
-a smooth taper instead widens the spectral response enough to bias 2-8 cycles by 1.2-1.9x.
-The differences' spectrum (~k^-5/3) is flatter than the window's tail, so neither happens:
-on von Karman FFT screens the estimate is within 5 % of the PSD from 2 to 40 cycles per
-pupil, 0.82 of it in 1-2 cycles (the pupil's own spectral resolution;
-docs/findings/psf-psd.md).
+The taper is 1 out to 0.7 of the pupil radius and falls as cos^2 to 0 at the edge, times a
+sin^2 rise from 0 at the central obstruction's radius to 1 at twice it (the OPD behind the
+obstruction is not sensed); the spiders' thin shadows are kept (the DMs are continuous there).
+
+Why both: a hard-edged window (the pupil's transmission) has a ~k^-3 spectral tail. On an
+open-loop screen (k^-11/3) it leaks the low-frequency power into every frequency (1.8x at
+2-4, 3.7x at 16-20 cycles per pupil); pre-whitening flattens the spectrum, but with a hard
+edge it then leaks a closed-loop residual's fitting power (beyond the control radius) into
+the corrected band (30-100x). With the smooth taper and pre-whitening, on FFT screens of
+known PSD: open loop within 7 % from 2 to 40 cycles per pupil (0.73 in 1-2, the taper's
+spectral resolution), a fitting-only "closed-loop" spectrum within 12-20 % from 2 to 16
+cycles (2.4x in 1-2; docs/findings/psf-psd.md).
 
 With ``pad = 2`` the frequency grid is the Fourier model's (:class:`ristretto_grid.fourier.
 psd.FrequencyGrid`: ``n = 2 n_px``, ``dk = 1 / (2 D)``, zero frequency at ``n // 2``), so the
@@ -26,6 +30,18 @@ from __future__ import annotations
 from typing import Any, Optional, Tuple
 
 import numpy as np
+
+from .pupil import VLT_OBSTRUCTION_M
+
+
+def psd_window(pupil: Any, obstruction_m: float = VLT_OBSTRUCTION_M, flat_fraction: float = 0.7) -> np.ndarray:
+    """(N,) taper of the estimate (module docstring)."""
+    r = np.hypot(np.asarray(pupil.grid.x), np.asarray(pupil.grid.y)) / (0.5 * float(pupil.diameter_m))
+    a = float(flat_fraction)
+    edge = np.where(r < a, 1.0, np.where(r < 1.0, np.cos(0.5 * np.pi * (r - a) / (1.0 - a)) ** 2, 0.0))
+    ro = obstruction_m / float(pupil.diameter_m)
+    rise = np.where(r < ro, 0.0, np.where(r < 2 * ro, np.sin(0.5 * np.pi * (r - ro) / ro) ** 2, 1.0))
+    return edge * rise
 
 
 class SpatialPsd:
@@ -39,7 +55,7 @@ class SpatialPsd:
         self.diameter_m = float(pupil.diameter_m)
         self.dx = self.diameter_m / n
         self.dk = 1.0 / (self.n * self.dx)                     # [cycles/m]
-        t = np.asarray(pupil.transmission, dtype=np.float64).reshape(n, n)
+        t = psd_window(pupil).reshape(n, n)
         self.w = (np.minimum(t[:-1, :], t[1:, :]), np.minimum(t[:, :-1], t[:, 1:]))   # windows of d/dy, d/dx
         self.w_mean = tuple(w / np.sum(w) for w in self.w)
         self.norm = tuple(self.dx ** 2 / np.sum(w ** 2) for w in self.w)

@@ -118,6 +118,22 @@ def _is_store(path: Any) -> bool:
     return (Path(path) / "zarr.json").exists()
 
 
+#: Most uncompressed bytes of one chunk of a record variable: a large per-run variable (the
+#: focal-plane images, ~0.6 MB a run) gets fewer runs per chunk, so that reading one run reads
+#: a few MB, not 60.
+CHUNK_BYTES_MAX = 4 * 2 ** 20
+
+
+def run_chunk_for(run_chunk: int, bytes_per_run: int) -> int:
+    """Runs per chunk of a record variable of ``bytes_per_run``: ``run_chunk``, or its largest
+    divisor whose chunk stays within :data:`CHUNK_BYTES_MAX` (a divisor, so that the shards of
+    ``run_shard`` runs, a multiple of ``run_chunk``, hold whole chunks)."""
+    if run_chunk * bytes_per_run <= CHUNK_BYTES_MAX:
+        return run_chunk
+    fit = max(1, CHUNK_BYTES_MAX // max(1, bytes_per_run))
+    return max(d for d in range(1, run_chunk + 1) if run_chunk % d == 0 and d <= fit)
+
+
 def _run_shard(n_runs: int, chunk: int) -> int:
     """Runs per shard: ``n_runs`` rounded up to a chunk, at most :data:`RUN_SHARD_MAX`."""
     return min(max(chunk, -(-n_runs // chunk) * chunk), max(chunk, RUN_SHARD_MAX // chunk * chunk))
