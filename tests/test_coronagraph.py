@@ -70,3 +70,26 @@ def test_azimuthal_profile_of_a_radial_image(focal):
     assert np.allclose(mean[2:], centres[2:], atol=0.05)     # annulus mean radius = its centre (0.4 px)
     assert np.all(std[1:] <= 0.5 / np.sqrt(12) + 0.02)         # uniform within +-0.25
     assert np.all(mx[1:] <= centres[1:] + 0.25)
+
+
+def test_focal_plane_accumulator_takes_the_wavelengths_in_turn(focal, pupil):
+    # one wavelength per sample, in turn, on the stride; a flat residual leaves no contrast
+    from types import SimpleNamespace
+
+    from ristretto_grid.control.accumulators import FocalPlaneAccumulator, Frame
+    from ristretto_grid.instrument import WavelengthRows
+
+    rows = WavelengthRows.for_wavelengths(1600e-9, 925e-9, SCIENCE_WAVELENGTHS_M)
+    acc = FocalPlaneAccumulator(SimpleNamespace(focal=focal, rows=rows), every=3)
+    res = np.zeros((rows.n, pupil.n_px ** 2), dtype=np.float32)
+    n_sci = rows.n_science
+    for k in range(3 * 2 * n_sci):
+        assert acc.wants_science(k, True) == (k % 3 == 0)
+        acc.add(Frame(k, k * 1e-3, res, res, 0.0, 0, True))
+    assert list(acc.n) == [2] * n_sci
+    out = acc.result()
+    assert out["psf"].shape == (n_sci,) + focal.shape and out["psf"].dtype == np.float32
+    assert np.allclose(out["psf"].max(axis=(1, 2)), 1.0, rtol=1e-5)
+    assert out["psf_coronagraph"].max() <= 1e-10
+    assert out["contrast_mean"].shape == out["contrast_max"].shape == (n_sci, len(out["_separation_lod0"]))
+    assert out["contrast_2lod"] <= 1e-10
