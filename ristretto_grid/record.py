@@ -38,6 +38,9 @@ STATUSES = (STATUS_OK, STATUS_DIVERGED, STATUS_FAILED)
 RHO_STAR_REQUIREMENT = 1e-4
 RHO_PLANET_REQUIREMENT = 0.5
 
+#: KL mode ranges (1-based, inclusive) of the temporal PSDs' ``mode_bin`` (clipped to the basis).
+TEMPORAL_MODE_BINS = ((1, 10), (11, 100), (101, 1000))
+
 #: Along ``psd_term`` of ``fourier_psd``: the Fourier model's error terms and their sum.
 PSD_TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism", "servo_dar", "total")
 
@@ -65,6 +68,8 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "residual_psd": (("psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the long-exposure spatial PSD of the residual OPD, in m^2 per (cycles/m)^2 (optics/spatial_psd.py)"),
     "residual_psd_2d": (("psd_wavelength", "psd_ky", "psd_kx"), "m4", "long-exposure 2-D spatial PSD of the residual OPD, in m^2 per (cycles/m)^2, |kx|, |ky| <= 32 cycles per pupil"),
     "fourier_psd": (("psd_term", "psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the Fourier model's OPD PSD per error term of the same configuration (psd_term: fitting, aliasing, servo_lag, noise, dar, chromatism, servo_dar, total), in m^2 per (cycles/m)^2, on the axis of residual_psd"),
+    "temporal_psd": (("mode_bin", "temporal_freq"), "m2 Hz-1", "temporal PSD of the loop's modal measurements (the sensors' estimate of the residual, unit-RMS KL modes) after convergence, mean over the modes of the bin (Welch, 128-frame Hann segments)"),
+    "rejection2": (("mode_bin", "temporal_freq"), "1", "closed-loop rejection |E(f)|^2 of the integrator with the modes' final gains, mean over the bin's modes"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
     "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
@@ -100,6 +105,8 @@ COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "psd_kx": (("psd_kx",), "1", "spatial frequency along x of residual_psd_2d, in cycles per pupil"),
     "psd_ky": (("psd_ky",), "1", "spatial frequency along y of residual_psd_2d, in cycles per pupil"),
     "psd_term": (("psd_term",), "", "error term of the Fourier model (total: their sum)"),
+    "temporal_freq": (("temporal_freq",), "Hz", "temporal frequency of the temporal PSDs"),
+    "mode_bin": (("mode_bin",), "", "range of KL modes (1-based) of a temporal-PSD bin"),
     "separation": (("separation",), "1", "separation from the star of the contrast curves, in units of lambda0/D (730 nm / 8 m)"),
     "separation_mas": (("separation",), "mas", "separation from the star of the contrast curves in milliarcseconds"),
 }

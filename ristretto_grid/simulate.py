@@ -112,6 +112,8 @@ def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: f
     if "_separation_lod0" in out:
         sep = out.pop("_separation_lod0")
         coords.update(separation=sep, separation_mas=("separation", sep * inst.focal.axis_mas[1] / inst.focal.axis_lod0[1]))
+    if "_temporal_freq_hz" in out:
+        coords.update(temporal_freq=out.pop("_temporal_freq_hz"), mode_bin=out.pop("_mode_bins"))
     if "_psd_k_cycles" in out:
         _add_psd_axes(spec, out, coords)
     attrs.update({"start_time": t_start, "end_time": time.time(),

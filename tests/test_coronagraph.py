@@ -93,3 +93,24 @@ def test_focal_plane_accumulator_takes_the_wavelengths_in_turn(focal, pupil):
     assert out["psf_coronagraph"].max() <= 1e-10
     assert out["contrast_mean"].shape == out["contrast_max"].shape == (n_sci, len(out["_separation_lod0"]))
     assert out["contrast_2lod"] <= 1e-10
+
+
+def test_temporal_psd_of_a_sinusoid_peaks_at_its_frequency():
+    # a 250 Hz sinusoid of amplitude a in mode 3: the Welch PSD integrates to a^2 / 2 in bin 1-10
+    from types import SimpleNamespace
+
+    from ristretto_grid.control.accumulators import TemporalPsdAccumulator
+
+    rate, a, f0 = 4000.0, 2e-9, 250.0
+    acc = TemporalPsdAccumulator(20, rate, segment=128)
+    m = np.zeros(20)
+    for k in range(128 * 8):
+        m[2] = a * np.sin(2 * np.pi * f0 * k / rate)
+        acc.add(SimpleNamespace(averaging=True), m)
+    out = acc.result()
+    f = acc.frequencies_hz()
+    psd = out["temporal_psd"][0] * 10                   # bin 1-10 averages 10 modes, one of them on
+    assert f[np.argmax(psd)] == pytest.approx(f0)
+    assert np.sum(psd) * (f[1] - f[0]) == pytest.approx(a * a / 2, rel=0.05)
+    e2 = acc.rejection2(np.full(20, 0.5), 2, 0.0)
+    assert e2.shape == out["temporal_psd"].shape and e2[0, 0] == 0.0

@@ -908,9 +908,50 @@ def residual_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
     return fig
 
 
+def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -> Any:
+    """Temporal PSDs of the loop's modal measurements per mode bin of one grid point (mean
+    over its ok seeds, standard-error band), with the integrator's |E(f)|^2 of the bin on the
+    right axis: vibration peaks and the servo bump are read here."""
+    if "temporal_psd" not in ds:
+        raise FigureSkipped("the store has no temporal_psd")
+    run = run or select_run(ds)
+    members, seeds = _point_runs(ds, run, frame)
+    one = ds.sel(run=members[0])
+    f = _psf_axis(ds, one, "temporal_freq")
+    m, se, _ = _seed_mean(_point_stack(ds, members, "temporal_psd"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        e2 = np.nanmean(_point_stack(ds, members, "rejection2"), axis=0) if "rejection2" in ds else None
+    n = m.shape[0]
+    labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS][:n]
+    fig, axes = _figure(n, width=4.2, height=3.6)
+    fig.suptitle(_run_title("temporal PSD of the modal measurements", ds, run, seeds), fontsize=9)
+    good = f > 0
+    for j, ax in enumerate(axes[:n]):
+        if not np.isfinite(m[j]).any():
+            _no_data(ax, "no temporal PSD")
+            continue
+        ax.plot(f[good], m[j][good], color="k", lw=1.2, label="measured")
+        if _has_se(se[j]):
+            ax.fill_between(f[good], (m[j] - np.nan_to_num(se[j]))[good], (m[j] + np.nan_to_num(se[j]))[good],
+                            color="k", alpha=0.2, lw=0)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel("PSD [m^2 / Hz]")
+        ax.set_title(f"modes {labels[j]}", fontsize=9)
+        if e2 is not None:
+            a2 = ax.twinx()
+            a2.plot(f[good], e2[j][good], color="tab:blue", ls="--", lw=1.0)
+            a2.set_yscale("log")
+            a2.set_ylabel("|E(f)|^2 (dashed)", color="tab:blue")
+    return fig
+
+
 # --------------------------------------------------------------------------- all of them
 FIGURES = ("rho_star_vs_seeing", "rho_planet_vs_strehl", "point_couplings", "integration_time_map",
-           "psf_730", "e2e_vs_fourier", "coronagraph_psf", "contrast_curves", "residual_psd")
+           "psf_730", "e2e_vs_fourier", "coronagraph_psf", "contrast_curves", "residual_psd",
+           "temporal_psd")
 
 
 def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
@@ -937,6 +978,7 @@ def make_figures(ds: xr.Dataset, out_dir: Any, run: Optional[str] = None,
         "coronagraph_psf": lambda: coronagraph_psf(ds, chosen, frame),
         "contrast_curves": lambda: contrast_curves(ds, chosen, frame),
         "residual_psd": lambda: residual_psd(ds, chosen, frame),
+        "temporal_psd": lambda: temporal_psd(ds, chosen, frame),
     }
     result: Dict[str, str] = {}
     for name in only or FIGURES:

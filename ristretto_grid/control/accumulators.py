@@ -14,6 +14,8 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
   science wavelength, one wavelength in turn every ~5 ms, and the contrast curves;
 - :class:`ResidualPsdAccumulator`: the spatial PSD of the residual OPD at the R-WFS wavelength
   and at 730 nm, on the focal-plane stride;
+- :class:`TemporalPsdAccumulator`: temporal PSDs of the loop's modal measurements in mode
+  bins, beside the integrator's |E(f)|^2;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
   wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
   stride; the mean of the instantaneous couplings).
@@ -33,7 +35,8 @@ import numpy as np
 
 from ..optics.coronagraph import azimuthal_profile, radial_bins
 from ..optics.spatial_psd import SpatialPsd, azimuthal_average
-from ..record import N_FIBERS
+from ..record import N_FIBERS, TEMPORAL_MODE_BINS
+from ..servo import rejection2
 
 
 @dataclass
@@ -280,3 +283,61 @@ class ResidualPsdAccumulator:
         return {"residual_psd": prof,
                 "residual_psd_2d": np.array([m[np.ix_(keep, keep)] for m in maps], dtype=np.float32),
                 "_psd_k_cycles": k, "_psd_k2d_cycles": k1[keep], "_psd_wavelength_m": np.array(self.wavelengths_m)}
+
+
+class TemporalPsdAccumulator:
+    """Temporal PSDs of the loop's own modal measurements (the sensors' estimate of the
+    residual, every frame of the averaging window) in mode bins, beside the integrator's
+    closed-loop rejection |E(f)|^2 of each bin (:meth:`rejection2`).
+
+    Welch estimate: segments of ``segment`` frames, Hann window, one-sided, averaged over the
+    bin's modes: PSD [m^2 / Hz] of a mode's coefficient (unit-RMS modes: m of OPD RMS)."""
+
+    BINS = TEMPORAL_MODE_BINS
+
+    def __init__(self, n_modes: int, rate_hz: float, segment: int = 128):
+        self.rate_hz = float(rate_hz)
+        self.segment = int(segment)
+        self.bins = [(lo - 1, min(hi, n_modes)) for lo, hi in self.BINS if lo <= n_modes]
+        self.buf = np.zeros((self.segment, n_modes))
+        self.fill = 0
+        win = np.hanning(self.segment)
+        self.win = win[:, None]
+        self.scale = 2.0 / (self.rate_hz * float(np.sum(win ** 2)))    # one-sided density
+        self.acc = np.zeros((len(self.bins), self.segment // 2 + 1))
+        self.n_segments = 0
+
+    def add(self, f: Frame, measurement: np.ndarray) -> None:
+        """Take frame ``f``'s modal measurement (n_modes,) [m]; frames outside the averaging
+        window (and the modulated bootstrap's) restart the segment."""
+        if not f.averaging:
+            self.fill = 0
+            return
+        self.buf[self.fill] = measurement
+        self.fill += 1
+        if self.fill == self.segment:
+            x = self.buf - self.buf.mean(axis=0)
+            p = np.abs(np.fft.rfft(x * self.win, axis=0)) ** 2 * self.scale     # (n_f, n_modes)
+            p[0] *= 0.5
+            if self.segment % 2 == 0:
+                p[-1] *= 0.5
+            for j, (lo, hi) in enumerate(self.bins):
+                self.acc[j] += p[:, lo:hi].mean(axis=1)
+            self.n_segments += 1
+            self.fill = 0
+
+    def frequencies_hz(self) -> np.ndarray:
+        return np.fft.rfftfreq(self.segment, 1.0 / self.rate_hz)
+
+    def rejection2(self, gains: np.ndarray, delay_frames: int, leak: float) -> np.ndarray:
+        """(n_bins, n_f) mean over each bin's modes of the integrator's |E(f)|^2 with the modes'
+        ``gains`` (their final loop gains, NaN-free)."""
+        f = self.frequencies_hz() / self.rate_hz
+        return np.array([np.mean(rejection2(f[None, :], np.asarray(gains[lo:hi])[:, None], delay_frames, leak), axis=0)
+                         for lo, hi in self.bins])
+
+    def result(self) -> Dict[str, Any]:
+        if not self.n_segments:
+            return {}
+        return {"temporal_psd": self.acc / self.n_segments, "_temporal_freq_hz": self.frequencies_hz(),
+                "_mode_bins": np.array([f"{lo + 1}-{hi}" for lo, hi in self.bins])}

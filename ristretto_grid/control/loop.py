@@ -44,7 +44,7 @@ from ..optics.disturbances import build_disturbances
 from ..threads import one_blas_thread
 from ..wfs.detector import Detector
 from .accumulators import (CouplingAccumulator, FocalPlaneAccumulator, Frame, PsfAccumulator, ResidualPsdAccumulator,
-                           ResidualStatistics)
+                           ResidualStatistics, TemporalPsdAccumulator)
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
 from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
@@ -161,6 +161,7 @@ class LoopSettings:
     piaan_decimation: int
     lag_free: bool = False         # ablation: a frame's command acts on that same frame
     science_every: int = 1         # science outputs every ... frames (fidelity.science_sample_s)
+    leak: float = 0.0              # the integrator's leak (xao.leak; the rejection beside the temporal PSDs)
 
     @property
     def coupling_every(self) -> int:
@@ -174,7 +175,7 @@ class LoopSettings:
         offload = max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0
         return cls(rate_hz=rate, offload_every=offload,
                    offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
-                   lag_free=bool(cfg.ablation.lag_free),
+                   lag_free=bool(cfg.ablation.lag_free), leak=float(x.leak),
                    science_every=science_stride(float(cfg.fidelity.science_sample_s), rate, offload))
 
 
@@ -357,6 +358,7 @@ class Loop:
         focal_every = science_stride(FOCAL_SAMPLE_S, s.rate_hz, s.offload_every)
         focal = FocalPlaneAccumulator(inst, focal_every)
         spsd = ResidualPsdAccumulator(inst, focal_every)
+        tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz)
         science_users = [a for a in (stats, psf, couplings, focal, spsd) if a is not None]
         n_sensor = rows.science.start                           # rows before the science rows
         every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows
@@ -414,6 +416,7 @@ class Loop:
             t_focal = pc()
             focal.add(frame)
             spsd.add(frame)
+            tpsd.add(frame, self._meas)
             t7 = pc(); T.add("control", t7 - t6); T.add_detail("psf", t_focal - t_psf)   # statistics count as control
             T.add_detail("focal_plane", t7 - t_focal)
             if couplings is not None:                               # 5. PIAAN couplings
@@ -428,7 +431,11 @@ class Loop:
             if progress is not None:
                 progress(k + 1, self.n_frames)
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
-        return self._result((stats, psf, couplings, focal, spsd), pc() - t_wall0)
+        out = self._result((stats, psf, couplings, focal, spsd, tpsd), pc() - t_wall0)
+        if "temporal_psd" in out:                      # the law's rejection beside the measured PSDs
+            g = np.where(np.isfinite(out["gain_bwfs"]), out["gain_bwfs"], out["gain_rwfs"])
+            out["rejection2"] = tpsd.rejection2(g, ctrl.delay_frames, s.leak)
+        return out
 
     def _disturbed_opd(self, t: float, turb: np.ndarray, n_rows: Optional[int] = None) -> np.ndarray:
         """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m];
