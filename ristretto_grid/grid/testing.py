@@ -82,12 +82,31 @@ def fake_record(config: Dict[str, Any]) -> xr.Dataset:
         "t_end_s": dur, "t_converged_s": min(0.1, dur / 2),
         "calibration_s": 0.0,
     }
+    # the focal plane, residual and temporal PSDs on small axes (same names and dims as the e2e record)
+    sep = np.arange(6) * 0.5
+    contrast = 1e-3 * halo[:, None] * np.exp(-sep[None, :]) + 1e-6
+    kf = np.arange(6) * 0.5
+    psd_k = np.where(kf > 0, 1e-16 * (kf + 0.5) ** -2.0, np.nan) * float(var_500)
+    f_t = np.arange(5) * xao["rate_hz"] / 8
+    values.update({
+        "psf": np.repeat(psf[None].astype(np.float32), wl.size, axis=0),
+        "psf_coronagraph": np.repeat((psf * 1e-3)[None].astype(np.float32), wl.size, axis=0),
+        "contrast_mean": contrast, "contrast_std": 0.5 * contrast, "contrast_max": 3 * contrast,
+        "contrast_2lod": float(np.mean(contrast[:, 4])),
+        "residual_psd": np.stack([psd_k, psd_k]),
+        "residual_psd_2d": np.full((2, 3, 3), 1e-16, dtype=np.float32),
+        "fourier_psd": np.stack([np.stack([psd_k, psd_k]) * (0.5 if t == "total" else 0.1) for t in rrec.PSD_TERMS]),
+        "temporal_psd": np.tile(1e-21 * (1 + f_t / 100.0), (3, 1)),
+        "rejection2": np.tile(np.minimum((f_t / 200.0) ** 2, 2.0), (3, 1)),
+    })
     n_frames = max(1, int(round(dur * xao["rate_hz"])))
     wall = time.perf_counter() - t0
     values["wall_s"] = wall
     values["ms_per_frame"] = 1e3 * wall / n_frames
     coords = {"time": np.arange(n_t) * 10 / xao["rate_hz"], "mode": np.arange(1, n_modes + 1),
-              "psf_y": y, "psf_x": y}
+              "psf_y": y, "psf_x": y, "focal_y": y, "focal_x": y, "separation": sep, "spatial_freq": kf,
+              "psd_wavelength": np.array([1.6e-6, 7.3e-7]), "psd_kx": np.arange(3.0), "psd_ky": np.arange(3.0),
+              "temporal_freq": f_t}
     return rrec.make_record(values, wl, coords=coords, attrs={"runner": "ristretto_grid.grid.testing"})
 
 
