@@ -24,7 +24,6 @@ from typing import Any, Sequence, Tuple
 import hcipy
 import numpy as np
 
-from ..wfs.base import pupil_field
 
 #: Reference wavelength of the angular axes [m] (the PIAAN's lambda0).
 LAMBDA0_M = 730e-9
@@ -99,7 +98,8 @@ class FocalPlane:
     def images_fast(self, i: int, phase_rad: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         """:meth:`images` as two complex64 matrix products (float32 images)."""
         e = self._e
-        pupil_field(self._t32_2d, phase_rad, 1.0, e)                      # phase [rad]: k = 1
+        ph = np.asarray(phase_rad, dtype=np.float32).reshape(e.shape)    # float32 like the sensors' fields
+        np.multiply(np.cos(ph) + 1j * np.sin(ph), self._t32_2d, out=e)
         ef = e.reshape(-1)
         c = np.complex64(complex(self._t_norm @ ef.real, self._t_norm @ ef.imag))   # <E, A> / <A, A>, float64
         f = self._ax[i] @ e @ self._ax_t[i]
