@@ -10,6 +10,13 @@ Dimensions
 ``time``        decimated time series [s]
 ``mode``        controlled KL modes (1-based index)
 ``psf_y``, ``psf_x``  long-exposure PSF pixels [lambda/D at 730 nm]
+``focal_y``, ``focal_x``  science focal-plane pixels [lambda0/D, lambda0 = 730 nm], one grid
+                for every wavelength (fixed in angle; optics/coronagraph.py)
+``spatial_freq``  spatial frequency of the residual PSDs [cycles per pupil]; ``psd_kx``,
+                ``psd_ky`` those of the 2-D PSD; ``psd_wavelength`` their wavelength rows [m]
+``psd_term``    the Fourier model's error terms and their total
+``separation``  separation of the contrast curves' annuli [lambda0/D]; at wavelength lambda it
+                is separation * lambda0 / lambda in lambda/D
 
 Status values: ``ok``, ``diverged``, ``failed`` (raised an error). A run that is not ``ok``
 carries NaN in every number; its ``reason`` says why.
@@ -31,6 +38,12 @@ STATUSES = (STATUS_OK, STATUS_DIVERGED, STATUS_FAILED)
 RHO_STAR_REQUIREMENT = 1e-4
 RHO_PLANET_REQUIREMENT = 0.5
 
+#: KL mode ranges (1-based, inclusive) of the temporal PSDs' ``mode_bin`` (clipped to the basis).
+TEMPORAL_MODE_BINS = ((1, 10), (11, 100), (101, 1000))
+
+#: Along ``psd_term`` of ``fourier_psd``: the Fourier model's error terms and their sum.
+PSD_TERMS = ("fitting", "aliasing", "servo_lag", "noise", "dar", "chromatism", "servo_dar", "total")
+
 # name: (dims, units, long_name)
 VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "rho_star": (("fiber", "wavelength"), "1", "fraction of the star's light coupled into the fiber (long exposure)"),
@@ -46,6 +59,17 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "wfe_low_order_nm_t": (("time",), "nm", "low-order residual wavefront error RMS (decimated time series)"),
     "mode_residual_var": (("mode",), "nm2", "residual variance per controlled KL mode after convergence"),
     "psf_730": (("psf_y", "psf_x"), "1", "long-exposure PSF at 730 nm, normalised to the peak of the unaberrated PSF"),
+    "psf": (("wavelength", "focal_y", "focal_x"), "1", "long-exposure PSF per science wavelength on the common angular grid, normalised to the peak of that wavelength's unaberrated PSF"),
+    "psf_coronagraph": (("wavelength", "focal_y", "focal_x"), "1", "long-exposure perfect-coronagraph PSF (each frame's field minus its projection on the unaberrated pupil field) per science wavelength, normalised to the peak of that wavelength's unaberrated PSF"),
+    "contrast_mean": (("wavelength", "separation"), "1", "azimuthal mean of psf_coronagraph in annuli of 0.5 lambda0/D (raw contrast)"),
+    "contrast_std": (("wavelength", "separation"), "1", "azimuthal standard deviation of psf_coronagraph in annuli of 0.5 lambda0/D"),
+    "contrast_max": (("wavelength", "separation"), "1", "azimuthal maximum of psf_coronagraph in annuli of 0.5 lambda0/D"),
+    "contrast_2lod": ((), "1", "contrast_mean at the fibers' 2 lambda0/D, averaged over the science wavelengths"),
+    "residual_psd": (("psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the long-exposure spatial PSD of the residual OPD, in m^2 per (cycles/m)^2 (optics/spatial_psd.py)"),
+    "residual_psd_2d": (("psd_wavelength", "psd_ky", "psd_kx"), "m4", "long-exposure 2-D spatial PSD of the residual OPD, in m^2 per (cycles/m)^2, |kx|, |ky| <= 32 cycles per pupil"),
+    "fourier_psd": (("psd_term", "psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the Fourier model's OPD PSD per error term of the same configuration (psd_term: fitting, aliasing, servo_lag, noise, dar, chromatism, servo_dar, total), in m^2 per (cycles/m)^2, on the axis of residual_psd"),
+    "temporal_psd": (("mode_bin", "temporal_freq"), "m2 Hz-1", "temporal PSD of the loop's modal measurements (the sensors' estimate of the residual, unit-RMS KL modes) after convergence, mean over the modes of the bin (Welch, 128-frame Hann segments)"),
+    "rejection2": (("mode_bin", "temporal_freq"), "1", "closed-loop rejection |E(f)|^2 of the integrator with the modes' final gains, mean over the bin's modes"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
     "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
@@ -73,6 +97,18 @@ COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     # units "1": lambda/D is not a unit CF tools (UDUNITS) accept; the long_name says it
     "psf_y": (("psf_y",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
     "psf_x": (("psf_x",), "1", "PSF coordinate at 730 nm, in units of lambda/D (730 nm / 8 m)"),
+    "focal_y": (("focal_y",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
+    "focal_x": (("focal_x",), "1", "science focal-plane coordinate, in units of lambda0/D (730 nm / 8 m) at every wavelength"),
+    "focal_mas": (("focal_x",), "mas", "science focal-plane coordinate (focal_x and focal_y) in milliarcseconds"),
+    "spatial_freq": (("spatial_freq",), "1", "spatial frequency of the residual PSDs, in cycles per pupil (8 m)"),
+    "psd_wavelength": (("psd_wavelength",), "m", "wavelength row of the residual PSDs: the R-WFS one and the science one closest to 730 nm"),
+    "psd_kx": (("psd_kx",), "1", "spatial frequency along x of residual_psd_2d, in cycles per pupil"),
+    "psd_ky": (("psd_ky",), "1", "spatial frequency along y of residual_psd_2d, in cycles per pupil"),
+    "psd_term": (("psd_term",), "", "error term of the Fourier model (total: their sum)"),
+    "temporal_freq": (("temporal_freq",), "Hz", "temporal frequency of the temporal PSDs"),
+    "mode_bin": (("mode_bin",), "", "range of KL modes (1-based) of a temporal-PSD bin"),
+    "separation": (("separation",), "1", "separation from the star of the contrast curves, in units of lambda0/D (730 nm / 8 m)"),
+    "separation_mas": (("separation",), "mas", "separation from the star of the contrast curves in milliarcseconds"),
 }
 
 #: Variables every record has (the rest are optional extras of the e2e model).

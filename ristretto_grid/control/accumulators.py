@@ -10,6 +10,12 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
   ``science_every`` frames), residual variance per
   KL mode every 5 ms, HODM clipping, and the decimated time series;
 - :class:`PsfAccumulator`: the long-exposure PSF at 730 nm every 2.5 ms;
+- :class:`FocalPlaneAccumulator`: the long-exposure PSF and perfect-coronagraph PSF at every
+  science wavelength, one wavelength in turn every ~5 ms, and the contrast curves;
+- :class:`ResidualPsdAccumulator`: the spatial PSD of the residual OPD at the R-WFS wavelength
+  and at 730 nm, on the focal-plane stride;
+- :class:`TemporalPsdAccumulator`: temporal PSDs of the loop's modal measurements in mode
+  bins, beside the integrator's |E(f)|^2;
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
   wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
   stride; the mean of the instantaneous couplings).
@@ -27,7 +33,10 @@ from typing import Any, Dict, List
 
 import numpy as np
 
-from ..record import N_FIBERS
+from ..optics.coronagraph import azimuthal_profile, radial_bins
+from ..optics.spatial_psd import SpatialPsd, azimuthal_average
+from ..record import N_FIBERS, TEMPORAL_MODE_BINS
+from ..servo import rejection2
 
 
 @dataclass
@@ -181,3 +190,154 @@ class CouplingAccumulator:
         planet = self.planet / self.n
         planet[0] = np.nan                # no planet in the central fiber
         return {"rho_star": self.star / self.n, "rho_planet": planet}
+
+
+class FocalPlaneAccumulator:
+    """Long-exposure PSF and perfect-coronagraph PSF at every science wavelength
+    (``inst.focal``, optics/coronagraph.py) and their contrast curves.
+
+    One wavelength per sample, in turn, every ``every`` frames (a stride coprime with the LODM
+    offload period, so that each wavelength still visits every phase of the offload cycle):
+    one transform per sample keeps the cost a few per cent of a frame.
+    """
+
+    SEPARATION_STEP_LOD0 = 0.5       # width of the contrast curves' annuli [lambda0/D]
+    FIBER_SEPARATION_LOD0 = 2.0      # the outer fibers' separation [lambda0/D]
+
+    def __init__(self, inst: Any, every: int):
+        self.focal = inst.focal
+        rows = inst.rows
+        self.sci = rows.science
+        self.k_phase = (2 * np.pi / np.asarray(rows.wavelengths_m))[self.sci]   # float64 [rad/m]
+        self.every = max(1, int(every))
+        nw = rows.n_science
+        self.acc_psf = np.zeros((nw,) + self.focal.shape)
+        self.acc_coro = np.zeros((nw,) + self.focal.shape)
+        self.n = np.zeros(nw, dtype=np.int64)
+        self.n_samples = 0
+
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the focal-plane images need their science rows")
+            i = self.n_samples % len(self.n)
+            self.n_samples += 1
+            psf, coro = self.focal.images_fast(i, f.residual_m[self.sci.start + i] * self.k_phase[i])
+            self.acc_psf[i] += psf
+            self.acc_coro[i] += coro
+            self.n[i] += 1
+
+    def result(self) -> Dict[str, Any]:
+        if not np.all(self.n):
+            return {}
+        psf = (self.acc_psf / self.n[:, None, None]).astype(np.float32)
+        coro = (self.acc_coro / self.n[:, None, None]).astype(np.float32)
+        fp = self.focal
+        max_lod0 = float(fp.axis_lod0[-1]) - self.SEPARATION_STEP_LOD0 / 2
+        centres, idx = radial_bins(fp.separation_lod0(), self.SEPARATION_STEP_LOD0, max_lod0)
+        prof = np.array([azimuthal_profile(c, idx, len(centres)) for c in coro])   # (nw, 3, n_sep)
+        j2 = int(np.argmin(np.abs(centres - self.FIBER_SEPARATION_LOD0)))
+        return {"psf": psf, "psf_coronagraph": coro,
+                "contrast_mean": prof[:, 0], "contrast_std": prof[:, 1], "contrast_max": prof[:, 2],
+                "contrast_2lod": float(np.mean(prof[:, 0, j2])),
+                "_separation_lod0": centres}
+
+
+class ResidualPsdAccumulator:
+    """Long-exposure spatial PSD of the residual OPD (optics/spatial_psd.py) at the R-WFS
+    wavelength row and at the science row closest to 730 nm, every ``every`` frames."""
+
+    STEP_CYCLES = 0.5            # annuli of the azimuthal average [cycles per pupil]
+    HALF_WIDTH_2D_CYCLES = 32.0  # the stored 2-D PSD: |kx|, |ky| <= this [cycles per pupil]
+
+    def __init__(self, inst: Any, every: int):
+        rows = inst.rows
+        self.rows = (rows.rwfs, rows.psf)
+        self.wavelengths_m = tuple(rows.wavelengths_m[r] for r in self.rows)
+        self.every = max(1, int(every))
+        self.est = [SpatialPsd(inst.pupil) for _ in self.rows]
+
+    def wants_science(self, k: int, averaging: bool) -> bool:
+        return averaging and k % self.every == 0
+
+    def add(self, f: Frame) -> None:
+        if f.averaging and f.k % self.every == 0:
+            if not f.science:
+                raise ValueError(f"frame {f.k}: the residual PSD needs its science rows")
+            for r, e in zip(self.rows, self.est):
+                e.add(f.residual_m[r])
+
+    def result(self) -> Dict[str, Any]:
+        if not self.est[0].count:
+            return {}
+        e0 = self.est[0]
+        kc = e0.k_cycles_per_pupil()
+        maps = [e.mean_psd for e in self.est]
+        k, _ = azimuthal_average(maps[0], kc, self.STEP_CYCLES)
+        prof = np.array([azimuthal_average(m, kc, self.STEP_CYCLES)[1] for m in maps])
+        k1 = (np.arange(e0.n) - e0.n // 2) * e0.dk * e0.diameter_m
+        keep = np.abs(k1) <= self.HALF_WIDTH_2D_CYCLES + 1e-9
+        return {"residual_psd": prof,
+                "residual_psd_2d": np.array([m[np.ix_(keep, keep)] for m in maps], dtype=np.float32),
+                "_psd_k_cycles": k, "_psd_k2d_cycles": k1[keep], "_psd_wavelength_m": np.array(self.wavelengths_m)}
+
+
+class TemporalPsdAccumulator:
+    """Temporal PSDs of the loop's own modal measurements (the sensors' estimate of the
+    residual, every frame of the averaging window) in mode bins, beside the integrator's
+    closed-loop rejection |E(f)|^2 of each bin (:meth:`rejection2`).
+
+    Welch estimate: segments of ``segment`` frames, Hann window, one-sided, averaged over the
+    bin's modes: PSD [m^2 / Hz] of a mode's coefficient (unit-RMS modes: m of OPD RMS)."""
+
+    BINS = TEMPORAL_MODE_BINS
+
+    def __init__(self, n_modes: int, rate_hz: float, segment: int = 128):
+        self.rate_hz = float(rate_hz)
+        self.segment = int(segment)
+        self.bins = [(lo - 1, min(hi, n_modes)) for lo, hi in self.BINS if lo <= n_modes]
+        self.buf = np.zeros((self.segment, n_modes))
+        self.fill = 0
+        win = np.hanning(self.segment)
+        self.win = win[:, None]
+        self.scale = 2.0 / (self.rate_hz * float(np.sum(win ** 2)))    # one-sided density
+        self.acc = np.zeros((len(self.bins), self.segment // 2 + 1))
+        self.n_segments = 0
+
+    def add(self, f: Frame, measurement: np.ndarray) -> None:
+        """Take frame ``f``'s modal measurement (n_modes,) [m]; frames outside the averaging
+        window (and the modulated bootstrap's) restart the segment."""
+        if not f.averaging:
+            self.fill = 0
+            return
+        self.buf[self.fill] = measurement
+        self.fill += 1
+        if self.fill == self.segment:
+            x = self.buf - self.buf.mean(axis=0)
+            p = np.abs(np.fft.rfft(x * self.win, axis=0)) ** 2 * self.scale     # (n_f, n_modes)
+            p[0] *= 0.5
+            if self.segment % 2 == 0:
+                p[-1] *= 0.5
+            for j, (lo, hi) in enumerate(self.bins):
+                self.acc[j] += p[:, lo:hi].mean(axis=1)
+            self.n_segments += 1
+            self.fill = 0
+
+    def frequencies_hz(self) -> np.ndarray:
+        return np.fft.rfftfreq(self.segment, 1.0 / self.rate_hz)
+
+    def rejection2(self, gains: np.ndarray, delay_frames: int, leak: float) -> np.ndarray:
+        """(n_bins, n_f) mean over each bin's modes of the integrator's |E(f)|^2 with the modes'
+        ``gains`` (their final loop gains, NaN-free)."""
+        f = self.frequencies_hz() / self.rate_hz
+        return np.array([np.mean(rejection2(f[None, :], np.asarray(gains[lo:hi])[:, None], delay_frames, leak), axis=0)
+                         for lo, hi in self.bins])
+
+    def result(self) -> Dict[str, Any]:
+        if not self.n_segments:
+            return {}
+        return {"temporal_psd": self.acc / self.n_segments, "_temporal_freq_hz": self.frequencies_hz(),
+                "_mode_bins": np.array([f"{lo + 1}-{hi}" for lo, hi in self.bins])}
