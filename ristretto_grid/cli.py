@@ -9,6 +9,7 @@
     ristretto-grid plot     STORE [--out DIR] [--run RUN | --sel KEY=VALUE ...] [--no-fourier]
     ristretto-grid compare  NEW BASELINE [--tolerances FILE] [--report DIR] [--match run_id|label] [--exact]
     ristretto-grid bless    STORE [--name NAME] [--message TEXT]
+    ristretto-grid search   search=NAME [overrides] [--stages 1,2,3] [--report-only] [--cfg]
 
 Overrides are Hydra overrides (``condition=p90 airmass=2.0 xao=baseline``). Configuration
 errors, bad paths and bad arguments are checked before any work and exit with status 2 and
@@ -33,6 +34,7 @@ import yaml
 
 from .config import ConfigError, compose, instrument_id, run_id, running_model, to_plain
 from .analysis.commands import add_parsers as _analysis_parsers
+from .search.commands import add_parser as _search_parser
 from .grid.paths import _why
 from .grid.provenance import code_version
 
@@ -280,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_cmd_fourier)
 
     _analysis_parsers(sub)
+    _search_parser(sub)
     return p
 
 

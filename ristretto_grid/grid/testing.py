@@ -46,8 +46,9 @@ def _wavelengths(config: Dict[str, Any]) -> list:
     return [float(w) for w in config["piaan"]["wavelengths_m"]]
 
 
-def fake_record(config: Dict[str, Any]) -> xr.Dataset:
-    """A plausible record for ``config`` (deterministic given the config, seed included)."""
+def fake_record(config: Dict[str, Any], rho_star_outer: Optional[float] = None) -> xr.Dataset:
+    """A plausible record for ``config`` (deterministic given the config, seed included);
+    ``rho_star_outer``: the outer fibers' rho_star instead (1 % seed noise)."""
     t0 = time.perf_counter()
     wl = np.asarray(_wavelengths(config))
     cond, xao = config["condition"], config["xao"]
@@ -63,6 +64,8 @@ def fake_record(config: Dict[str, Any]) -> xr.Dataset:
     rho_star = np.empty((rrec.N_FIBERS, wl.size))
     rho_star[0] = 0.8 * strehl
     rho_star[1:] = 2e-4 * halo * (1 + 0.05 * rng.standard_normal((rrec.N_FIBERS - 1, wl.size)))
+    if rho_star_outer is not None:
+        rho_star[1:] = rho_star_outer * (1 + 0.01 * rng.standard_normal((rrec.N_FIBERS - 1, wl.size)))
     rho_planet = np.empty_like(rho_star)
     rho_planet[0] = 0.01 * strehl
     rho_planet[1:] = 0.6 * strehl
@@ -107,6 +110,36 @@ def fake_simulate(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.
         return rrec.failed_record(rrec.STATUS_DIVERGED, "loop diverged: residual above 1 rad RMS at 1600 nm",
                                   _wavelengths(config))
     return fake_record(config)
+
+
+#: The known optimum of :func:`fake_optimum` (and its best rho_star_mean at seeing 0.5 arcsec).
+FAKE_OPTIMUM = {"xao.gain": 0.62, "xao.bwfs.phase_shift_rad": 1.1, "xao.delay_frames": 1}
+FAKE_OPTIMUM_RHO = 1e-5
+
+
+def fake_optimum_rho(config: Dict[str, Any]) -> float:
+    """rho_star_mean of :func:`fake_optimum` without its noise: a bowl around
+    :data:`FAKE_OPTIMUM` (widths 0.2 in gain, 0.4 rad in phase shift; delay 2 costs x1.5),
+    scaled by (seeing / 0.5 arcsec)^2."""
+    x = config["xao"]
+    bowl = (1 + ((x["gain"] - FAKE_OPTIMUM["xao.gain"]) / 0.2) ** 2
+            + ((x["bwfs"]["phase_shift_rad"] - FAKE_OPTIMUM["xao.bwfs.phase_shift_rad"]) / 0.4) ** 2)
+    delay = 1.5 ** (x["delay_frames"] - FAKE_OPTIMUM["xao.delay_frames"])
+    return FAKE_OPTIMUM_RHO * bowl * delay * (config["condition"]["seeing_arcsec"] / 0.5) ** 2
+
+
+def fake_optimum(config: Dict[str, Any], progress: Optional[Any] = None) -> xr.Dataset:
+    """A fake runner with a known optimum (:data:`FAKE_OPTIMUM`, :func:`fake_optimum_rho`; 1 %
+    seed noise) for testing design searches; diverges when xao.gain >= 1.2. Sleeps
+    RISTRETTO_FAKE_SLEEP_S, then leaves its ``run-<run_id>`` marker: a run killed before it
+    finished leaves none."""
+    sleep = float(os.environ.get("RISTRETTO_FAKE_SLEEP_S", "0") or 0)
+    if sleep > 0:
+        time.sleep(sleep)
+    _marker("run", run_id(config))
+    if config["xao"]["gain"] >= 1.2:
+        return rrec.failed_record(rrec.STATUS_DIVERGED, "loop diverged (fake: gain >= 1.2)", _wavelengths(config))
+    return fake_record(config, rho_star_outer=fake_optimum_rho(config))
 
 
 def prepare_instrument(config: Dict[str, Any]) -> None:

@@ -1,0 +1,120 @@
+"""The objective of a design: per-condition seed means of a run metric, weighted over conditions.
+
+For each condition c (weight w_c) the runs of the design over its seeds give the metric's seed
+mean m_c and standard error; the objective is ``sum_c w_c log10(m_c) / sum_c w_c`` (the log of
+the weighted geometric mean: rho_star spans decades across conditions, and a plain mean would
+only see the worst one). The constraint: 0 diverged or failed runs over the seeds and
+conditions; a design that breaks it is infeasible whatever its value.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Mapping, Sequence
+
+import numpy as np
+
+#: record variable of each run-metric objective
+METRIC_VAR = {"rho_star": "rho_star_mean", "integration_time": "relative_integration_time"}
+
+
+@dataclass
+class RunResult:
+    """What the objective reads of one run."""
+    condition: str
+    seed: int
+    status: str
+    metrics: Dict[str, float] = field(default_factory=dict)    # record variable -> value
+    reason: str = ""
+
+
+def run_result(ds: Any, condition: str, seed: int) -> RunResult:
+    """The :class:`RunResult` of a record (or of one run of a store, selected)."""
+    metrics = {}
+    for var in METRIC_VAR.values():
+        if var in ds:
+            metrics[var] = float(np.asarray(ds[var].values))
+    reason = str(np.asarray(ds["reason"].values)) if "reason" in ds else ""
+    return RunResult(condition, int(seed), str(np.asarray(ds["status"].values)), metrics, reason)
+
+
+def mean_se(values: Sequence[float]) -> tuple:
+    """(mean, standard error (ddof=1; NaN for one value), n) of the finite values."""
+    a = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
+    if a.size == 0:
+        return math.nan, math.nan, 0
+    if a.size == 1:
+        return float(a[0]), math.nan, 1
+    return float(a.mean()), float(a.std(ddof=1) / math.sqrt(a.size)), int(a.size)
+
+
+@dataclass
+class DesignScore:
+    """A design's objective values, its per-condition seed means and the constraint."""
+    values: List[float]                 # one per objective (NaN where not computable)
+    per_condition: Dict[str, Dict[str, Any]]
+    n_failed: int
+    n_runs: int
+    reasons: List[str]
+
+    @property
+    def feasible(self) -> bool:
+        return self.n_failed == 0 and all(math.isfinite(v) for v in self.values)
+
+    def attrs(self) -> Dict[str, Any]:
+        """JSON-friendly form (kept as the trial's user attributes)."""
+        def clean(x: Any) -> Any:
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            return x
+        return {"per_condition": clean(self.per_condition), "n_failed": self.n_failed, "n_runs": self.n_runs,
+                "reasons": self.reasons[:3]}
+
+
+def score(results: Sequence[RunResult], objectives: Sequence[str], weights: Mapping[str, float],
+          rate_hz: float) -> DesignScore:
+    """Score one design from its runs (every condition of ``weights``, every seed)."""
+    per: Dict[str, Dict[str, Any]] = {}
+    bad = [r for r in results if r.status != "ok"]
+    for c in weights:
+        rs = [r for r in results if r.condition == c]
+        entry: Dict[str, Any] = {"n": len(rs), "n_ok": sum(r.status == "ok" for r in rs),
+                                 "seeds": sorted(r.seed for r in rs)}
+        for var in METRIC_VAR.values():
+            m, se, n = mean_se([r.metrics.get(var, math.nan) for r in rs if r.status == "ok"])
+            entry[var] = m
+            entry[f"{var}_se"] = se
+        per[c] = entry
+    wsum = float(sum(weights.values()))
+    values = []
+    for obj in objectives:
+        if obj == "rate_hz":
+            values.append(float(rate_hz))
+            continue
+        var = METRIC_VAR[obj]
+        tot = 0.0
+        for c, w in weights.items():
+            m = per[c][var]
+            tot += w * (math.log10(m) if m > 0 and math.isfinite(m) else math.nan)
+        values.append(tot / wsum)
+    return DesignScore(values, per, len(bad), len(results), [f"{r.condition}/seed {r.seed}: {r.status} {r.reason}"[:200]
+                                                              for r in bad])
+
+
+def evaluate_configs(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequence[tuple]) -> List[RunResult]:
+    """Run ``runner`` (``module:function``, the runner signature of a sweep) on each config in
+    this process: the stage-1 task of one trial (the Fourier model takes seconds). An exception
+    of the runner is a failed run (the trial is infeasible), not a crash of the search."""
+    from ..grid.isolation import load_function   # local: keeps this module light for the workers
+
+    fn = load_function(runner)
+    out = []
+    for cfg, (cond, seed) in zip(configs, labels):
+        try:
+            ds = fn(dict(cfg))
+            out.append(run_result(ds, cond, seed))
+        except Exception as exc:   # noqa: BLE001 - a failed run, recorded with its reason
+            out.append(RunResult(cond, int(seed), "failed", {}, f"{type(exc).__name__}: {exc}"))
+    return out
