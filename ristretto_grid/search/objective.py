@@ -8,9 +8,12 @@ conditions; a design that breaks it is infeasible whatever its value.
 """
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Sequence
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -103,18 +106,61 @@ def score(results: Sequence[RunResult], objectives: Sequence[str], weights: Mapp
                                                               for r in bad])
 
 
-def evaluate_configs(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequence[tuple]) -> List[RunResult]:
+def _load_result(path: Path) -> Optional[RunResult]:
+    try:
+        d = json.loads(path.read_text())
+        return RunResult(d["condition"], int(d["seed"]), d["status"], dict(d["metrics"]), d.get("reason", ""))
+    except (OSError, ValueError, KeyError, TypeError):   # absent or half written: computed again
+        return None
+
+
+def _save_result(path: Path, r: RunResult) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(asdict(r)))
+    os.replace(tmp, path)
+
+
+def objective_on(per_condition: Mapping[str, Mapping[str, Any]], objective: str,
+                 weights: Mapping[str, float]) -> float:
+    """A run-metric objective recomputed from a design's per-condition seed means on the
+    conditions of ``weights`` (to compare stages that ran different conditions)."""
+    var = METRIC_VAR[objective]
+    tot = 0.0
+    for c, w in weights.items():
+        m = (per_condition.get(c) or {}).get(var)
+        tot += w * (math.log10(m) if m is not None and m > 0 and math.isfinite(m) else math.nan)
+    return tot / float(sum(weights.values()))
+
+
+def evaluate_configs(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequence[tuple],
+                     results_dir: Optional[str] = None) -> List[RunResult]:
     """Run ``runner`` (``module:function``, the runner signature of a sweep) on each config in
     this process: the stage-1 task of one trial (the Fourier model takes seconds). An exception
-    of the runner is a failed run (the trial is infeasible), not a crash of the search."""
-    from ..grid.isolation import load_function   # local: keeps this module light for the workers
+    of the runner is a failed run (the trial is infeasible), not a crash of the search.
+
+    ``results_dir``: each run's result is kept there as ``<run_id>.json`` (written by this
+    task, so a task that finishes after its client was killed is not lost), and a run whose
+    file exists is read instead of computed: a resumed search, or a design proposed twice,
+    never computes a run twice."""
+    from ..config import run_id   # local: keeps this module light for the workers
+    from ..grid.isolation import load_function
 
     fn = load_function(runner)
+    folder = Path(results_dir) if results_dir else None
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
     out = []
     for cfg, (cond, seed) in zip(configs, labels):
+        path = folder / f"{run_id(dict(cfg))}.json" if folder is not None else None
+        kept = _load_result(path) if path is not None else None
+        if kept is not None:
+            out.append(kept)
+            continue
         try:
-            ds = fn(dict(cfg))
-            out.append(run_result(ds, cond, seed))
+            r = run_result(fn(dict(cfg)), cond, seed)
         except Exception as exc:   # noqa: BLE001 - a failed run, recorded with its reason
-            out.append(RunResult(cond, int(seed), "failed", {}, f"{type(exc).__name__}: {exc}"))
+            r = RunResult(cond, int(seed), "failed", {}, f"{type(exc).__name__}: {exc}")
+        if path is not None:
+            _save_result(path, r)
+        out.append(r)
     return out

@@ -11,7 +11,8 @@ written in Hydra's override grammar (the grammar of sweep overrides)::
 
 Adding an axis is one line under ``params``. On the command line, ``KEY=interval(...)`` (or
 ``choice`` / ``range``) adds or replaces a range, ``KEY=VALUE`` pins a key for every trial
-(and removes its range), ``search.SETTING=VALUE`` changes a setting (``search.stage1.trials=50``).
+(and removes its range), ``search.SETTING=VALUE`` changes a setting (``search.stage1.trials=50``); ``search=FILE.yaml``
+reads a search space from a file outside ``conf/search/``.
 
 Every key is checked before anything runs: an unknown key, an empty range and a value of the
 wrong type (or one the run schema refuses) raise :class:`ConfigError` naming the key.
@@ -35,7 +36,7 @@ OBJECTIVES = {
     "integration_time": "log10 of relative_integration_time, weighted over the conditions",
     "rate_hz": "the loop rate xao.rate_hz [Hz] (the cost in frame rate)",
 }
-SAMPLERS = ("auto", "tpe", "cmaes", "nsga2", "random")
+SAMPLERS = ("auto", "tpe", "tpe_independent", "cmaes", "nsga2", "random")
 
 #: The settings of a search and their defaults (every key of a search file but ``params``).
 DEFAULTS: Dict[str, Any] = {
@@ -47,10 +48,13 @@ DEFAULTS: Dict[str, Any] = {
     "sampler": "auto",
     "seed": 0,                           # the sampler's seed
     # stage 1 screens at the fidelity stage 2 runs end to end (so its rank agreement compares like with like)
+    # parallel: trials in flight at once (0: one per worker slot of the cluster; 1: sequential,
+    # so that a seeded sampler proposes the same trials whatever the timing)
     "stage1": {"trials": 200, "runner": "ristretto_grid.fourier.model:simulate_fourier", "seed": 1,
-               "fidelity": "quick"},
-    "stage2": {"top_k": 5, "seeds": [1, 2, 3], "fidelity": "quick"},
-    "stage3": {"top": 1, "seeds": [1, 2, 3], "fidelity": "paper"},
+               "fidelity": "quick", "parallel": 0},
+    # conditions: the conditions a stage runs (a subset of the search's; null: all of them)
+    "stage2": {"top_k": 5, "seeds": [1, 2, 3], "fidelity": "quick", "conditions": None},
+    "stage3": {"top": 1, "seeds": [1, 2, 3], "fidelity": "paper", "conditions": None},
 }
 
 
@@ -94,6 +98,11 @@ class SearchSpec:
     @property
     def conditions(self) -> Dict[str, float]:
         return dict(self.settings["conditions"])
+
+    def stage_conditions(self, stage: int) -> Dict[str, float]:
+        """The conditions (and weights) stage ``stage`` runs."""
+        sel = None if stage == 1 else self.settings[f"stage{stage}"]["conditions"]
+        return {c: w for c, w in self.conditions.items() if sel is None or c in sel}
 
     @property
     def objectives(self) -> List[str]:
@@ -257,7 +266,7 @@ def _check_settings(s: Dict[str, Any], name: str) -> None:
     if s["sampler"] not in SAMPLERS:
         bad("sampler", f"one of {', '.join(SAMPLERS)} (got {s['sampler']!r})")
     for key, kind, lo in (("stage1.trials", int, 1), ("stage2.top_k", int, 0), ("stage3.top", int, 0),
-                          ("seed", int, 0), ("stage1.seed", int, 0)):
+                          ("seed", int, 0), ("stage1.seed", int, 0), ("stage1.parallel", int, 0)):
         node: Any = s
         for part in key.split("."):
             node = node[part]
@@ -271,6 +280,10 @@ def _check_settings(s: Dict[str, Any], name: str) -> None:
         if len(seeds) < 3:
             bad(f"{st}.seeds", f"at least 3 seeds (a seed mean needs a standard error; got {len(seeds)})")
     for st in ("stage1", "stage2", "stage3"):
+        if st != "stage1" and s[st]["conditions"] is not None:
+            sc = s[st]["conditions"]
+            if (not isinstance(sc, (list, tuple)) or not sc or any(c not in conds for c in sc)):
+                bad(f"{st}.conditions", f"a list of the search's conditions ({', '.join(conds)}) or null (got {sc!r})")
         fid = s[st]["fidelity"]
         if str(fid) not in _group_options("fidelity"):
             bad(f"{st}.fidelity", f"no fidelity {fid!r} in conf/fidelity/")
@@ -287,7 +300,9 @@ def load(overrides: Sequence[str]) -> SearchSpec:
     if len(names) != 1:
         raise ConfigError(f"give one search=NAME (search spaces: {', '.join(available()) or 'none'})")
     name = names[0]
-    path = search_dir() / f"{name}.yaml"
+    path = Path(name) if name.endswith((".yaml", ".yml")) else search_dir() / f"{name}.yaml"
+    if path.suffix in (".yaml", ".yml") and path.parent != search_dir():
+        name = path.stem
     if not path.is_file():
         raise ConfigError(f"search={name}: no {path} (search spaces: {', '.join(available()) or 'none'})")
     try:
@@ -343,22 +358,21 @@ def load(overrides: Sequence[str]) -> SearchSpec:
 
 
 def check_values(spec: SearchSpec) -> None:
-    """Compose the extremes of every range (each with the others at their lowest): a value the
-    run schema refuses raises ConfigError naming the key."""
+    """Compose the fixed overrides, then each range's extremes (and every choice) alone: a value
+    the run schema refuses raises ConfigError naming the key. (A refused combination of values
+    is a failed trial, not an error.)"""
     from ..grid.expand import _Composer   # local: Hydra
 
     comp = _Composer()
-    cond = next(iter(spec.conditions))
-    base = [p.override(extremes(p)[0]) for p in spec.params]
+    base = spec.fixed + [f"condition={next(iter(spec.conditions))}"]
     try:
-        comp.compose(spec.fixed + [f"condition={cond}"] + base)
+        comp.compose(base)
     except ConfigError as exc:
-        raise ConfigError(f"search {spec.name}: the fixed overrides and lowest values do not compose: {exc}") from None
-    for i, p in enumerate(spec.params):
+        raise ConfigError(f"search {spec.name}: the fixed overrides do not compose: {exc}") from None
+    for p in spec.params:
         for v in extremes(p):
-            ovs = base[:i] + [p.override(v)] + base[i + 1:]
             try:
-                comp.compose(spec.fixed + [f"condition={cond}"] + ovs)
+                comp.compose(base + [p.override(v)])
             except ConfigError as exc:
                 raise ConfigError(f"search param {p.key}: value {v!r} is refused: {exc}") from None
 

@@ -12,11 +12,15 @@
    agreement of the stage-1 and stage-2 objectives is kept;
 3. **stage 3** runs the best few of stage 2 at paper fidelity, likewise.
 
-Optuna's study (a journal file, ``<store>.optuna.log``, beside the results store ``<store>``)
-holds one study per stage. Resuming: the stage-1 trials a killed client left RUNNING are
-evaluated with their own parameters (same trial numbers), completed trials are never
-recomputed, a design proposed twice reuses the first score; the end-to-end stages are sweeps
-(the store resumes them) whose Optuna trials are rebuilt from the store.
+Optuna's study (a journal file, ``<name>.optuna.log``, beside the results store
+``<name>.zarr``) holds one study per stage; the stage-1 runs' results are kept one file per run
+identity in ``<name>.stage1/`` (written by the workers: the folder must be shared with them, as
+on a cluster file system). Resuming: the stage-1 trials a killed client left RUNNING are
+evaluated again with their own parameters (same trial numbers), and their runs that finished
+meanwhile are read, not recomputed (a task still running when the search restarts is computed
+again); completed trials are never recomputed, a design proposed twice reuses the first score;
+the end-to-end stages are sweeps (the store resumes them) whose Optuna trials are rebuilt from
+the store.
 
 Why Optuna's ask/tell and not hydra-optuna-sweeper: the sweeper (1.2) needs optuna < 3, runs
 its trials through Hydra's launchers (``--multirun``, not the sweep's Dask cluster and
@@ -35,7 +39,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 from .. import config as rconfig
 from ..config import ConfigError
-from .objective import DesignScore, RunResult, evaluate_configs, run_result, score
+from .objective import DesignScore, RunResult, evaluate_configs, objective_on, run_result, score
 from .space import SearchSpec, load
 
 RESULTS_DIR = Path("results")
@@ -69,6 +73,8 @@ def make_sampler(spec: SearchSpec) -> Any:
         kind = "nsga2" if len(spec.objectives) > 1 else "tpe"
     if kind == "tpe":
         return optuna.samplers.TPESampler(seed=seed, multivariate=True)
+    if kind == "tpe_independent":
+        return optuna.samplers.TPESampler(seed=seed)
     if kind == "nsga2":
         return optuna.samplers.NSGAIISampler(seed=seed)
     if kind == "cmaes":
@@ -143,6 +149,8 @@ class Search:
         store = base["store"]
         self.store_path = Path(store) if store else Path(results_dir) / f"search-{self.spec.name}.zarr"
         self.journal = journal_path(self.store_path)
+        #: the stage-1 runs' results, one JSON file per run identity (written by the workers)
+        self.stage1_dir = self.journal.with_name(self.journal.name[:-len(".optuna.log")] + ".stage1")
         self._composer: Any = None
 
     # -- configs
@@ -164,8 +172,8 @@ class Search:
                 labels.append((c, int(s)))
         return configs, labels
 
-    def _score(self, results: Sequence[RunResult], config: Dict[str, Any]) -> DesignScore:
-        return score(results, self.spec.objectives, self.spec.conditions, float(config["xao"]["rate_hz"]))
+    def _score(self, results: Sequence[RunResult], config: Dict[str, Any], stage: int = 1) -> DesignScore:
+        return score(results, self.spec.objectives, self.spec.stage_conditions(stage), float(config["xao"]["rate_hz"]))
 
     # -- the search
     def run(self, *, client: Any = None, stages: Sequence[int] = (1, 2, 3),
@@ -218,6 +226,7 @@ class Search:
             log(f"stage 1: resuming {len(queue)} trial(s) a stopped search left running "
                 f"({', '.join(str(t.number) for t, _ in queue)})")
         n_target = int(st1["trials"])
+        slots = (lambda: int(st1["parallel"])) if int(st1["parallel"]) > 0 else ex.slots
         last_line = time.monotonic()
         n_start = finished()
 
@@ -233,14 +242,19 @@ class Search:
                 study.tell(trial, list(prev.values))
                 res.reused += 1
                 return
-            configs, labels = self._configs(params, str(st1["fidelity"]), [int(st1["seed"])])
-            fut = ex.client.submit(evaluate_configs, st1["runner"], configs, labels, pure=False)
+            try:
+                configs, labels = self._configs(params, str(st1["fidelity"]), [int(st1["seed"])])
+            except ConfigError as exc:    # a combination of values the run schema refuses
+                trial.set_user_attr("config_error", str(exc)[:300])
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+                return
+            fut = ex.client.submit(evaluate_configs, st1["runner"], configs, labels, str(self.stage1_dir), pure=False)
             inflight[fut] = (trial, params, configs[0])
 
         while queue or inflight or finished() + len(inflight) < n_target:
-            while queue and len(inflight) < ex.slots():
+            while queue and len(inflight) < slots():
                 submit(*queue.pop(0))
-            while not queue and len(inflight) < ex.slots() and finished() + len(inflight) < n_target:
+            while not queue and len(inflight) < slots() and finished() + len(inflight) < n_target:
                 trial = study.ask(fixed_distributions=dists)
                 submit(trial, dict(trial.params))
             if not inflight:
@@ -287,7 +301,8 @@ class Search:
 
     # -- stages 2 and 3
     def candidates(self, storage: Any, stage: int) -> List[Tuple[int, Dict[str, Any], List[float]]]:
-        """(stage-1 trial number, params, previous-stage values) of the designs stage ``stage`` runs."""
+        """(stage-1 trial number, params, previous-stage first objective on this stage's
+        conditions) of the designs stage ``stage`` runs, best first."""
         spec = self.spec
         if stage == 2:
             prev = open_study(spec, storage, 1)
@@ -298,21 +313,27 @@ class Search:
                 if key in seen:
                     continue
                 seen.add(key)
-                out.append((t.number, dict(t.params), list(t.values)))
+                out.append((t.number, dict(t.params), self._previous(t, stage)))
                 if len(out) >= k:
                     break
             return out
         prev = open_study(spec, storage, 2)
         k = int(spec.settings["stage3"]["top"])
-        return [(int(t.user_attrs["stage1_trial"]), dict(t.params), list(t.values))
+        return [(int(t.user_attrs["stage1_trial"]), dict(t.params), self._previous(t, stage))
                 for t in ranked(feasible_trials(prev))[:k]]
+
+    def _previous(self, t: Any, stage: int) -> List[float]:
+        """The previous stage's objectives of trial ``t``, the run metrics on ``stage``'s conditions."""
+        conds = self.spec.stage_conditions(stage)
+        pc = t.user_attrs.get("per_condition", {})
+        return [v if o == "rate_hz" else objective_on(pc, o, conds) for o, v in zip(self.spec.objectives, t.values)]
 
     def plan(self, designs: Sequence[Tuple[int, Dict[str, Any], List[float]]], stage: int) -> Any:
         """One sweep plan of every run of ``designs`` at ``stage`` (its fidelity and seeds)."""
         from ..grid.expand import Axis, Plan, coord_name, expand, point_coords, varying_paths
 
         st = self.spec.settings[f"stage{stage}"]
-        conds = list(self.spec.conditions)
+        conds = list(self.spec.stage_conditions(stage))
         seeds = [int(s) for s in st["seeds"]]
         points, coord_names, first = [], {}, None
         for number, params, _ in designs:
@@ -356,7 +377,7 @@ class Search:
             return res
         plan = self.plan(designs, stage)
         t0 = time.monotonic()
-        log(f"stage {stage}: {len(designs)} design(s) x {len(self.spec.conditions)} condition(s) x "
+        log(f"stage {stage}: {len(designs)} design(s) x {len(self.spec.stage_conditions(stage))} condition(s) x "
             f"{len(self.spec.settings[f'stage{stage}']['seeds'])} seed(s) = {len(plan.points)} runs "
             f"({self.spec.settings[f'stage{stage}']['fidelity']}) -> {self.store_path}")
         sw = Sweep(plan=plan, extend=True)
@@ -377,7 +398,7 @@ class Search:
             pts = by_trial[number]
             results = [run_result(ds.isel(run=rows[q.run_id]), q.config["condition"]["name"], q.config["seed"])
                        for q in pts]
-            sc = self._score(results, pts[0].config)
+            sc = self._score(results, pts[0].config, stage)
             design = {"stage1_trial": number, "params": params, "values": sc.values, "feasible": sc.feasible,
                       "previous_values": prev_values, **sc.attrs()}
             res.designs.append(design)
