@@ -119,13 +119,14 @@ def test_sigkill_of_the_client_mid_search_resumes_with_the_same_trials_none_comp
 
     store = tmp_path / "k.zarr"
     argv = [sys.executable, "-m", "ristretto_grid.cli", "search", _space(tmp_path, BASE, "k"), RUNNER,
-            f"store={store}", "search.stage1.trials=14", "--stages", "1", *join_client()]
+            f"store={store}", "search.stage1.trials=14", *join_client(), "--stages", "1"]
     fake = tmp_path / "fake"
     env = dict(os.environ, RISTRETTO_FAKE_DIR=str(fake), RISTRETTO_FAKE_SLEEP_S="0.2")
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
-        while len(gtest.markers(fake)) < 15 and time.time() - t0 < 120:   # 5 trials of 3 conditions
+        while len(gtest.markers(fake)) < 15:   # 5 trials of 3 conditions
+            assert proc.poll() is None and time.time() - t0 < 120, "the search ended before it was killed"
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
@@ -142,7 +143,9 @@ def test_sigkill_of_the_client_mid_search_resumes_with_the_same_trials_none_comp
     st = optuna.load_study(study_name="k/stage1", storage=open_storage(journal))
     after = {t.number: t for t in st.trials}
     assert sorted(after) == list(range(14))                     # no trial lost, none added twice
-    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in after.values())
+    for t in after.values():      # every trial finished: complete, or failed for a diverged run (gain >= 1.2)
+        assert t.state == optuna.trial.TrialState.COMPLETE or (
+            t.state == optuna.trial.TrialState.FAIL and t.user_attrs["n_failed"] > 0), (t.number, t.state, t.params)
     for n, (state, params) in before.items():                   # the same trials: same parameters
         if state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.RUNNING):
             assert after[n].params == params

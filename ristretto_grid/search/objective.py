@@ -133,7 +133,23 @@ def objective_on(per_condition: Mapping[str, Mapping[str, Any]], objective: str,
 
 
 def evaluate_configs(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequence[tuple],
-                     results_dir: Optional[str] = None) -> List[RunResult]:
+                     results_dir: Optional[str] = None, env: Optional[Mapping[str, str]] = None) -> List[RunResult]:
+    """:func:`_evaluate` with the environment ``env`` (the client's ``RISTRETTO_*`` variables, as
+    a sweep gives its runs: ``grid.isolation.task_env``) set while it runs."""
+    old = {k: os.environ.get(k) for k in (env or {})}
+    os.environ.update(env or {})
+    try:
+        return _evaluate(runner, configs, labels, results_dir)
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _evaluate(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequence[tuple],
+              results_dir: Optional[str] = None) -> List[RunResult]:
     """Run ``runner`` (``module:function``, the runner signature of a sweep) on each config in
     this process: the stage-1 task of one trial (the Fourier model takes seconds). An exception
     of the runner is a failed run (the trial is infeasible), not a crash of the search.

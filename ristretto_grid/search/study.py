@@ -64,11 +64,13 @@ def open_storage(path: Path) -> Any:
     return JournalStorage(JournalFileBackend(str(path)))
 
 
-def make_sampler(spec: SearchSpec) -> Any:
+def make_sampler(spec: SearchSpec, n_existing: int = 0) -> Any:
+    """The sampler of ``search.sampler``, seeded with ``search.seed + n_existing`` (the trials the
+    study holds already: a resumed search does not propose the first run's designs again)."""
     import optuna
 
     kind = spec.settings["sampler"]
-    seed = int(spec.settings["seed"])
+    seed = int(spec.settings["seed"]) + int(n_existing)
     if kind == "auto":
         kind = "nsga2" if len(spec.objectives) > 1 else "tpe"
     if kind == "tpe":
@@ -204,9 +206,12 @@ class Search:
         import optuna
         from distributed import wait
 
+        from ..grid.isolation import task_env
+
         spec = self.spec
         st1 = spec.settings["stage1"]
-        study = open_study(spec, storage, 1, make_sampler(spec))
+        study = open_study(spec, storage, 1)
+        study.sampler = make_sampler(spec, len(study.get_trials(deepcopy=False)))
         dists = spec.distributions()
         res = StageResult(1)
         t0 = time.monotonic()
@@ -226,6 +231,7 @@ class Search:
             log(f"stage 1: resuming {len(queue)} trial(s) a stopped search left running "
                 f"({', '.join(str(t.number) for t, _ in queue)})")
         n_target = int(st1["trials"])
+        env = task_env(self.cluster_config)
         slots = (lambda: int(st1["parallel"])) if int(st1["parallel"]) > 0 else ex.slots
         last_line = time.monotonic()
         n_start = finished()
@@ -248,7 +254,8 @@ class Search:
                 trial.set_user_attr("config_error", str(exc)[:300])
                 study.tell(trial, state=optuna.trial.TrialState.FAIL)
                 return
-            fut = ex.client.submit(evaluate_configs, st1["runner"], configs, labels, str(self.stage1_dir), pure=False)
+            fut = ex.client.submit(evaluate_configs, st1["runner"], configs, labels, str(self.stage1_dir.resolve()),
+                                   env, pure=False)
             inflight[fut] = (trial, params, configs[0])
 
         while queue or inflight or finished() + len(inflight) < n_target:
