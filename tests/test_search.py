@@ -163,7 +163,7 @@ def test_stages_write_runs_with_trial_and_stage_coordinates_and_report(client, t
     sp = _space(tmp_path, BASE, "m")
     store = tmp_path / "m.zarr"
     se = Search([sp, RUNNER, f"store={store}", "search.stage1.trials=10", "search.stage2.conditions=[p50]",
-                 "search.stage3.conditions=[p50, p90]"])
+                 "search.stage3.conditions=[p50, p90]", "search.stage2.diverse=false"])
     r1, r2, r3 = se.run(client=client)
     assert (r1.trials, r2.trials, r3.trials) == (10, 3, 1)
     assert r2.computed == 3 * 1 * 3 and r3.computed == 1 * 2 * 3     # designs x conditions x seeds
@@ -177,6 +177,11 @@ def test_stages_write_runs_with_trial_and_stage_coordinates_and_report(client, t
     best2 = min(r2.designs, key=lambda d: d["values"][0])
     assert r3.designs[0]["stage1_trial"] == best2["stage1_trial"]
     assert set(ds["fidelity"].values[ds["search_stage"].values == 3]) == {"paper"}
+    # diverse (the default): the top k hold one design per combination of the choice() params
+    from ristretto_grid.search.study import open_storage
+
+    div = Search([sp, RUNNER, f"store={store}"]).candidates(open_storage(se.journal), 2)
+    assert sorted(d[1]["xao.delay_frames"] for d in div) == [1, 2]
     # a rerun computes nothing (stage 1 complete, stages 2 and 3 stored)
     again = se.run(client=client)
     assert [r.computed for r in again] == [0, 0, 0]

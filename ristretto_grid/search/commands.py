@@ -40,11 +40,12 @@ def _stages(text: str) -> list:
 
 
 def search_main(args: argparse.Namespace) -> int:
-    from ..grid.cluster import ClusterStartError   # local: Dask only for this command
-    from ..grid.lock import StoreLocked
-    from ..grid.sweeper import StoreWriteError
-    from .report import write_report
-    from .study import Search
+    # local: Dask, Optuna and Hydra load only when this command runs (the CLI starts fast)
+    from ..grid.cluster import ClusterStartError  # local: as above
+    from ..grid.lock import StoreLocked  # local: as above
+    from ..grid.sweeper import StoreWriteError  # local: as above
+    from .report import write_report  # local: as above
+    from .study import Search  # local: as above
 
     stages = _stages(args.stages)
     se = Search(list(args.overrides or []))

@@ -17,6 +17,9 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
+from ..config import run_id
+from ..grid.isolation import load_function
+
 #: record variable of each run-metric objective
 METRIC_VAR = {"rho_star": "rho_star_mean", "integration_time": "relative_integration_time"}
 
@@ -158,9 +161,6 @@ def _evaluate(runner: str, configs: Sequence[Mapping[str, Any]], labels: Sequenc
     task, so a task that finishes after its client was killed is not lost), and a run whose
     file exists is read instead of computed: a resumed search, or a design proposed twice,
     never computes a run twice."""
-    from ..config import run_id   # local: keeps this module light for the workers
-    from ..grid.isolation import load_function
-
     fn = load_function(runner)
     folder = Path(results_dir) if results_dir else None
     if folder is not None:

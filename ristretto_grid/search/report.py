@@ -15,13 +15,13 @@ import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+import optuna
+
 from .space import OBJECTIVES, SearchSpec
 from .study import feasible_trials, open_storage, open_study, ranked
 
 
 def _studies(spec: SearchSpec, storage: Any) -> Dict[int, Any]:
-    import optuna
-
     names = {s.study_name for s in optuna.get_all_study_summaries(storage, include_best_trial=False)}
     out = {}
     for stage in (1, 2, 3):
@@ -119,11 +119,10 @@ def _pareto_xy(spec: SearchSpec, trials: List[Any]) -> tuple:
 
 
 def figures(spec: SearchSpec, storage: Any, out: Path) -> List[Path]:
-    import matplotlib
+    import matplotlib   # local: the Agg backend is chosen only when figures are drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import optuna
+    import matplotlib.pyplot as plt   # local: after the backend
 
     studies = _studies(spec, storage)
     paths: List[Path] = []

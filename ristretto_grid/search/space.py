@@ -25,10 +25,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Sequence, Tuple
 
+import optuna
 import yaml
+from hydra.core.override_parser.types import ValueType
+from omegaconf import OmegaConf
 
 from .. import config as rconfig
 from ..config import ConfigError
+from ..grid.expand import _Composer, _is_execution, _value_str, parse_overrides
 
 #: Objectives a search may minimise (name -> what it is).
 OBJECTIVES = {
@@ -53,7 +57,9 @@ DEFAULTS: Dict[str, Any] = {
     "stage1": {"trials": 200, "runner": "ristretto_grid.fourier.model:simulate_fourier", "seed": 1,
                "fidelity": "quick", "parallel": 0},
     # conditions: the conditions a stage runs (a subset of the search's; null: all of them)
-    "stage2": {"top_k": 5, "seeds": [1, 2, 3], "fidelity": "quick", "conditions": None},
+    # diverse: the top k take at most one design per combination of the choice() params (the
+    # best of each), so that k near-copies of one design (a continuous optimum) are not run k times
+    "stage2": {"top_k": 5, "seeds": [1, 2, 3], "fidelity": "quick", "conditions": None, "diverse": True},
     "stage3": {"top": 1, "seeds": [1, 2, 3], "fidelity": "paper", "conditions": None},
 }
 
@@ -71,7 +77,6 @@ class Param:
     text: str = ""               # as written
 
     def distribution(self) -> Any:
-        import optuna   # local: optuna loads only when a search runs
 
         if self.kind == "float":
             return optuna.distributions.FloatDistribution(self.low, self.high, log=self.log)
@@ -81,7 +86,6 @@ class Param:
         return optuna.distributions.CategoricalDistribution(list(self.choices))
 
     def override(self, value: Any) -> str:
-        from ..grid.expand import _value_str   # local: Hydra's printer, once per value
 
         return f"{self.key}={_value_str(value)}"
 
@@ -127,7 +131,6 @@ def available() -> List[str]:
 
 
 def _parse_one(key: str, text: str) -> Any:
-    from ..grid.expand import parse_overrides   # local: Hydra's parser
 
     try:
         return parse_overrides([f"{key}={text}"])[0]
@@ -141,7 +144,6 @@ def _is_range(ov: Any) -> bool:
 
 def _schema_type(key: str) -> Any:
     """The Python type of a schema leaf's default (None: a config group or no such leaf)."""
-    from omegaconf import OmegaConf
 
     node: Any = OmegaConf.to_container(OmegaConf.structured(rconfig.RunConfig))
     for part in key.split("."):
@@ -157,7 +159,6 @@ def _group_options(group: str) -> List[str]:
 
 def make_param(key: str, ov: Any) -> Param:
     """The :class:`Param` of a parsed range override (ConfigError naming ``key`` when bad)."""
-    from hydra.core.override_parser.types import ValueType   # local: Hydra
 
     text = ov.input_line.split("=", 1)[1] if ov.input_line else str(ov.value())
     groups = {p.name for p in rconfig.conf_dir().iterdir() if p.is_dir()} - {"search"}
@@ -287,13 +288,14 @@ def _check_settings(s: Dict[str, Any], name: str) -> None:
         fid = s[st]["fidelity"]
         if str(fid) not in _group_options("fidelity"):
             bad(f"{st}.fidelity", f"no fidelity {fid!r} in conf/fidelity/")
+    if not isinstance(s["stage2"]["diverse"], bool):
+        bad("stage2.diverse", f"true or false (got {s['stage2']['diverse']!r})")
     if not isinstance(s["overrides"], (list, tuple)) or any(not isinstance(o, str) for o in s["overrides"]):
         bad("overrides", "a list of override strings (key=value)")
 
 
 def load(overrides: Sequence[str]) -> SearchSpec:
     """The search of ``search=NAME [overrides]`` (see the module docstring), validated."""
-    from ..grid.expand import _is_execution, parse_overrides   # local: Hydra
 
     overrides = list(overrides)
     names = [o.split("=", 1)[1] for o in overrides if o.startswith("search=")]
@@ -361,7 +363,6 @@ def check_values(spec: SearchSpec) -> None:
     """Compose the fixed overrides, then each range's extremes (and every choice) alone: a value
     the run schema refuses raises ConfigError naming the key. (A refused combination of values
     is a failed trial, not an error.)"""
-    from ..grid.expand import _Composer   # local: Hydra
 
     comp = _Composer()
     base = spec.fixed + [f"condition={next(iter(spec.conditions))}"]

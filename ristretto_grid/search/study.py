@@ -37,8 +37,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+import optuna
+from distributed import wait
+from optuna.storages.journal import JournalFileBackend, JournalStorage
+from scipy.stats import spearmanr
+
 from .. import config as rconfig
 from ..config import ConfigError
+from ..grid.executor import Executor
+from ..grid.expand import Axis, Plan, _Composer, coord_name, expand, point_coords, varying_paths
+from ..grid.isolation import task_env
+from ..grid.lock import StoreLock
+from ..grid.store import open_store
+from ..grid.sweeper import Sweep
 from .objective import DesignScore, RunResult, evaluate_configs, objective_on, run_result, score
 from .space import SearchSpec, load
 
@@ -52,14 +63,12 @@ TRIAL_COORD, STAGE_COORD = "search_trial", "search_stage"
 def journal_path(store: Path) -> Path:
     """Optuna's journal file of the search whose results store is ``store``."""
     store = Path(store)
-    return store.with_name(store.name[:-len(".zarr")] if store.name.endswith(".zarr") else store.name).with_suffix(
-        ".optuna.log") if store.suffix == ".zarr" else store.with_name(store.name + ".optuna.log")
+    stem = store.name[:-len(".zarr")] if store.name.endswith(".zarr") else store.name
+    return store.with_name(stem + ".optuna.log")
 
 
 def open_storage(path: Path) -> Any:
-    import optuna   # local: optuna loads only when a search runs
-    from optuna.storages.journal import JournalFileBackend, JournalStorage
-
+    """Optuna's journal storage in the file ``path`` (appended to; safe for concurrent readers)."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     return JournalStorage(JournalFileBackend(str(path)))
 
@@ -67,8 +76,6 @@ def open_storage(path: Path) -> Any:
 def make_sampler(spec: SearchSpec, n_existing: int = 0) -> Any:
     """The sampler of ``search.sampler``, seeded with ``search.seed + n_existing`` (the trials the
     study holds already: a resumed search does not propose the first run's designs again)."""
-    import optuna
-
     kind = spec.settings["sampler"]
     seed = int(spec.settings["seed"]) + int(n_existing)
     if kind == "auto":
@@ -90,8 +97,6 @@ def study_name(spec: SearchSpec, stage: int) -> str:
 
 def open_study(spec: SearchSpec, storage: Any, stage: int, sampler: Any = None) -> Any:
     """The stage's study (created, or loaded: refused when it holds another search definition)."""
-    import optuna
-
     st = optuna.create_study(study_name=study_name(spec, stage), storage=storage, sampler=sampler,
                              directions=["minimize"] * len(spec.objectives), load_if_exists=True)
     definition = spec.definition()
@@ -106,8 +111,6 @@ def open_study(spec: SearchSpec, storage: Any, stage: int, sampler: Any = None) 
 
 
 def feasible_trials(study: Any) -> List[Any]:
-    import optuna
-
     return [t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
             if t.user_attrs.get("n_failed", 0) == 0 and all(math.isfinite(v) for v in t.values)]
 
@@ -161,8 +164,6 @@ class Search:
         return [by_key[k].override(v) for k, v in params.items() if k in by_key]
 
     def _configs(self, params: Dict[str, Any], fidelity: str, seeds: Sequence[int]) -> Tuple[List[dict], List[tuple]]:
-        from ..grid.expand import _Composer   # local: Hydra
-
         if self._composer is None:
             self._composer = _Composer()
         configs, labels = [], []
@@ -180,9 +181,6 @@ class Search:
     # -- the search
     def run(self, *, client: Any = None, stages: Sequence[int] = (1, 2, 3),
             log: Optional[Callable[[str], None]] = None) -> List[StageResult]:
-        from ..grid.executor import Executor   # local: Dask loads only when a search runs
-        from ..grid.lock import StoreLock
-
         log = log or (lambda s: None)
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         lock = StoreLock(self.journal.with_name(self.journal.name + "-client"), "ristretto-grid search " + " ".join(self.overrides)).acquire()
@@ -203,11 +201,6 @@ class Search:
 
     def stage1(self, ex: Any, storage: Any, log: Callable[[str], None]) -> StageResult:
         """Screen ``stage1.trials`` designs (resuming: see the module docstring)."""
-        import optuna
-        from distributed import wait
-
-        from ..grid.isolation import task_env
-
         spec = self.spec
         st1 = spec.settings["stage1"]
         study = open_study(spec, storage, 1)
@@ -314,9 +307,11 @@ class Search:
         if stage == 2:
             prev = open_study(spec, storage, 1)
             k = int(spec.settings["stage2"]["top_k"])
+            choice_keys = [p.key for p in spec.params if p.kind == "choice"]
+            diverse = bool(spec.settings["stage2"]["diverse"]) and choice_keys
             out, seen = [], set()
             for t in ranked(feasible_trials(prev)):
-                key = _params_key(t.params)
+                key = (_params_key({c: t.params[c] for c in choice_keys}) if diverse else _params_key(t.params))
                 if key in seen:
                     continue
                 seen.add(key)
@@ -337,8 +332,6 @@ class Search:
 
     def plan(self, designs: Sequence[Tuple[int, Dict[str, Any], List[float]]], stage: int) -> Any:
         """One sweep plan of every run of ``designs`` at ``stage`` (its fidelity and seeds)."""
-        from ..grid.expand import Axis, Plan, coord_name, expand, point_coords, varying_paths
-
         st = self.spec.settings[f"stage{stage}"]
         conds = list(self.spec.stage_conditions(stage))
         seeds = [int(s) for s in st["seeds"]]
@@ -372,11 +365,6 @@ class Search:
 
     def end_to_end(self, ex: Any, storage: Any, stage: int, log: Callable[[str], None]) -> StageResult:
         """Run stage ``stage`` (2 or 3) as a sweep into the store; its study is rebuilt from the store."""
-        import optuna
-
-        from ..grid.store import open_store
-        from ..grid.sweeper import Sweep
-
         res = StageResult(stage)
         designs = self.candidates(storage, stage)
         if not designs:
@@ -422,8 +410,6 @@ class Search:
                 state=optuna.trial.TrialState.COMPLETE if ok else optuna.trial.TrialState.FAIL))
         res.trials = len(study.trials)
         if len(pairs) >= 3:
-            from scipy.stats import spearmanr
-
             rho = float(spearmanr([a for a, _ in pairs], [b for _, b in pairs]).statistic)
             res.spearman, res.spearman_n = rho, len(pairs)
             study.set_user_attr("spearman_vs_previous", {"rho": rho, "n": len(pairs)})
