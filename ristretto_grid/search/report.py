@@ -190,9 +190,9 @@ def figures(spec: SearchSpec, storage: Any, out: Path) -> List[Path]:
             if st is not None and feasible_trials(st):
                 ts = feasible_trials(st)
                 ax.scatter([t.user_attrs.get("stage1_trial") for t in ts], [t.values[0] for t in ts], marker=mk,
-                           s=30, label=f"stage {stage} (at its stage-1 trial)")
+                           s=30, label=f"stage {stage} (its conditions, at its stage-1 trial)")
         ax.set_xlabel("stage-1 trial")
-        ax.set_ylabel(spec.objectives[0])
+        ax.set_ylabel(spec.objectives[0] + ("" if spec.objectives[0] == "rate_hz" else " (log10, weighted)"))
         ax.legend(fontsize=8)
     ax.set_title(f"search {spec.name}: convergence")
     fig.tight_layout()
