@@ -170,7 +170,7 @@ def figures(spec: SearchSpec, storage: Any, out: Path) -> List[Path]:
     if imp:
         keys = list(imp)[::-1]
         ax.barh(keys, [imp[k] for k in keys], color="C0")
-        ax.set_xlabel("importance (Optuna's default evaluator; stage 1, first objective)")
+        ax.set_xlabel("importance (stage 1, Optuna's default evaluator)")
     ax.set_title(f"search {spec.name}: parameter importances")
     fig.tight_layout()
     paths.append(out / "importances.png")
