@@ -268,7 +268,6 @@ class DMConfig(_Schema):
     hodm_coupling: float = 0.15          # influence of an actuator at its neighbour
     hodm_stroke_m: float = 3.5e-6        # surface stroke (commands clipped to +-stroke/2)
     hodm_min_illumination: float = 0.3   # actuators kept: >= this fraction of the IF volume on the pupil
-    hodm_slave_illumination: float = 0.0   # actuators below this fraction of the IF volume on the pupil follow their master neighbours in the control basis (0: none slaved; optics/dm.py)
     hodm_dynamics: bool = False
     hodm_resonance_hz: float = 4000.0
     hodm_damping: float = 0.99
@@ -1423,8 +1422,6 @@ def _check_vibration(v: dict, check: Check) -> None:
 
 
 def _check_dead_actuators(d: dict, n_dev: int, check: Check) -> None:
-    check("dm.hodm_slave_illumination", 0 <= d["hodm_slave_illumination"] < 1,
-          "a fraction of the IF volume on the pupil in [0, 1) (0: no slaving)")
     check("dm.n_dead_random", d["n_dead_random"] >= 0, "must be >= 0")
     check("dm.dead_actuators", all(0 <= int(a) < n_dev for a in d["dead_actuators"]),
           f"device indices iy * n_across + ix in [0, {n_dev})")

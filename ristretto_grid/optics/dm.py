@@ -39,17 +39,6 @@ Physical conventions
   :meth:`GaussianDM.projection_from`: their columns are removed and their commands returned as 0)
   and from the KL basis (``optics/modes.py``); :meth:`GaussianDM.identity` then includes the dead
   set, so the artefacts built on the IFs are cached under their own key.
-* Slaved actuators (``slave_illumination`` > 0): the live actuators whose IF puts less than that
-  fraction of its volume on the pupil (the rim: outside the edge and behind the central
-  obstruction) are not free in the control basis: each follows the mean of its master neighbours
-  (the live, non-slaved actuators among its 8 neighbours; with none, the nearest masters).
-  :attr:`GaussianDM.slaving` (n_act x n_masters, sparse) maps master commands to all commands;
-  the KL basis is built on the masters' effective IFs (``optics/modes.py``), so every modal
-  command obeys the slaving. It constrains the control basis only: the mirror, its fits and its
-  clipping are unchanged. Why: an unmodulated pyramid barely sees the pupil's rim pixels and its
-  response there changes sign at a local residual of ~1.5 rad, so free rim actuators can run
-  away to the stroke (docs/findings/rwfs-lock.md). :meth:`GaussianDM.identity` includes the
-  slaved set when there is one.
 * HODM dynamics (optional): each actuator is a 2nd-order system
   ``x'' + 2 zeta w x' + w^2 x = w^2 u`` (w = 2 pi f_res) driven by a command held constant
   over the step (zero-order hold), discretised exactly with the matrix exponential of the
@@ -132,7 +121,7 @@ class GaussianDM:
                  min_illumination: float = _DM_DEFAULTS.hodm_min_illumination,
                  cutoff_pitch: float = 3.0, dead_actuators: Iterable[int] = (),
                  n_dead_random: int = _DM_DEFAULTS.n_dead_random, dead_seed: int = _DM_DEFAULTS.dead_seed,
-                 dead_value_m: float = _DM_DEFAULTS.dead_value_m, slave_illumination: float = 0.0):
+                 dead_value_m: float = _DM_DEFAULTS.dead_value_m):
         if n_across < 2:
             raise ValueError(f"n_across={n_across}: at least 2 actuators across")
         if stroke_m <= 0:
@@ -205,11 +194,6 @@ class GaussianDM:
         self.position_m[self.dead] = self.dead_value_m
         self.n_clipped = 0
         self._clip_buf = np.empty(self.n_act)
-        if not 0.0 <= slave_illumination < 1.0:
-            raise ValueError(f"slave_illumination={slave_illumination}: a fraction in [0, 1)")
-        self.slave_illumination = float(slave_illumination)
-        self.illumination = self._illumination(w)[self.active]    # IF volume fraction on the pupil
-        self.slaved, self.slaving = self._slaving()
 
     def _draw_dead(self, n: int, seed: int, listed: np.ndarray) -> tuple:
         """Device indices of ``n`` random dead actuators (see the module docstring)."""
@@ -238,43 +222,14 @@ class GaussianDM:
         g[np.abs(u) > self.cutoff_pitch * self.pitch_m + 1e-12] = 0.0
         return g
 
-    def _illumination(self, w: np.ndarray) -> np.ndarray:
-        """Fraction of every device actuator's (untruncated) IF volume on the pupil (weights ``w``)."""
+    def _auto_active(self, w: np.ndarray) -> np.ndarray:
         n = self.pupil.n_px
         dx = self.pupil.pixel_m
         # IF volume on the pupil, for every device actuator: Gy^T W Gx (w as an n x n map)
         on_pupil = self._gy64.T @ w.reshape(n, n) @ self._gx64          # (na_y, na_x)
         total = 2.0 * np.pi * self.sigma_m ** 2 / dx ** 2                # untruncated volume [px]
-        return (on_pupil / total).ravel()
-
-    def _auto_active(self, w: np.ndarray) -> np.ndarray:
-        return np.nonzero(self._illumination(w) >= self.min_illumination)[0]
-
-    def _slaving(self) -> tuple:
-        """Command-vector indices of the slaved actuators and the slaving matrix (None: none
-        slaved); see the module docstring."""
-        slaved = np.nonzero(self._live & (self.illumination < self.slave_illumination))[0]
-        if slaved.size == 0:
-            return slaved, None
-        master = self._live.copy()
-        master[slaved] = False
-        masters = np.nonzero(master)[0]
-        if masters.size == 0:
-            raise ValueError(f"slave_illumination={self.slave_illumination}: no master actuator left")
-        col = -np.ones(self.n_act, dtype=np.int64)
-        col[masters] = np.arange(masters.size)
-        iy, ix = np.divmod(self.active, self.n_across)
-        rows, cols, vals = list(masters), list(range(masters.size)), [1.0] * masters.size
-        for i in slaved:
-            near = masters[(np.abs(ix[masters] - ix[i]) <= 1) & (np.abs(iy[masters] - iy[i]) <= 1)]
-            if near.size == 0:                                   # no master neighbour: the nearest ones
-                d2 = (ix[masters] - ix[i]) ** 2 + (iy[masters] - iy[i]) ** 2
-                near = masters[d2 == d2.min()]
-            rows.extend([int(i)] * near.size)
-            cols.extend(int(c) for c in col[near])
-            vals.extend([1.0 / near.size] * near.size)
-        S = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(self.n_act, masters.size))
-        return slaved, S
+        frac = (on_pupil / total).ravel()
+        return np.nonzero(frac >= self.min_illumination)[0]
 
     @property
     def device_index(self) -> np.ndarray:
@@ -289,8 +244,6 @@ class GaussianDM:
              "active": hashlib.sha256(self.active.astype("<i8").tobytes()).hexdigest()[:16]}
         if self.dead.size:   # only then: the keys of DMs without dead actuators are unchanged
             d["dead"] = [int(i) for i in self.dead_device]
-        if self.slaved.size:  # likewise for the slaved set
-            d["slaved"] = hashlib.sha256(self.active[self.slaved].astype("<i8").tobytes()).hexdigest()[:16]
         return d
 
     # ------------------------------------------------------------------ optics
@@ -452,8 +405,7 @@ class HODM(GaussianDM):
                    frame_dt_s=1.0 / float(rate_hz),
                    dead_actuators=list(d.dead_actuators), n_dead_random=int(d.n_dead_random),
                    dead_seed=int(d.dead_seed), dead_value_m=float(d.dead_value_m),
-                   min_illumination=float(d.hodm_min_illumination),
-                   slave_illumination=float(d.hodm_slave_illumination))
+                   min_illumination=float(d.hodm_min_illumination))
 
     def discretisation(self, dt_s: float) -> np.ndarray:
         """Exact ZOH discretisation [[a00, a01, b0], [a10, a11, b1]] of the 2nd-order response.

@@ -179,11 +179,6 @@ def _build_kl(pupil: Pupil, hodm: Any, n_modes: int, outer_scale_m: float, petal
         live[dead] = False
         F = F[:, np.nonzero(live)[0]].tocsc()
         G = G[np.ix_(live, live)]
-    S = getattr(hodm, "slaving", None)                         # slaved rim actuators (optics/dm.py)
-    if S is not None:                                          # the basis lives on the masters
-        S = S[np.nonzero(live)[0]] if dead.size else S
-        F = (F @ S).tocsc()
-        G = np.asarray(S.T @ np.asarray(S.T @ G).T)            # S^T G S (G symmetric)
     WF = F.multiply(w[:, None]).tocsc()
 
     # (1) geometric covariance and whitening
@@ -235,8 +230,6 @@ def _build_kl(pupil: Pupil, hodm: Any, n_modes: int, outer_scale_m: float, petal
     modes = np.empty((C.shape[1], n * n))                      # OPD shapes = 2 IF (C / 2)
     for j0 in range(0, C.shape[1], chunk):                     # chunked: cache-friendly transpose
         modes[j0:j0 + chunk] = (Fr @ C[:, j0:j0 + chunk]).T
-    if S is not None:                                          # master -> all live actuators' commands
-        C = np.asarray(S @ C)
     if dead.size:                                              # zero commands on the dead actuators
         Cf = np.zeros((hodm.n_act, C.shape[1]))
         Cf[live] = C
