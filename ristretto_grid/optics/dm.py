@@ -22,9 +22,10 @@ Physical conventions
   command) for calibration and fitting. Both give the same mirror to float32 rounding; the
   separable form is the cheaper one (``bench_dm``; docs/findings/loop-config.md).
 * Active actuators (HODM): those whose IF puts at least ``min_illumination`` of its volume
-  on the pupil (weights = pupil transmission); with the default 0.02 the kept actuators are
+  on the pupil (weights = pupil transmission); with the default 0.1 the kept actuators are
   those centred up to about one pitch outside the pupil edge (and not hidden behind the
-  central obstruction). LODM: the 97 actuators of the ALPAO 97 inside the circle of radius
+  central obstruction): 1340 of 41 x 41. Without them (0.3: 1284) the rim is fitted several
+  times worse than the interior (tests/test_rim_fit.py). LODM: the 97 actuators of the ALPAO 97 inside the circle of radius
   ``(n_across - 1) / 2 + 0.4`` pitches (11 across -> 97).
 * Stroke: positions are limited to ``+-stroke_m / 2`` around the bias; every
   :meth:`HODM.step` / :meth:`LODM.step` clips the command and records the number of clipped
