@@ -46,11 +46,11 @@ def pupil96():
 def test_default_hodm_fits_the_rim_as_well_as_the_interior(pupil96):
     """With the actuators up to about one pitch outside the pupil (the default selection), an
     in-band OPD is fitted as well on the rim as inside: measured 0.97 (tolerance: <= 1.3).
-    With only the actuators of >= 30 % illumination (the former default) the rim residual was
-    3.7x the interior's, and the unmodulated pyramid lost lock there at p90 / airmass 2."""
+    With only the actuators of >= 30 % illumination the rim residual is 3.7x the interior's, and
+    the unmodulated pyramid loses lock there at p90 / airmass 2 (docs/findings/rwfs-lock.md)."""
     cfg = RunConfig()
     dm = HODM.from_config(cfg.dm, cfg.fidelity, pupil96, cfg.xao.rate_hz)
     opd = _in_band_opd(pupil96)
     assert _rim_to_interior(dm, opd) <= 1.3
-    # the test can fail: the former selection misses the tolerance by far
+    # the test can fail: the 30 % selection misses the tolerance by far
     assert _rim_to_interior(HODM(pupil96, 41, min_illumination=0.3), opd) > 3.0

@@ -25,8 +25,9 @@ Physical conventions
   on the pupil (weights = pupil transmission); with the default 0.1 the kept actuators are
   those centred up to about one pitch outside the pupil edge (and not hidden behind the
   central obstruction): 1340 of 41 x 41. Without them (0.3: 1284) the rim is fitted several
-  times worse than the interior (tests/test_rim_fit.py). LODM: the 97 actuators of the ALPAO 97 inside the circle of radius
-  ``(n_across - 1) / 2 + 0.4`` pitches (11 across -> 97).
+  times worse than the interior (tests/test_rim_fit.py), and the unmodulated pyramid R-WFS
+  works out of its linear range there (docs/findings/rwfs-lock.md). LODM: the 97 actuators of
+  the ALPAO 97 inside the circle of radius ``(n_across - 1) / 2 + 0.4`` pitches (11 across -> 97).
 * Stroke: positions are limited to ``+-stroke_m / 2`` around the bias; every
   :meth:`HODM.step` / :meth:`LODM.step` clips the command and records the number of clipped
   (live) actuators in ``n_clipped``. Dead actuators (device indices; those outside the active
