@@ -285,7 +285,7 @@ class XaoConfig(_Schema):
 class DMConfig(_Schema):
     hodm_coupling: float = 0.15          # influence of an actuator at its neighbour
     hodm_stroke_m: float = 3.5e-6        # surface stroke (commands clipped to +-stroke/2)
-    hodm_min_illumination: float = 0.1   # actuators kept: >= this fraction of the IF volume on the pupil (0.1: up to about one pitch outside the edge, so the rim is fitted as well as the interior; docs/findings/rwfs-lock.md)
+    hodm_min_illumination: float = 0.3   # actuators kept: >= this fraction of the IF volume on the pupil (0.1: up to about one pitch outside the edge, the rim fitted as well as the interior; docs/findings/rwfs-lock.md)
     hodm_dynamics: bool = False
     hodm_resonance_hz: float = 4000.0
     hodm_damping: float = 0.99
