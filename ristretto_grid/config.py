@@ -85,7 +85,7 @@ class _Schema:
 # --------------------------------------------------------------------------- schema
 @dataclass
 class ConditionConfig(_Schema):
-    name: str = "p50"
+    name: str = "p50"   # condition label (conf/condition/: p10 | p25 | p50 | p75 | p90)
     seeing_arcsec: float = 0.76   # zenith seeing at 500 nm
     wind_mps: float = 9.5         # 5/3-moment effective wind of the profile
 
@@ -93,29 +93,29 @@ class ConditionConfig(_Schema):
 @dataclass
 class WindProfileConfig(_Schema):
     """A reference profile whose winds are interpolated at each height of a profile that has none."""
-    heights_m: List[float] = MISSING
-    fractions: List[float] = MISSING
-    speeds_mps: List[float] = MISSING
-    directions_deg: List[float] = MISSING
+    heights_m: List[float] = MISSING   # layer heights of the reference profile [m]
+    fractions: List[float] = MISSING   # Cn2 fraction of each reference layer
+    speeds_mps: List[float] = MISSING   # wind speed of each reference layer [m/s]
+    directions_deg: List[float] = MISSING   # wind direction of each reference layer [deg]
 
 
 @dataclass
 class AtmosphereConfig(_Schema):
     # The profile itself (heights, fractions, winds) comes from conf/atmosphere/*.yaml only.
-    name: str = MISSING
-    enabled: bool = True
-    outer_scale_m: float = 20.0
-    heights_m: List[float] = MISSING
-    fractions: List[float] = MISSING
+    name: str = MISSING   # profile label (conf/atmosphere/: paranal10 | paranal9)
+    enabled: bool = True   # false: no turbulence (disturbances and detector noise remain)
+    outer_scale_m: float = 20.0   # von Karman outer scale L0 [m]
+    heights_m: List[float] = MISSING   # layer heights above the site [m]
+    fractions: List[float] = MISSING   # Cn2 fraction of each layer (sum 1)
     # null: the winds of ``wind_reference`` interpolated at each height (SPEC section 1)
     speeds_mps: Optional[List[float]] = MISSING
-    directions_deg: Optional[List[float]] = MISSING
+    directions_deg: Optional[List[float]] = MISSING   # wind direction of each layer [deg]
     wind_reference: Optional[WindProfileConfig] = None
     # site conditions for the refractive index (Ciddor 1996)
     pressure_hpa: float = 744.0
-    temperature_c: float = 10.0
-    relative_humidity: float = 0.15
-    co2_ppm: float = 450.0
+    temperature_c: float = 10.0   # site air temperature [degC]
+    relative_humidity: float = 0.15   # site relative humidity (0-1)
+    co2_ppm: float = 450.0   # CO2 content of the air [ppm]
     parallactic_angle_deg: float = 0.0   # direction of the DAR pupil shift in the pupil plane
     chromatic_shift: bool = True          # per-wavelength layer footprints (DAR)
     # the OPD of each wavelength scales with the air refractivity n(lambda) - 1 (Ciddor, site
@@ -127,7 +127,7 @@ class AtmosphereConfig(_Schema):
 
 @dataclass
 class FidelityConfig(_Schema):
-    name: str = "quick"
+    name: str = "quick"   # sampling label (conf/fidelity/: quick | paper)
     pupil_px: int = 96            # pixels across the 8 m pupil
     n_subap: int = 48             # WFS subapertures across
     hodm_actuators: int = 41      # HODM actuators across
@@ -148,10 +148,10 @@ class FidelityConfig(_Schema):
 
 @dataclass
 class DetectorConfig(_Schema):
-    flux_photons_per_ms: float = 4.1e5
-    excess_noise_factor: float = 1.3
-    duty_cycle: float = 0.8
-    read_noise_e: float = 0.3
+    flux_photons_per_ms: float = 4.1e5   # photons per ms reaching the sensor [photons/ms]
+    excess_noise_factor: float = 1.3   # excess noise factor F of the detector (variance x F)
+    duty_cycle: float = 0.8   # fraction of a frame the detector integrates
+    read_noise_e: float = 0.3   # read noise per pixel [e- RMS]
     # excess noise (variance x F): scaled_poisson = F x Poisson(N / F) (the cheaper one), gamma =
     # gamma-distributed gain per photo-electron
     excess_model: str = "scaled_poisson"
@@ -167,19 +167,19 @@ class WFSConfig(_Schema):
     end-to-end and Fourier models read the same values.
     """
     type: str = "pyramid"          # pyramid | zernike
-    wavelength_m: float = 1600e-9
-    band_m: List[float] = field(default_factory=lambda: [1500e-9, 1700e-9])
+    wavelength_m: float = 1600e-9   # sensing wavelength [m]
+    band_m: List[float] = field(default_factory=lambda: [1500e-9, 1700e-9])   # sensing band [m] (polychromatic pyramid: sampled by n_wavelengths)
     # pyramid
-    sides: int = 3
+    sides: int = 3   # faces of the pyramid (3 or 4)
     modulation_lod: float = 0.0    # modulation radius in lambda/D (0: unmodulated)
-    modulation_steps: int = 12
-    polychromatic: bool = False
+    modulation_steps: int = 12   # points on the modulation circle
+    polychromatic: bool = False   # pyramid sampled at n_wavelengths across band_m instead of wavelength_m only
     n_wavelengths: int = 3         # when polychromatic
     # zernike
     phase_shift_rad: float = 0.39269908169872414   # pi/8
-    dot_diameter_lod: float = 1.06
+    dot_diameter_lod: float = 1.06   # diameter of the Zernike dot [lambda/D]
     valid_threshold: float = 0.5   # min. illumination of a subaperture for its signals to be used
-    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)   # detector of this sensor
 
 
 @dataclass
@@ -189,13 +189,13 @@ class RWFSConfig(WFSConfig):
 
 @dataclass
 class BWFSConfig(WFSConfig):
-    enabled: bool = True
+    enabled: bool = True   # false: no B-WFS (the R-WFS controls every mode)
     type: str = "zernike"
     wavelength_m: float = 925e-9
     band_m: List[float] = field(default_factory=lambda: [850e-9, 1000e-9])
     first_mode: int = 1            # KL modes handed to the B-WFS after t_switch (1-based, inclusive)
-    last_mode: int = 100
-    gain: float = 0.5
+    last_mode: int = 100   # last KL mode of the B-WFS (1-based, inclusive)
+    gain: float = 0.5   # integrator gain of the B-WFS modes
     # hand-over gate: the B-WFS takes its modes only once its mean optical gain on the residual
     # is >= this (a pi/8 Zernike WFS far in its non-linear regime would destabilise the loop);
     # re-checked every xao.optical_gain_update_s. 0 disables the gate.
@@ -205,18 +205,18 @@ class BWFSConfig(WFSConfig):
 
 @dataclass
 class XaoConfig(_Schema):
-    name: str = "goal"
-    rate_hz: float = 4000.0
-    delay_frames: int = 1
-    gain: float = 1.0
+    name: str = "goal"   # loop label (conf/xao/: goal | baseline | minimum)
+    rate_hz: float = 4000.0   # loop frame rate [Hz]
+    delay_frames: int = 1   # loop delay in frames (1 or 2)
+    gain: float = 1.0   # integrator gain of the R-WFS modes
     leak: float = 0.0                    # integrator leak per frame
     t_switch_s: float = 0.1              # R-WFS alone until then, then the B-WFS takes its modes
     # after closing (and after each hand-over to the unmodulated pyramid) the modal gains ramp from
     # gain_ramp_start x gain to the gain over gain_ramp_frames frames; without a modulated
     # bootstrap the number of controlled modes grows from gain_ramp_mode_fraction of them to all
     gain_ramp_frames: int = 40
-    gain_ramp_start: float = 0.3
-    gain_ramp_mode_fraction: float = 0.1
+    gain_ramp_start: float = 0.3         # first gain of the ramp, relative to the gain
+    gain_ramp_mode_fraction: float = 0.1   # without a bootstrap: fraction of the modes controlled at first
     # Modulated bootstrap of an unmodulated pyramid R-WFS: for the first bootstrap_s the loop runs on
     # the same pyramid modulated at bootstrap_modulation_lod (first bootstrap_modes modes), then hands
     # over to the unmodulated sensor with its optical gains measured. 0 disables it.
@@ -224,7 +224,7 @@ class XaoConfig(_Schema):
     # capped at fidelity.n_modes: the default is every controlled mode at quick and paper (why all:
     # docs/findings/loop-config.md)
     bootstrap_modes: int = 1200
-    bootstrap_s: float = 0.03
+    bootstrap_s: float = 0.03   # duration of the modulated bootstrap [s]
     # Loss of lock of the unmodulated pyramid: residual above relock_rad_1600 for relock_time_s
     # -> re-acquire from a flat HODM on the modulated sensor for bootstrap_s; the max_relocks-th
     # re-acquisition is final (modulated to the end of the run); 0: no re-acquisition.
@@ -233,21 +233,21 @@ class XaoConfig(_Schema):
     # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s; measured values:
     # docs/findings/loop-config.md)
     rwfs_min_optical_gain: float = 0.0
-    relock_rad_1600: float = 0.8
-    relock_time_s: float = 0.002
-    max_relocks: int = 10
+    relock_rad_1600: float = 0.8   # loss of lock: residual RMS phase at 1600 nm [rad] (see the re-acquisition comment above)
+    relock_time_s: float = 0.002   # loss of lock: ... held for this long [s]
+    max_relocks: int = 10   # re-acquisitions of a run; the last one stays modulated (0: none)
     # optical gains of the pyramid / Zernike WFS measured by modal probes on the closed-loop
     # residual (control/optical_gain.py) and compensated in the modal gains | none
     optical_gain: str = "probes"
     optical_gain_update_s: float = 0.05  # optical gains re-measured every ... [s]
-    offload_rate_hz: float = 500.0
-    offload_gain: float = 0.3
+    offload_rate_hz: float = 500.0   # rate of the HODM -> LODM offload [Hz]
+    offload_gain: float = 0.3   # integrator gain of the offload
     offload_modes: int = 20              # KL modes offloaded from the HODM to the LODM
     reconstructor_rcond: float = 1e-3    # truncation of the pseudo-inverse (relative singular value)
     divergence_rad_1600: float = 1.0     # residual RMS phase at 1600 nm that counts as diverging
     divergence_time_s: float = 0.01      # ... for longer than this
-    rwfs: RWFSConfig = field(default_factory=RWFSConfig)
-    bwfs: BWFSConfig = field(default_factory=BWFSConfig)
+    rwfs: RWFSConfig = field(default_factory=RWFSConfig)   # the red (R-WFS) sensor
+    bwfs: BWFSConfig = field(default_factory=BWFSConfig)   # the blue (B-WFS) sensor
     # ---- control laws (control/laws.py, control/modal_gains.py, control/predictor.py, fourier/control.py)
     gain_mode: str = "fixed"             # fixed | optimized (per-mode gains from POL telemetry, Gendron & Lena 1994)
     gain_update_s: float = 0.1           # optimized gains: re-optimised every this [s] ...
@@ -268,36 +268,36 @@ class DMConfig(_Schema):
     hodm_coupling: float = 0.15          # influence of an actuator at its neighbour
     hodm_stroke_m: float = 3.5e-6        # surface stroke (commands clipped to +-stroke/2)
     hodm_min_illumination: float = 0.3   # actuators kept: >= this fraction of the IF volume on the pupil
-    hodm_dynamics: bool = False
-    hodm_resonance_hz: float = 4000.0
-    hodm_damping: float = 0.99
-    dead_actuators: List[int] = field(default_factory=list)
-    lodm_enabled: bool = True
-    lodm_coupling: float = 0.3
-    lodm_stroke_m: float = 40e-6
-    lodm_rise_time_s: float = 1e-3
+    hodm_dynamics: bool = False   # second-order actuator dynamics of the HODM (false: instantaneous)
+    hodm_resonance_hz: float = 4000.0   # HODM actuator resonance with hodm_dynamics [Hz]
+    hodm_damping: float = 0.99   # HODM damping ratio with hodm_dynamics
+    dead_actuators: List[int] = field(default_factory=list)   # indices of dead HODM actuators
+    lodm_enabled: bool = True   # false: no LODM and no offload
+    lodm_coupling: float = 0.3   # influence of an LODM actuator at its neighbour
+    lodm_stroke_m: float = 40e-6   # LODM surface stroke [m]
+    lodm_rise_time_s: float = 1e-3   # LODM linear rise time [s]
     # dead HODM actuators besides dead_actuators: n_dead_random drawn (seeded by dead_seed) among the
     # active actuators centred on the illuminated pupil; all dead ones stuck at dead_value_m (surface)
     n_dead_random: int = 0
-    dead_seed: int = 0
-    dead_value_m: float = 0.0
+    dead_seed: int = 0   # seed of the random dead actuators
+    dead_value_m: float = 0.0   # surface of every dead actuator [m]
 
 
 @dataclass
 class PiaanConfig(_Schema):
-    enabled: bool = True
-    n_nulls: int = 3
-    null_positions_lod: List[float] = field(default_factory=lambda: [1.8, 2.05, 2.35])
+    enabled: bool = True   # false: no PIAAN and no fiber couplings
+    n_nulls: int = 3   # nulls of the PIAA apodisation
+    null_positions_lod: List[float] = field(default_factory=lambda: [1.8, 2.05, 2.35])   # radii of the nulls [lambda/D at lambda0_m]
     gaussian_width: float = 1.0          # Gaussian width of the apodisation in units of the pupil radius
     fiber_separation_lod: float = 2.0    # at lambda0
-    lambda0_m: float = 730e-9
+    lambda0_m: float = 730e-9   # design wavelength of the PIAAN [m]
     planet_separation_lod: Optional[float] = None   # null: planet centred on each outer fiber
     # couplings every `decimation` frames. Caution: a stride sharing a factor with the LODM
     # offload period (rate / xao.offload_rate_hz frames) samples only some phases of the offload
     # cycle and biases rho_star (control/loop.py science_stride); fidelity.science_sample_s picks
     # a coprime stride by itself
     decimation: int = 1
-    wavelengths_m: List[float] = field(default_factory=lambda: list(SCIENCE_WAVELENGTHS_M))
+    wavelengths_m: List[float] = field(default_factory=lambda: list(SCIENCE_WAVELENGTHS_M))   # science wavelengths of the couplings [m]
 
 
 @dataclass
@@ -310,7 +310,7 @@ class NoiseConfig(_Schema):
 
 @dataclass
 class AblationConfig(_Schema):
-    """Error-budget switches of the end-to-end model (README "Ablations"; each removes one term).
+    """Error-budget switches of the end-to-end model (each removes one term; docs/howto/error-budget.md).
 
     ``ideal_sensor``: every sensor's measurement is the modal projection of the residual OPD at
     its own wavelength row (no WFS optics: no non-linearity, no optical gain, no aliasing; the
@@ -349,9 +349,9 @@ class LweModeConfig(_Schema):
 @dataclass
 class LweConfig(_Schema):
     """Low-wind effect (SPEC section 5): up to 3 modes at once (optics/lwe.py)."""
-    name: str = "disabled"
-    enabled: bool = False
-    modes: List[LweModeConfig] = field(default_factory=list)
+    name: str = "disabled"   # LWE label (conf/lwe/: disabled | petal | smooth | cooling)
+    enabled: bool = False   # false: no low-wind effect
+    modes: List[LweModeConfig] = field(default_factory=list)   # the LWE modes (LweModeConfig each)
     cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (inf: petal piston; YAML .inf)
 
 
@@ -367,13 +367,13 @@ class VibrationPeakConfig(_Schema):
 @dataclass
 class VibrationConfig(_Schema):
     """Vibrations (SPEC section 5): modal time series drawn from a PSD (optics/vibration.py)."""
-    enabled: bool = False
-    peaks: List[VibrationPeakConfig] = field(default_factory=list)
+    enabled: bool = False   # false: no vibrations
+    peaks: List[VibrationPeakConfig] = field(default_factory=list)   # resonances of the vibration PSD (VibrationPeakConfig each)
     # optional tabulated one-sided PSD: text file, columns frequency [Hz] and PSD [m^2/Hz]
     # (coefficient OPD RMS^2 per Hz), applied to each of psd_file_modes; its content is NOT in the run
     # identity (name files by content)
     psd_file: Optional[str] = None
-    psd_file_modes: List[int] = field(default_factory=lambda: [2, 3])
+    psd_file_modes: List[int] = field(default_factory=lambda: [2, 3])   # Noll indices psd_file applies to
 
 
 @dataclass
@@ -384,25 +384,25 @@ class GridConfig(_Schema):
     values.  The sweep is the product over the entries; the keys inside one entry are
     zipped (stepped together).  ``overrides`` are Hydra overrides applied to every point.
     """
-    name: str = "custom"
-    axes: List[Any] = field(default_factory=list)
-    overrides: List[str] = field(default_factory=list)
+    name: str = "custom"   # grid label (conf/grid/)
+    axes: List[Any] = field(default_factory=list)   # list of {key: [values]} entries; product over entries, keys of one entry zipped
+    overrides: List[str] = field(default_factory=list)   # Hydra overrides applied to every point
 
 
 @dataclass
 class SlurmConfig(_Schema):
     """dask-jobqueue SLURMCluster settings: one single-threaded worker per job."""
-    queue: Optional[str] = None
-    account: Optional[str] = None
+    queue: Optional[str] = None   # SLURM partition (sbatch -p)
+    account: Optional[str] = None   # SLURM account (sbatch -A)
     cores: int = 1                       # cores reserved per job (the worker runs 1 thread)
     memory: str = "8GB"                  # memory per job
-    walltime: str = "04:00:00"
-    job_extra_directives: List[str] = field(default_factory=list)
-    job_script_prologue: List[str] = field(default_factory=list)
-    local_directory: Optional[str] = None
-    log_directory: Optional[str] = None
-    interface: Optional[str] = None
-    python: Optional[str] = None
+    walltime: str = "04:00:00"   # wall-time limit of a job (HH:MM:SS)
+    job_extra_directives: List[str] = field(default_factory=list)   # extra #SBATCH lines
+    job_script_prologue: List[str] = field(default_factory=list)   # shell lines run in a job before the worker starts
+    local_directory: Optional[str] = None   # worker scratch folder on the node
+    log_directory: Optional[str] = None   # folder of the job logs
+    interface: Optional[str] = None   # network interface of the workers (e.g. ib0, lo)
+    python: Optional[str] = None   # Python of the jobs (null: the client's sys.executable)
     wait_s: float = 900.0                # no worker joined after this long: the sweep fails (exit 4)
 
 
@@ -443,24 +443,24 @@ def cluster_config(cluster: Union[ClusterConfig, Mapping[str, Any]]) -> ClusterC
 
 @dataclass
 class RunConfig(_Schema):
-    condition: ConditionConfig = field(default_factory=ConditionConfig)
-    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)
-    fidelity: FidelityConfig = field(default_factory=FidelityConfig)
-    xao: XaoConfig = field(default_factory=XaoConfig)
-    dm: DMConfig = field(default_factory=DMConfig)
-    piaan: PiaanConfig = field(default_factory=PiaanConfig)
+    condition: ConditionConfig = field(default_factory=ConditionConfig)   # seeing condition
+    atmosphere: AtmosphereConfig = field(default_factory=AtmosphereConfig)   # turbulence profile and air
+    fidelity: FidelityConfig = field(default_factory=FidelityConfig)   # sampling of the simulation
+    xao: XaoConfig = field(default_factory=XaoConfig)   # the XAO loop
+    dm: DMConfig = field(default_factory=DMConfig)   # the two deformable mirrors
+    piaan: PiaanConfig = field(default_factory=PiaanConfig)   # the PIAA-Nuller and its fibers
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     ablation: AblationConfig = field(default_factory=AblationConfig)
     lwe: LweConfig = field(default_factory=LweConfig)
     vibration: VibrationConfig = field(default_factory=VibrationConfig)
-    airmass: float = 1.0
+    airmass: float = 1.0   # airmass of the observation (>= 1)
     duration_s: Optional[float] = None   # null: the fidelity's default
-    seed: int = 1
+    seed: int = 1   # seed of every random stream of the run (turbulence, noise, LWE)
     model: str = "e2e"                   # e2e | fourier
     # Execution settings (not physics: excluded from the run identity)
     grid: GridConfig = field(default_factory=GridConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
-    store: Optional[str] = None
+    store: Optional[str] = None   # results store of a sweep (null: results/<grid>-<date>.zarr)
 
 
 #: Top-level keys that are execution settings, not physics.

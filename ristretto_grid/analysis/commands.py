@@ -37,6 +37,8 @@ def add_parsers(sub: Any) -> None:
                          "--sel airmass=1.0 (repeatable)")
     pl.add_argument("--no-fourier", action="store_true", help="leave out the end-to-end vs Fourier figure")
     pl.add_argument("--dpi", type=int, default=110, help="resolution of the PNGs (dots per inch), default 110")
+    pl.add_argument("--html", action="store_true",
+                    help="also write figures.html: every figure and the store's provenance in one self-contained page")
     pl.set_defaults(func=plot_main)
 
     cp = sub.add_parser("compare", help="compare a store with a baseline; exit 1 on a regression")
@@ -44,6 +46,8 @@ def add_parsers(sub: Any) -> None:
     cp.add_argument("baseline", help="the baseline store, or the name of one under results/baselines/")
     cp.add_argument("--tolerances", help="YAML merged over conf/compare.yaml (per-variable rel/abs)")
     cp.add_argument("--report", help="folder for report.md, changes.png and comparison.json")
+    cp.add_argument("--html", action="store_true",
+                    help="with --report: also report.html, the report and both stores' provenance in one self-contained page")
     cp.add_argument("--match", choices=("run_id", "label"), default="run_id",
                     help="match runs by identity (default) or by grid point (after a deliberate config change)")
     cp.add_argument("--exact", action="store_true",
@@ -73,6 +77,8 @@ def add_parsers(sub: Any) -> None:
     sd.add_argument("--report-only", metavar="STORE", help="no sweep: write the report of this study store")
     sd.add_argument("--out", help="report folder (default <store>-report)")
     sd.add_argument("--no-fourier", action="store_true", help="leave out the Fourier model's columns and figures")
+    sd.add_argument("--html", action="store_true",
+                    help="also write report.html: the report, its figures and the store's provenance in one page")
     sd.add_argument("--no-progress", action="store_true", help="no progress bar (progress lines when stderr is not a terminal)")
     sd.set_defaults(func=study_main)
 
@@ -125,6 +131,15 @@ def plot_main(args: argparse.Namespace) -> int:
                     "(a folder that can be written)")
     for name, where in written.items():
         print(f"{name:22s} {where}")
+    if args.html:
+        from .html import figures_page  # local: keeps the CLI start fast
+
+        made = {n: w for n, w in written.items() if not str(w).startswith("skipped")}
+        skipped = [f"{n}: {str(w).removeprefix('skipped: ')}" for n, w in written.items() if n not in made]
+        page = out / "figures.html"
+        page.write_text(figures_page(made, dict(ds.attrs), f"Figures of {store.name}",
+                                     intro=f"`ristretto-grid plot {store}`: {ds.sizes['run']} runs.", skipped=skipped))
+        print(f"{'figures.html':22s} {page}")
     if unreadable:
         status = [str(s) for s in np.asarray(ds["status"].values).reshape(-1)]
         recovered = {i: s for i, s in enumerate(status) if s in DONE_STATUSES}
@@ -138,6 +153,8 @@ def compare_main(args: argparse.Namespace) -> int:
     from .baseline import resolve_baseline  # local: keeps the CLI start fast
     from .compare import Tolerances, compare_stores, write_report  # local: keeps the CLI start fast
 
+    if args.html and not args.report:
+        return _err("--html needs --report DIR")
     base = resolve_baseline(args.baseline)
     try:
         for p in (Path(args.new), base):
@@ -153,6 +170,13 @@ def compare_main(args: argparse.Namespace) -> int:
     if args.report:
         path = write_report(cmp, args.report)
         print(f"report {path}")
+        if args.html:
+            from ..grid.store import open_store  # local: keeps the CLI start fast
+            from .html import write_report_html  # local: keeps the CLI start fast
+
+            stores = [(f"new: {args.new}", dict(open_store(args.new).attrs)),
+                      (f"baseline: {base}", dict(open_store(base).attrs))]
+            print(f"report {write_report_html(Path(path), stores=stores)}")
     return 1 if cmp.regressed else 0
 
 
@@ -245,4 +269,8 @@ def study_main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(str(path).rstrip("/") + "-report")
     S.study_report(ds, out, command=command, fourier=not args.no_fourier, log=log, store_path=str(path))
     print(f"study report written to {out}/report.md ({len(list((out / 'figures').glob('*.png')))} figures)")
+    if args.html:
+        from .html import write_report_html  # local: keeps the CLI start fast
+
+        print(f"study report page: {write_report_html(out / 'report.md', dict(ds.attrs))}")
     return 1 if failed else 0
