@@ -98,9 +98,9 @@ def diagrams(folder: Path) -> None:
     from matplotlib.patches import FancyArrowPatch, FancyBboxPatch
 
     folder.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(10, 4.6))
+    fig, ax = plt.subplots(figsize=(10, 5.0))
     ax.set_xlim(0, 10)
-    ax.set_ylim(0, 4.6)
+    ax.set_ylim(0, 5.0)
     ax.axis("off")
     boxes = {
         "atm": (0.2, 3.4, "atmosphere\n(frozen flow, DAR)\n+ LWE, vibrations"),
@@ -132,31 +132,34 @@ def diagrams(folder: Path) -> None:
     arrow((8.45, 3.9), (8.45, 3.6))
     arrow((8.45, 2.75), (8.45, 2.2), "slopes")
     arrow((7.4, 1.75), (6.7, 1.75), "modes")
-    arrow((5.65, 2.15), (3.65, 3.4), "DM commands", rad=0.0)
-    arrow((6.05, 3.4), (3.3, 1.05), "science rows", rad=0.25)
+    arrow((5.65, 2.15), (3.9, 3.4), "DM commands", rad=0.0)
+    arrow((5.4, 3.4), (3.3, 1.05), "science rows", rad=0.0)
     arrow((2.2, 0.65), (1.25, 1.35))
     ax.set_title("The frame loop: one step of control/loop.py per frame (1/rate_hz)", fontsize=10)
     fig.tight_layout()
     fig.savefig(folder / "xao-loop.png", dpi=110)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(10, 2.9))
-    spans = [(0.0, 0.03, 0.0, "#fdd0a2", "modulated pyramid\n(bootstrap_s, all modes)"),
-             (0.03, 0.1, 0.0, "#fd8d3c", "unmodulated pyramid, all modes\n(optical gains by probes)"),
-             (0.1, 0.5, 0.0, "#e6550d", "unmodulated pyramid: modes 101-N"),
-             (0.1, 0.5, 1.0, "#3182bd", "Zernike B-WFS: modes 1-100 (after its gate)"),
-             (0.12, 0.5, 2.0, "#74c476", "long-exposure statistics (t_converged_s)")]
-    for t0, t1, row, colour, text in spans:
-        ax.barh(row, t1 - t0, left=t0, color=colour, edgecolor="#333333", height=0.7)
-        ax.text((t0 + t1) / 2, row, text, ha="center", va="center", fontsize=7.5)
-    for t, text in ((0.03, "hand-over gate\nrwfs_min_optical_gain"), (0.1, "t_switch_s"),
-                    (0.12, "+20 ms")):
+    fig, ax = plt.subplots(figsize=(10, 3.2))
+    spans = [(0.0, 0.03, 0.0, "#fdd0a2", "modulated pyramid (bootstrap_s)", "above"),
+             (0.03, 0.1, 0.0, "#fd8d3c", "unmodulated, all modes", "in"),
+             (0.1, 0.2, 0.0, "#e6550d", "unmodulated: modes 101-N", "in"),
+             (0.1, 0.2, 1.0, "#3182bd", "Zernike: modes 1-100 (after its gate)", "in"),
+             (0.12, 0.2, 2.0, "#74c476", "long-exposure statistics", "in")]
+    for t0, t1, row, colour, text, where in spans:
+        ax.barh(row, t1 - t0, left=t0, color=colour, edgecolor="#333333", height=0.6)
+        if where == "in":
+            ax.text((t0 + t1) / 2, row, text, ha="center", va="center", fontsize=8)
+        else:
+            ax.text(t0 + 0.001, row - 0.42, text, ha="left", va="bottom", fontsize=8)
+    for t, text, ha in ((0.03, "R-WFS hand-over gate\n(rwfs_min_optical_gain)", "center"),
+                        (0.1, "t_switch_s ", "right"), (0.12, " t_converged_s (+20 ms)", "left")):
         ax.axvline(t, color="#555555", lw=0.8, ls="--")
-        ax.text(t, 2.65, text, fontsize=7, ha="center", va="bottom")
+        ax.text(t, 2.45, text, fontsize=7.5, ha=ha, va="top")
     ax.set_yticks([0, 1, 2], ["R-WFS", "B-WFS", "science"])
-    ax.set_xlabel("time in the run [s] (quick fidelity: 0.5 s)")
-    ax.set_ylim(-0.5, 3.2)
-    ax.set_xlim(0, 0.5)
+    ax.set_xlabel("time in the run [s] (defaults; the run goes on to duration_s: 0.5 s at quick, 5 s at paper)")
+    ax.set_ylim(-0.8, 3.1)
+    ax.set_xlim(0, 0.2)
     ax.invert_yaxis()
     ax.set_title("Acquisition sequence (control/sequence.py); a loss of lock restarts from the modulated "
                  "bootstrap", fontsize=9)
