@@ -88,6 +88,7 @@ class ConditionConfig(_Schema):
     name: str = "p50"
     seeing_arcsec: float = 0.76   # zenith seeing at 500 nm
     wind_mps: float = 9.5         # 5/3-moment effective wind of the profile
+    ground_wind_mps: Optional[float] = None   # speed of the lowest layer [m/s] after the wind scaling (null: scaled with the others)
 
 
 @dataclass
@@ -246,6 +247,8 @@ class XaoConfig(_Schema):
     reconstructor_rcond: float = 1e-3    # truncation of the pseudo-inverse (relative singular value)
     divergence_rad_1600: float = 1.0     # residual RMS phase at 1600 nm that counts as diverging
     divergence_time_s: float = 0.01      # ... for longer than this
+    petal_modes: int = 0                 # petal modes appended after the KL modes (the HODM's fit of the quadrant pistons, optics/modes.py): 0 or 3
+    petal_sensor: str = "bwfs"           # the sensor that measures the petal modes after the hand-over: bwfs | rwfs
     rwfs: RWFSConfig = field(default_factory=RWFSConfig)
     bwfs: BWFSConfig = field(default_factory=BWFSConfig)
     # ---- control laws (control/laws.py, control/modal_gains.py, control/predictor.py, fourier/control.py)
@@ -471,7 +474,7 @@ INSTRUMENT_KEYS = ("fidelity", "dm", "piaan")
 #: fidelity keys of the frame loop, not of the instrument (its optics and calibration)
 LOOP_FIDELITY_KEYS = ("science_sample_s",)
 INSTRUMENT_XAO_KEYS = ("rwfs", "bwfs", "reconstructor_rcond", "bootstrap_modulation_lod", "bootstrap_modes",
-                       "offload_modes")
+                       "offload_modes", "petal_modes", "petal_sensor")
 
 _registered = False
 
@@ -934,6 +937,8 @@ def _check_condition(c: dict, check: Check) -> None:
     cond = c["condition"]
     check("condition.seeing_arcsec", cond["seeing_arcsec"] > 0, "seeing must be > 0 arcsec")
     check("condition.wind_mps", cond["wind_mps"] >= 0, "wind must be >= 0 m/s")
+    check("condition.ground_wind_mps", cond["ground_wind_mps"] is None or cond["ground_wind_mps"] >= 0,
+          "wind must be >= 0 m/s (null: the profile's, scaled)")
     check("airmass", c["airmass"] >= 1.0, "airmass must be >= 1")
     check("airmass", c["airmass"] < 5.0, "airmass above 5 (z > 78 deg) is not supported")
 
@@ -1001,6 +1006,10 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     b = x["bwfs"]
     check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= n_modes,
           "B-WFS modes must lie within 1..fidelity.n_modes")
+    check("xao.petal_modes", x["petal_modes"] in (0, 3), "0 (none) or 3 (the quadrant pistons)")
+    check("xao.petal_sensor", x["petal_sensor"] in ("bwfs", "rwfs"), "one of bwfs, rwfs")
+    check("xao.petal_sensor", not (x["petal_modes"] and x["petal_sensor"] == "bwfs" and not b["enabled"]),
+          "bwfs needs xao.bwfs.enabled=true (or measure the petal modes with the rwfs)")
     for w in ("rwfs", "bwfs"):
         check(f"xao.{w}.wavelength_m", 300e-9 < x[w]["wavelength_m"] < 5e-6,
               "wavelength in metres, between 300 nm and 5 um")
@@ -1312,7 +1321,7 @@ def instrument_dict(cfg: ConfigLike) -> dict:
     c = _identity_compat(to_plain(cfg))
     d = {k: c[k] for k in INSTRUMENT_KEYS}
     d["fidelity"] = {k: v for k, v in c["fidelity"].items() if k not in LOOP_FIDELITY_KEYS}
-    d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS}
+    d["xao"] = {k: c["xao"][k] for k in INSTRUMENT_XAO_KEYS if k in c["xao"]}   # keys at their default: dropped
     d["outer_scale_m"] = c["atmosphere"]["outer_scale_m"]   # KL statistics
     return d
 
@@ -1341,7 +1350,8 @@ OPTIONAL_BLOCKS = ("lwe", "vibration")
 
 #: Keys added after stores existed: at their schema default they are left out of the hash, so
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
-IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"),)
+IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "petal_modes"), ("xao", "petal_sensor"),
+                         ("condition", "ground_wind_mps"))
 
 
 @functools.lru_cache(maxsize=1)

@@ -82,7 +82,10 @@ class SensorChannel:
     """One wavefront sensor of the loop with its calibration.
 
     ``modes`` is the range of KL modes (0-based, into the instrument's basis) that the
-    reconstructor estimates; ``row`` the row of :class:`WavelengthRows` the sensor sees.
+    reconstructor estimates, ``extra_modes`` further modes of the basis it estimates too (the
+    petal modes measured by the B-WFS; their rows follow those of ``modes``), ``index`` all of
+    them (what it writes into a modal vector); ``row`` the row of :class:`WavelengthRows` the
+    sensor sees.
     """
 
     name: str                        # rwfs | bwfs | bootstrap
@@ -94,10 +97,18 @@ class SensorChannel:
     modes: slice
     row: int
     calibration_s: float             # compute time of D and R when they were built [s]
+    extra_modes: Tuple[int, ...] = ()
+
+    @property
+    def index(self) -> Any:
+        """The basis indices of the reconstructor's rows: ``modes`` (a slice) without extra modes."""
+        if not self.extra_modes:
+            return self.modes
+        return np.r_[np.arange(self.modes.start, self.modes.stop), np.asarray(self.extra_modes, dtype=np.intp)]
 
     @property
     def n_modes(self) -> int:
-        return self.modes.stop - self.modes.start
+        return self.modes.stop - self.modes.start + len(self.extra_modes)
 
 
 class ModalProjection:
@@ -262,7 +273,8 @@ class Instrument:
         self.hodm = HODM.from_config(cfg.dm, f, pupil, x.rate_hz)
         self.lodm = LODM.from_config(cfg.dm, f, pupil) if cfg.dm.lodm_enabled else None
 
-        kl = kl_basis(pupil, self.hodm, int(f.n_modes), outer_scale_m=float(cfg.atmosphere.outer_scale_m))
+        kl = kl_basis(pupil, self.hodm, int(f.n_modes), outer_scale_m=float(cfg.atmosphere.outer_scale_m),
+                      petal=int(x.petal_modes) > 0)     # petal: the 3 petal modes after the KL modes
         self.kl = kl
         self.modes = np.ascontiguousarray(kl.modes, dtype=np.float32)
         self.m2c = np.ascontiguousarray(kl.m2c, dtype=np.float32)
@@ -292,14 +304,17 @@ class Instrument:
         n_sub, pad = int(f.n_subap), int(f.pyramid_padding)
 
         def channel(name: str, cache_name: str, wc: WFSConfig, modes: slice, row: int, inputs: Dict[str, Any],
-                    method: str = "push-pull") -> SensorChannel:
+                    method: str = "push-pull", extra: Tuple[int, ...] = ()) -> SensorChannel:
             sensor = make_wfs(wc, self.pupil, n_sub, pad)
             lam = float(wc.wavelength_m)
-            cal = calibrate_wfs(cache_name, sensor, self.modes[modes], lam, inputs, rcond=rcond, method=method)
+            ch = SensorChannel(name=name, sensor=sensor, interaction_matrix=None, reconstructor=None,
+                               loop_matrix=None, wavelength_m=lam, modes=modes, row=row, calibration_s=0.0,
+                               extra_modes=tuple(extra))
+            cal = calibrate_wfs(cache_name, sensor, self.modes[ch.index], lam, inputs, rcond=rcond, method=method)
             self.calibration_parts_s[name] = float(cal["calibration_s"])
-            return SensorChannel(name=name, sensor=sensor, interaction_matrix=cal["D"], reconstructor=cal["R"],
-                                 loop_matrix=LoopMatrix(cal["R"], rdt), wavelength_m=lam, modes=modes,
-                                 row=row, calibration_s=float(cal["calibration_s"]))
+            ch.interaction_matrix, ch.reconstructor = cal["D"], cal["R"]
+            ch.loop_matrix, ch.calibration_s = LoopMatrix(cal["R"], rdt), float(cal["calibration_s"])
+            return ch
 
         # calibration depends on the modes (KL key: pupil, DM, L0), the sensor optics and sampling only
         fid = {k: getattr(f, k) for k in ("pupil_px", "n_subap", "pyramid_padding")}
@@ -308,8 +323,9 @@ class Instrument:
         self.bwfs = None
         if x.bwfs.enabled:
             lo, hi = int(x.bwfs.first_mode) - 1, int(x.bwfs.last_mode)
-            self.bwfs = channel("bwfs", f"bwfs-{lo}-{hi}", x.bwfs, slice(lo, hi), self.rows.bwfs,
-                                {**base, "bwfs": optics_dict(x.bwfs), "rwfs": None})
+            petal = tuple(range(*self.kl.petal_slice.indices(self.n_modes))) if x.petal_sensor == "bwfs" else ()
+            self.bwfs = channel("bwfs", f"bwfs-{lo}-{hi}" + ("-petal" if petal else ""), x.bwfs, slice(lo, hi),
+                                self.rows.bwfs, {**base, "bwfs": optics_dict(x.bwfs), "rwfs": None}, extra=petal)
         # modulated bootstrap sensor of an unmodulated pyramid (see control/sequence.py)
         self.bootstrap = None
         r_boot = float(x.bootstrap_modulation_lod)

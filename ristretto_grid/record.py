@@ -60,6 +60,9 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "wall_s": ((), "s", "wall-clock time of the run, calibration excluded"),
     "calibration_s": ((), "s", "wall-clock time spent building or loading the instrument"),
     "ms_per_frame": ((), "ms", "wall-clock time per closed-loop frame"),
+    "lwe_fit_residual_nm": ((), "nm", "RMS of what the HODM cannot fit of the low-wind effect alone (least squares over the pupil; runs with LWE only)"),
+    "rho_star_lwe_fit": (("fiber", "wavelength"), "1", "star leak of the HODM's fit residual of the low-wind effect alone: the floor of rho_star on it (runs with LWE only)"),
+    "rho_star_lwe_fit_mean": ((), "1", "rho_star_lwe_fit averaged over the outer fibers and the science wavelengths"),
     "wfe_term_nm": (("term", "wavelength"), "nm", "residual wavefront error RMS per error term of the Fourier model; along term: fitting, aliasing, servo_lag, noise, dar (DAR alone, perfect temporal response), chromatism, servo_dar (lag x DAR cross-term, signed: sign(v) sqrt(|v|), negative where it lowers the variance)"),
 }
 
@@ -119,6 +122,8 @@ def make_record(values: Mapping[str, Any], wavelengths_m: Sequence[float],
     values = dict(values)
     if "rho_star" in values and "rho_star_mean" not in values:
         values["rho_star_mean"] = _outer_mean(values["rho_star"])
+    if "rho_star_lwe_fit" in values and "rho_star_lwe_fit_mean" not in values:
+        values["rho_star_lwe_fit_mean"] = _outer_mean(values["rho_star_lwe_fit"])
     if "rho_planet" in values and "rho_planet_mean" not in values:
         values["rho_planet_mean"] = _outer_mean(values["rho_planet"])
     if "relative_integration_time" not in values and "rho_star_mean" in values:

@@ -41,7 +41,7 @@ class IdealSensor:
     def __init__(self, inst: Any, channel: Any, dtype: str, noise_rms_m: Optional[np.ndarray] = None,
                  rng: Optional[np.random.Generator] = None):
         self.channel = channel
-        self._proj = LoopMatrix(inst.projection.weighted[channel.modes], dtype)
+        self._proj = LoopMatrix(inst.projection.weighted[channel.index], dtype)
         self.noise_rms_m = None if noise_rms_m is None else np.asarray(noise_rms_m, dtype=np.float32)
         if self.noise_rms_m is not None and rng is None:
             raise ValueError("an ideal sensor with noise needs a numpy.random.Generator")

@@ -46,6 +46,7 @@ from ..wfs.detector import Detector
 from .accumulators import CouplingAccumulator, Frame, PsfAccumulator, ResidualStatistics
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
+from .fitting_floor import LweFloorAccumulator
 from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
 from .laws import make_law
 from .optical_gain import OpticalGainTracker
@@ -64,7 +65,7 @@ class FrameTimer:
     the parts): ``optical_gain_probes`` (the gates' and the periodic optical-gain probes, in
     control), ``statistics`` and ``psf`` (the accumulators, in control), and
     ``modulated_frames`` (the whole frames run on the modulated bootstrap sensor, with their
-    count in ``n_modulated``).
+    count in ``n_modulated``), ``lwe_floor`` (the LWE fitting floor, in piaan).
     """
 
     parts: Dict[str, float] = field(default_factory=dict)
@@ -133,9 +134,11 @@ class OpticalGains:
             return cls()
 
         def tracker(ch: Any) -> Any:
-            return OpticalGainTracker(ch.sensor, ch.reconstructor, inst.modes,
+            # a channel with extra (petal) modes probes its own modes, in its rows' order
+            modes, offset = (inst.modes, ch.modes.start) if not ch.extra_modes else (inst.modes[ch.index], 0)
+            return OpticalGainTracker(ch.sensor, ch.reconstructor, modes,
                                       push_pull_amplitude_m(ch.wavelength_m, 0.05), ch.n_modes,
-                                      mode_offset=ch.modes.start)
+                                      mode_offset=offset)
 
         b = tracker(inst.bwfs) if (x.bwfs.enabled and inst.bwfs is not None) else None
         return cls(rwfs=tracker(inst.rwfs), bwfs=b, rwfs_gate=float(x.rwfs_min_optical_gain),
@@ -325,7 +328,7 @@ class Loop:
                 g[plan.n_ramp_modes:] = 0.0
             comp[:] = self.og.rwfs.compensation if self.og.rwfs is not None else 1.0
         if plan.b_active:
-            b = inst.bwfs.modes
+            b = inst.bwfs.index                 # its KL modes and the petal modes it measures
             m[b] = self._read(inst.bwfs, self.det.bwfs, res, "bwfs")
             g[b] = 1.0
             comp[b] = self.og.bwfs.compensation if self.og.bwfs is not None else 1.0
@@ -351,6 +354,7 @@ class Loop:
         psf = PsfAccumulator(inst, s.rate_hz)
         couplings = CouplingAccumulator(inst, s.coupling_every) if inst.ifu is not None else None
         science_users = [a for a in (stats, psf, couplings) if a is not None]
+        floor = LweFloorAccumulator.for_disturbances(inst, self.disturbances, s.coupling_every)   # None: no LWE
         n_sensor = rows.science.start                           # rows before the science rows
         every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows
         gates = self._gates(res)
@@ -407,6 +411,10 @@ class Loop:
             t7 = pc(); T.add("control", t7 - t6); T.add_detail("psf", t7 - t_psf)   # statistics count as control
             if couplings is not None:                               # 5. PIAAN couplings
                 couplings.add(frame)
+            if floor is not None:                                   #    the LWE fitting floor
+                t_fl = pc()
+                floor.add(frame)
+                T.add_detail("lwe_floor", pc() - t_fl)
             t8 = pc(); T.add("piaan", t8 - t7)
             for ob in self.observers:                               # diagnostics (not timed)
                 ob(frame)
@@ -417,7 +425,7 @@ class Loop:
             if progress is not None:
                 progress(k + 1, self.n_frames)
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
-        return self._result((stats, psf, couplings), pc() - t_wall0)
+        return self._result((stats, psf, couplings, floor), pc() - t_wall0)
 
     def _disturbed_opd(self, t: float, turb: np.ndarray, n_rows: Optional[int] = None) -> np.ndarray:
         """The atmosphere's OPD rows at ``t`` plus every disturbance's achromatic OPD [m];
@@ -442,8 +450,10 @@ class Loop:
                 out.update(acc.result())
         out["gain_rwfs"] = np.array(ctrl.gains, dtype=float)
         gb = np.full(inst.n_modes, np.nan)
-        if inst.bwfs is not None and len(ctrl.gains_b) == inst.bwfs.n_modes:
+        if inst.bwfs is not None and len(ctrl.gains_b) == inst.bwfs.modes.stop - inst.bwfs.modes.start:
             gb[inst.bwfs.modes] = ctrl.gains_b
+            if inst.bwfs.extra_modes:                 # the petal modes it measures keep the loop gain
+                gb[list(inst.bwfs.extra_modes)] = ctrl.gains[list(inst.bwfs.extra_modes)]
         out["gain_bwfs"] = gb
         out.update({"n_relocks": seq.n_relocks, "t_bwfs_switch_s": seq.t_bwfs_switch_s,
                     "rwfs_modulated_fraction": seq.modulated_fraction, "t_end_s": self.n_frames * self.dt,

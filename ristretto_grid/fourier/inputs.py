@@ -57,7 +57,7 @@ def layers_from_config(c: RunConfig) -> Layers:
     times ``airmass**(-3/5)``, distances ``h * airmass``, winds unchanged by the airmass.
     """
     airmass = float(c.airmass)
-    prof = atm.scale_winds(atm.layer_profile(c.atmosphere), float(c.condition.wind_mps))
+    prof = atm.condition_profile(c.atmosphere, c.condition)
     v = prof.velocities_mps
     return Layers(heights_m=np.asarray(prof.heights_m, dtype=float),
                   distances_m=np.asarray(prof.heights_m, dtype=float) * airmass,

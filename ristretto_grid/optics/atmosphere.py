@@ -161,6 +161,18 @@ def scale_winds(profile: LayerProfile, wind_mps: float) -> LayerProfile:
                         profile.directions_deg)
 
 
+def condition_profile(atmosphere: AtmosphereConfig, condition: ConditionConfig) -> LayerProfile:
+    """The layers of ``atmosphere`` under ``condition``: winds scaled to ``condition.wind_mps``
+    (:func:`scale_winds`), then the lowest layer at ``condition.ground_wind_mps`` when it is set
+    (a low ground wind under otherwise ordinary winds: where the low-wind effect occurs)."""
+    prof = scale_winds(layer_profile(atmosphere), float(condition.wind_mps))
+    if condition.ground_wind_mps is None:
+        return prof
+    speeds = np.array(prof.speeds_mps, dtype=float)
+    speeds[int(np.argmin(prof.heights_m))] = float(condition.ground_wind_mps)
+    return LayerProfile(prof.heights_m, prof.fractions, speeds, prof.directions_deg)
+
+
 def r0_m(seeing_arcsec: float, wavelength_m: float = R0_WAVELENGTH_M, airmass: float = 1.0) -> float:
     """Fried parameter [m]: 0.976 * 500 nm / seeing (at 500 nm, zenith) x (lambda/500 nm)^(6/5) x X^(-3/5)."""
     if seeing_arcsec <= 0:
@@ -622,7 +634,7 @@ class Atmosphere:
         are relative to ``reference_wavelength_m`` (the R-WFS's). ``overrides`` go to the constructor.
         """
         a, cond = atmosphere, condition
-        prof = scale_winds(layer_profile(a), float(cond.wind_mps))
+        prof = condition_profile(a, cond)
         site = refraction.Site(pressure_pa=float(a.pressure_hpa) * 100.0,
                                temperature_k=float(a.temperature_c) + 273.15,
                                relative_humidity=float(a.relative_humidity), co2_ppm=float(a.co2_ppm))

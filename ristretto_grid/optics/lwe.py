@@ -66,6 +66,7 @@ import numpy as np
 import scipy.signal
 
 from ..config import LWE_MAX_MODES, LweConfig, LweModeConfig
+from .fitting import fit_residual_m
 from .modal_series import ModalSeries, n_samples
 from .pupil import Pupil
 
@@ -271,3 +272,9 @@ class LowWindEffect(ModalSeries):
                                           np.random.default_rng(seeds[i])))
             bases.append(B)
         return cls(bases, coefs, dt_s, [m.kind for m in modes])
+
+    def fit_residual(self, hodm: Any) -> ModalSeries:
+        """What the HODM cannot fit of this LWE, as a series on the same time grid: the fit is linear,
+        so the residual of ``sum_i a_i(t) B_i`` is ``sum_i a_i(t) (B_i - fit(B_i))`` (optics/fitting.py)."""
+        series = ModalSeries(fit_residual_m(hodm, self.basis), self.coefficients_m, self.dt_s, name="lwe_fit_residual")
+        return series

@@ -1,0 +1,78 @@
+"""Petal modes in the control basis (``xao.petal_modes``): basis, calibration, sensing, identity,
+quick fidelity, no turbulence, no noise."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ristretto_grid.config import ConfigError, compose, resolve
+from ristretto_grid.optics import lwe as L
+from ristretto_grid.simulate import prepare_instrument, simulate
+
+CALM = ["atmosphere.enabled=false", "noise.enabled=false", "dm.lodm_enabled=false", "duration_s=0.12",
+        "xao.t_switch_s=0.05", "xao.bootstrap_s=0.01"]
+PETAL = ["xao.petal_modes=3"]
+
+
+@pytest.fixture(scope="module")
+def inst():
+    return prepare_instrument(compose(CALM + PETAL))
+
+
+def test_default_keeps_the_run_and_instrument_identity():
+    a, b = resolve(compose([])), resolve(compose(["xao.petal_modes=0", "xao.petal_sensor=bwfs"]))
+    assert (a.run_id, a.instrument_id) == (b.run_id, b.instrument_id)
+    c = resolve(compose(PETAL))
+    assert c.instrument_id != a.instrument_id and c.run_id != a.run_id
+
+
+@pytest.mark.parametrize("over", [["xao.petal_modes=2"], ["xao.petal_sensor=pyramid"],
+                                  PETAL + ["xao.bwfs.enabled=false"]])
+def test_bad_petal_settings_are_refused(over):
+    with pytest.raises(ConfigError, match="petal"):
+        compose(over)
+
+
+def test_petal_modes_follow_the_kl_modes_and_the_bwfs_owns_them(inst):
+    n = 1000
+    assert inst.n_modes == n + 3 and inst.kl.petal_slice == slice(n, n + 3)
+    assert inst.bwfs.extra_modes == (n, n + 1, n + 2) and inst.bwfs.n_modes == 103
+    assert list(inst.bwfs.index[-4:]) == [99, n, n + 1, n + 2]
+    assert inst.bwfs.reconstructor.shape[0] == 103 and inst.rwfs.reconstructor.shape[0] == n + 3
+    w = inst.pupil_weights.astype(np.float64)
+    M = inst.modes.astype(np.float64)
+    cross = (M[n:] * w) @ M[:n].T                      # petal . KL: orthogonal (the KL complement)
+    assert np.max(np.abs(cross)) < 1e-4
+    assert np.allclose((M[n:] * w) @ M[n:].T, np.eye(3), atol=1e-4)
+    rw = prepare_instrument(compose(CALM + PETAL + ["xao.petal_sensor=rwfs"]))
+    assert rw.bwfs.extra_modes == () and rw.bwfs.n_modes == 100
+
+
+def test_bwfs_measures_a_petal_piston_with_its_sign_and_scale(inst):
+    """A 10 nm piston on quadrant 0 alone (the true step, not the HODM's fit), through the pi/8
+    Zernike B-WFS and its reconstructor: each petal mode's estimate has the sign of the step's
+    projection on it and is within 10 % of it (measured: 0.2 %); each DM-fitted petal mode injected
+    alone is read as itself within 10 % (measured 0.995-0.997), cross-talk < 10 %."""
+    ch = inst.bwfs
+    a = 10e-9
+    step = (L.petal_basis(inst.pupil, (0,), ("piston",))[0] * a).astype(np.float32)
+    proj = inst.projection.coefficients(step)[1000:].astype(np.float64)
+    meas = (ch.reconstructor @ ch.sensor.measure(step))[100:].astype(np.float64)
+    big = np.abs(proj) > 0.05 * a
+    assert big.sum() >= 2, proj
+    assert np.all(np.sign(meas[big]) == np.sign(proj[big]))
+    assert meas[big] == pytest.approx(proj[big], rel=0.1)
+    for j in range(3):
+        m = (ch.reconstructor @ ch.sensor.measure((a * inst.modes[1000 + j]).astype(np.float32)))[100:] / a
+        assert m[j] == pytest.approx(1.0, rel=0.1)
+        assert np.max(np.abs(np.delete(m, j))) < 0.1
+
+
+def test_flat_wavefront_leak_is_unchanged_with_petal_modes():
+    """No LWE, no turbulence: rho_star with the petal modes equals rho_star without (measured equal to
+    the last digit; tolerance 1e-6 relative)."""
+    a = simulate(compose(CALM))
+    b = simulate(compose(CALM + PETAL))
+    assert str(b.status.values) == "ok", str(b.reason.values)
+    assert float(b.rho_star_mean) == pytest.approx(float(a.rho_star_mean), rel=1e-6)
+    assert b.sizes["mode"] == 1003 and "lwe_fit_residual_nm" not in b
