@@ -356,6 +356,7 @@ class LweConfig(_Schema):
     enabled: bool = False
     modes: List[LweModeConfig] = field(default_factory=list)
     cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (inf: petal piston; YAML .inf)
+    amplitude_m: Optional[float] = None  # RMS (static: value) [m OPD] of every mode, in place of modes[].amplitude_m (null: each mode's own)
 
 
 @dataclass
@@ -1351,7 +1352,7 @@ OPTIONAL_BLOCKS = ("lwe", "vibration")
 #: Keys added after stores existed: at their schema default they are left out of the hash, so
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
 IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "petal_modes"), ("xao", "petal_sensor"),
-                         ("condition", "ground_wind_mps"))
+                         ("condition", "ground_wind_mps"), ("lwe", "amplitude_m"))
 
 
 @functools.lru_cache(maxsize=1)
@@ -1400,6 +1401,8 @@ def _check_lwe(lw: dict, check: Check) -> None:
     check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
     check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
     check("lwe.cooling_width_m", lw["cooling_width_m"] > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
+    check("lwe.amplitude_m", lw["amplitude_m"] is None or 0 <= lw["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
+          "OPD in metres, 0 to 1e-6 (SPEC: up to 1 um), or null (each mode's own)")
     for i, m in enumerate(modes):
         where = f"modes[{i}]"
         check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")

@@ -1,12 +1,14 @@
 """The HODM's fitting floor: what of an OPD map the HODM cannot make.
 
 The fit is the least-squares one over the pupil (weights: the pupil transmission, the inner
-product of ``optics/modes.py``) with every live actuator free:
-``c = argmin || W^(1/2) (opd - 2 IF c) ||^2``, solved as ``(G + lam) c = IF^T W opd / 2`` with
-``G = IF^T W IF`` (``GaussianDM.fit_commands``) and a relative Tikhonov term ``lam``
-(:data:`FIT_REGULARISATION` x mean(diag G)) small enough that a map the HODM can make (a sum of
-influence functions) is fitted to rounding. The residual ``opd - 2 IF c`` is the floor of any loop
-on that map: no command of the HODM leaves less on the pupil.
+product of ``optics/modes.py``) with every live actuator and a global piston free:
+``c, p = argmin || W^(1/2) (opd - 2 IF c - p) ||^2``. The actuators' part is solved as
+``(G + lam) c = IF^T W opd / 2`` with ``G = IF^T W IF`` (``GaussianDM.fit_commands``) and a relative
+Tikhonov term ``lam`` (:data:`FIT_REGULARISATION` x mean(diag G)) small enough that a map the HODM
+can make (a sum of influence functions) is fitted to rounding; the piston (which no coupling and no
+piston-removed RMS sees) is then projected out of the residual with the part of a constant map the
+HODM cannot make (Gram-Schmidt), so the residual is the smallest piston-removed RMS any HODM
+command leaves: the floor of any loop on that map.
 """
 from __future__ import annotations
 
@@ -28,5 +30,14 @@ def fit_opd_m(hodm: Any, opd_m: np.ndarray, regularisation: float = FIT_REGULARI
 
 
 def fit_residual_m(hodm: Any, opd_m: np.ndarray, regularisation: float = FIT_REGULARISATION) -> np.ndarray:
-    """``opd_m`` minus its HODM fit (:func:`fit_opd_m`) [m], float64, same shape."""
-    return np.asarray(opd_m, dtype=np.float64) - fit_opd_m(hodm, opd_m, regularisation)
+    """What the HODM and a free piston cannot fit of ``opd_m`` (n_px**2,) or (k, n_px**2) [m],
+    float64, same shape (module docstring)."""
+    opd = np.asarray(opd_m, dtype=np.float64)
+    r = opd - fit_opd_m(hodm, opd, regularisation)
+    w = np.asarray(hodm.pupil.transmission, dtype=np.float64)
+    one = np.ones(opd.shape[-1])
+    u = one - fit_opd_m(hodm, one, regularisation)          # the piston the HODM cannot make
+    uu = float((u * w) @ u)
+    if uu > 0:
+        r = r - np.multiply.outer((r * w) @ u / uu, u).reshape(r.shape)
+    return r

@@ -47,7 +47,7 @@ width 0.2 m is a placeholder, not a measured value.
 Time evolution
 --------------
 Each selected coefficient (quadrant x term in that order, quadrant-major; or spider) is an independent
-first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` and
+first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` (``lwe.amplitude_m``, when set, for every mode) and
 corner frequency ``f_c = correlation_hz``: autocorrelation ``R(tau) = sigma^2 exp(-|tau| / T)``,
 ``T = 1 / (2 pi f_c)``, one-sided PSD ``S(f) = (2 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)`` [m^2/Hz]
 (:func:`gauss_markov_psd`). Sampled exactly at the frame step ``dt``:
@@ -262,13 +262,14 @@ class LowWindEffect(ModalSeries):
         for i, m in enumerate(modes):
             B = mode_basis(m, pupil, hodm, float(lwe.cooling_width_m))
             k = B.shape[0]
+            amp = float(m.amplitude_m if lwe.amplitude_m is None else lwe.amplitude_m)   # lwe.amplitude_m: all modes
             if m.static:
                 w = np.ones(k) if m.weights is None else np.asarray(m.weights, dtype=np.float64)
                 if w.shape != (k,):
                     raise ValueError(f"lwe.modes[{i}]: {k} weights needed, got {w.size}")
-                coefs.append(float(m.amplitude_m) * w)
+                coefs.append(amp * w)
             else:
-                coefs.append(gauss_markov(n, k, dt_s, float(m.amplitude_m), float(m.correlation_hz),
+                coefs.append(gauss_markov(n, k, dt_s, amp, float(m.correlation_hz),
                                           np.random.default_rng(seeds[i])))
             bases.append(B)
         return cls(bases, coefs, dt_s, [m.kind for m in modes])
