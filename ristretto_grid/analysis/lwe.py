@@ -21,7 +21,8 @@ configs (``config_yaml``), else its schema default.
 variant, mean ± SE; a red cross marks a point with diverged runs (at its mean, or at the panel's
 top when no run is ok). ``lwe_table(ds)``: the same numbers as Markdown, and the diverged runs
 per B-WFS type and gate setting. ``lwe_report(ds, out)`` / ``pipelines/lwe_report STORE [OUT]``
-write ``lwe.png`` and ``lwe.md``.
+write ``lwe.png`` and ``lwe.md``; for a store of the amplitude scan (conf/grid/lwe_scan*.yaml) it
+writes ``lwe_scan.png`` and ``lwe_scan.md`` instead (:mod:`.lwe_scan`).
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ from .. import record as rrec
 from ..grid.expand import coord_name
 from ..grid.store import load_config_yaml, open_store
 from .figures import _colors
+from .lwe_scan import is_scan, scan_report
 from .tables import mean_se, run_coord_names, runs_frame, statuses, str_values
 
 #: LWE modes in display order (conf/lwe/*.yaml); others follow alphabetically.
@@ -373,6 +375,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"lwe_report: {exc}", file=sys.stderr)
         return 2
     out = Path(a.out) if a.out else store.with_name(store.name.removesuffix(".zarr") + "-lwe")
+    if is_scan(ds):                       # the amplitude scan (conf/grid/lwe_scan*.yaml)
+        scan_report(ds, out, store_path=str(store))
+        print(f"lwe_report: wrote {out / 'lwe_scan.png'} and {out / 'lwe_scan.md'}")
+        return 0
     lwe_report(ds, out, store_path=str(store))
     print(f"lwe_report: wrote {out / 'lwe.png'} and {out / 'lwe.md'}")
     return 0
