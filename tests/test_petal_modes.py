@@ -76,3 +76,22 @@ def test_flat_wavefront_leak_is_unchanged_with_petal_modes():
     assert str(b.status.values) == "ok", str(b.reason.values)
     assert float(b.rho_star_mean) == pytest.approx(float(a.rho_star_mean), rel=1e-6)
     assert b.sizes["mode"] == 1003 and "lwe_fit_residual_nm" not in b
+
+
+FROZEN_PETAL = ["lwe.enabled=true", "duration_s=0.2",
+                "lwe.modes=[{kind:petal,amplitude_m:3e-7,correlation_hz:0.01,terms:[piston]}]"]
+
+
+def test_closed_loop_on_a_frozen_petal_lwe_reaches_the_fitting_floor():
+    """LWE alone (no turbulence, no noise): 300 nm RMS quadrant pistons, frozen over the run
+    (Gauss-Markov at 0.01 Hz), 4 kHz, delay 1. With the petal modes rho_star <= 1.5 x its floor
+    rho_star_lwe_fit (the target itself, no margin added) and the residual WFE <= 1.5 x the fit
+    residual. A Gauss-Markov LWE at 2 Hz is farther from the floor for another reason, the
+    integrator's lag on the process' f^-2 tail (docs/findings/lwe.md)."""
+    ds = simulate(compose(CALM + PETAL + FROZEN_PETAL))
+    assert str(ds.status.values) == "ok", str(ds.reason.values)
+    floor = float(ds.rho_star_lwe_fit_mean)
+    assert ds.rho_star_lwe_fit.shape == ds.rho_star.shape and np.isfinite(float(ds.lwe_fit_residual_nm))
+    assert floor > 3 * 1.03e-5                        # the LWE's leak, not the PIAAN's own flat leak
+    assert float(ds.rho_star_mean) <= 1.5 * floor, (float(ds.rho_star_mean), floor)
+    assert float(ds.wfe_nm) <= 1.5 * float(ds.lwe_fit_residual_nm)
