@@ -53,3 +53,16 @@ def test_lwe_fit_residual_series_is_the_fit_of_the_lwe_opd(dm):
         direct = fit_residual_m(dm, lwe.opd_m(t).astype(np.float64))
         got = series.opd_m(t).astype(np.float64)
         assert _rms(dm.pupil, got - direct) < 1e-5 * _rms(dm.pupil, direct)
+
+
+def test_lwe_amplitude_replaces_every_mode_amplitude(dm):
+    """``lwe.amplitude_m`` (the scan's axis) sets every mode's RMS / static value; out of range: refused."""
+    from ristretto_grid.config import ConfigError, compose
+
+    modes = [LweModeConfig(kind="petal", amplitude_m=1e-7, static=True, quadrants=[0], terms=["piston"]),
+             LweModeConfig(kind="cooling", amplitude_m=2e-7, static=True, spiders=[1])]
+    lwe = L.LowWindEffect.from_config(LweConfig(enabled=True, modes=modes, amplitude_m=5e-7), dm.pupil, dm,
+                                      0.01, 1e-3, np.random.default_rng(0))
+    assert np.allclose(lwe.coefficients_m, [5e-7, 5e-7])
+    with pytest.raises(ConfigError, match="lwe.amplitude_m"):
+        compose(["lwe=petal", "lwe.amplitude_m=2e-6"])
