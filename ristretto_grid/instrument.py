@@ -97,11 +97,11 @@ class SensorChannel:
     modes: slice
     row: int
     calibration_s: float             # compute time of D and R when they were built [s]
-    extra_modes: Tuple[int, ...] = ()
+    extra_modes: Tuple[int, ...] = ()   # basis indices estimated after ``modes`` (the B-WFS's petal modes)
 
     @property
     def index(self) -> Any:
-        """The basis indices of the reconstructor's rows: ``modes`` (a slice) without extra modes."""
+        """The basis indices of the reconstructor's rows (``modes`` itself, a slice, when there are no extra modes)."""
         if not self.extra_modes:
             return self.modes
         return np.r_[np.arange(self.modes.start, self.modes.stop), np.asarray(self.extra_modes, dtype=np.intp)]
