@@ -9,7 +9,8 @@ V = {"main-equivalent": [], "petal3": ["xao.petal_modes=3"], "lwe(floor)": LWE, 
 res = {k: [] for k in V}
 specs = {k: resolve(compose(BASE + v)) for k, v in V.items()}
 insts = {k: Instrument.build(s, use_memo=False) for k, s in specs.items()}
-for r in range(2):
+import os
+for r in range(int(os.environ.get("ROUNDS", "2"))):
     for k in V:
         T = FrameTimer()
         loop = Loop.from_config(insts[k], specs[k], timer=T)
