@@ -88,6 +88,7 @@ class ConditionConfig(_Schema):
     name: str = "p50"   # condition label (conf/condition/: p10 | p25 | p50 | p75 | p90)
     seeing_arcsec: float = 0.76   # zenith seeing at 500 nm
     wind_mps: float = 9.5         # 5/3-moment effective wind of the profile
+    ground_wind_mps: Optional[float] = None   # speed of the lowest layer [m/s] after the wind scaling (null: scaled with the others)
 
 
 @dataclass
@@ -246,6 +247,8 @@ class XaoConfig(_Schema):
     reconstructor_rcond: float = 1e-3    # truncation of the pseudo-inverse (relative singular value)
     divergence_rad_1600: float = 1.0     # residual RMS phase at 1600 nm that counts as diverging
     divergence_time_s: float = 0.01      # ... for longer than this
+    petal_modes: int = 0                 # petal modes appended after the KL modes (the HODM's fit of the quadrant pistons, optics/modes.py): 0 or 3
+    petal_sensor: str = "bwfs"           # the sensor that measures the petal modes after the hand-over: bwfs | rwfs
     rwfs: RWFSConfig = field(default_factory=RWFSConfig)   # the red (R-WFS) sensor
     bwfs: BWFSConfig = field(default_factory=BWFSConfig)   # the blue (B-WFS) sensor
     # ---- control laws (control/laws.py, control/modal_gains.py, control/predictor.py, fourier/control.py)
@@ -371,6 +374,7 @@ class LweConfig(_Schema):
     enabled: bool = False   # false: no low-wind effect
     modes: List[LweModeConfig] = field(default_factory=list)   # the LWE modes (LweModeConfig each)
     cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (inf: petal piston; YAML .inf)
+    amplitude_m: Optional[float] = None  # RMS (static: value) [m OPD] of every mode, in place of modes[].amplitude_m (null: each mode's own)
 
 
 @dataclass
@@ -489,7 +493,7 @@ INSTRUMENT_KEYS = ("fidelity", "dm", "piaan")
 #: fidelity keys of the frame loop, not of the instrument (its optics and calibration)
 LOOP_FIDELITY_KEYS = ("science_sample_s",)
 INSTRUMENT_XAO_KEYS = ("rwfs", "bwfs", "reconstructor_rcond", "bootstrap_modulation_lod", "bootstrap_modes",
-                       "offload_modes", "rwfs_band_m")
+                       "offload_modes", "rwfs_band_m", "petal_modes", "petal_sensor")
 
 _registered = False
 
@@ -974,6 +978,8 @@ def _check_condition(c: dict, check: Check) -> None:
     cond = c["condition"]
     check("condition.seeing_arcsec", cond["seeing_arcsec"] > 0, "seeing must be > 0 arcsec")
     check("condition.wind_mps", cond["wind_mps"] >= 0, "wind must be >= 0 m/s")
+    check("condition.ground_wind_mps", cond["ground_wind_mps"] is None or cond["ground_wind_mps"] >= 0,
+          "wind must be >= 0 m/s (null: the profile's, scaled)")
     check("airmass", c["airmass"] >= 1.0, "airmass must be >= 1")
     check("airmass", c["airmass"] < 5.0, "airmass above 5 (z > 78 deg) is not supported")
 
@@ -1041,6 +1047,10 @@ def _check_xao(x: dict, n_modes: int, check: Check) -> None:
     b = x["bwfs"]
     check("xao.bwfs.last_mode", 1 <= b["first_mode"] <= b["last_mode"] <= n_modes,
           "B-WFS modes must lie within 1..fidelity.n_modes")
+    check("xao.petal_modes", x["petal_modes"] in (0, 3), "0 (none) or 3 (the quadrant pistons)")
+    check("xao.petal_sensor", x["petal_sensor"] in ("bwfs", "rwfs"), "one of bwfs, rwfs")
+    check("xao.petal_sensor", not (x["petal_modes"] and x["petal_sensor"] == "bwfs" and not b["enabled"]),
+          "bwfs needs xao.bwfs.enabled=true (or measure the petal modes with the rwfs)")
     for w in ("rwfs", "bwfs"):
         check(f"xao.{w}.wavelength_m", 300e-9 < x[w]["wavelength_m"] < 5e-6,
               "wavelength in metres, between 300 nm and 5 um")
@@ -1449,7 +1459,9 @@ OPTIONAL_BLOCKS = ("lwe", "vibration")
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
 IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "flux_split"), ("xao", "rwfs_band_m"),
                          ("xao", "iir_bins"), ("xao", "iir_gain"), ("xao", "iir_poles"), ("xao", "iir_zeros"),
-                         ("xao", "fusion"), ("xao", "fusion_exclude_rwfs"), ("xao", "fusion_exclude_bwfs"))
+                         ("xao", "fusion"), ("xao", "fusion_exclude_rwfs"), ("xao", "fusion_exclude_bwfs"),
+                         ("xao", "petal_modes"), ("xao", "petal_sensor"),
+                         ("condition", "ground_wind_mps"), ("lwe", "amplitude_m"))
 
 
 @functools.lru_cache(maxsize=1)
@@ -1498,6 +1510,8 @@ def _check_lwe(lw: dict, check: Check) -> None:
     check("lwe.modes", len(modes) <= LWE_MAX_MODES, f"at most {LWE_MAX_MODES} modes at once (SPEC section 5)")
     check("lwe.modes", not lw["enabled"] or len(modes) >= 1, "lwe.enabled needs at least one mode")
     check("lwe.cooling_width_m", lw["cooling_width_m"] > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
+    check("lwe.amplitude_m", lw["amplitude_m"] is None or 0 <= lw["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
+          "OPD in metres, 0 to 1e-6 (SPEC: up to 1 um), or null (each mode's own)")
     for i, m in enumerate(modes):
         where = f"modes[{i}]"
         check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")

@@ -48,6 +48,7 @@ from .accumulators import (CouplingAccumulator, FocalPlaneAccumulator, Frame, Ps
                            ResidualStatistics, TemporalPsdAccumulator)
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
+from .fitting_floor import LweFloorAccumulator
 from .fusion import Fusion
 from .ideal_sensor import IdealSensor, calibrated_noise_rms_m
 from .laws import make_law
@@ -70,7 +71,7 @@ class FrameTimer:
     control), ``statistics``, ``psf`` and ``focal_plane`` (the accumulators, in control; ``focal_plane``
     includes the residual's spatial PSD), and
     ``modulated_frames`` (the whole frames run on the modulated bootstrap sensor, with their
-    count in ``n_modulated``).
+    count in ``n_modulated``), ``lwe_floor`` (the LWE fitting floor, in piaan).
     """
 
     parts: Dict[str, float] = field(default_factory=dict)
@@ -139,9 +140,11 @@ class OpticalGains:
             return cls()
 
         def tracker(ch: Any) -> Any:
-            return OpticalGainTracker(ch.sensor, ch.reconstructor, inst.modes,
+            # a channel with extra (petal) modes probes its own modes, in its rows' order
+            modes, offset = (inst.modes, ch.modes.start) if not ch.extra_modes else (inst.modes[ch.index], 0)
+            return OpticalGainTracker(ch.sensor, ch.reconstructor, modes,
                                       push_pull_amplitude_m(ch.wavelength_m, 0.05), ch.n_modes,
-                                      mode_offset=ch.modes.start)
+                                      mode_offset=offset)
 
         b = tracker(inst.bwfs) if (x.bwfs.enabled and inst.bwfs is not None) else None
         return cls(rwfs=tracker(inst.rwfs), bwfs=b, rwfs_gate=float(x.rwfs_min_optical_gain),
@@ -337,18 +340,26 @@ class Loop:
                 g[plan.n_ramp_modes:] = 0.0
             comp[:] = self.og.rwfs.compensation if self.og.rwfs is not None else 1.0
         if plan.b_active:
-            b = inst.bwfs.modes
+            b = inst.bwfs.index                 # its KL modes and the petal modes it measures
             m_b = self._read(inst.bwfs, self.det.bwfs, res, "bwfs")
             g[b] = 1.0
             comp_b = self.og.bwfs.compensation if self.og.bwfs is not None else 1.0
             if self.fusion is None or plan.modulated:
                 m[b] = m_b
                 comp[b] = comp_b
-            else:                              # weighted: both sensors, compensated, per mode
-                m_r, comp_r = m[b].copy(), comp[b].copy()
-                self.fusion.observe(m_r, comp_r, m_b, comp_b, self.ctrl.applied_m()[b])
-                w = self.fusion.combine(m_r, comp_r, m_b, comp_b, m[b])
-                comp[b] = 1.0
+            else:                              # weighted: both sensors, compensated, per KL mode
+                kl = inst.bwfs.modes
+                n_kl = kl.stop - kl.start
+                if inst.bwfs.extra_modes:      # petal modes: the B-WFS alone (the pyramid's cross-talk)
+                    extra = np.asarray(inst.bwfs.extra_modes, dtype=np.intp)
+                    m[extra] = m_b[n_kl:]
+                    comp[extra] = comp_b[n_kl:] if np.ndim(comp_b) else comp_b
+                    m_b = m_b[:n_kl]
+                    comp_b = comp_b[:n_kl] if np.ndim(comp_b) else comp_b
+                m_r, comp_r = m[kl].copy(), comp[kl].copy()
+                self.fusion.observe(m_r, comp_r, m_b, comp_b, self.ctrl.applied_m()[kl])
+                w = self.fusion.combine(m_r, comp_r, m_b, comp_b, m[kl])
+                comp[kl] = 1.0
                 if self._fusion_gains:
                     self.ctrl.fusion_w_r = w
 
@@ -377,6 +388,7 @@ class Loop:
         spsd = ResidualPsdAccumulator(inst, focal_every)
         tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz)
         science_users = [a for a in (stats, psf, couplings, focal, spsd) if a is not None]
+        floor = LweFloorAccumulator.for_disturbances(inst, self.disturbances, s.coupling_every)   # None: no LWE
         n_sensor = rows.science.start                           # rows before the science rows
         every_frame = s.science_every == 1 or bool(self.observers) or not self._atm_rows
         gates = self._gates(res)
@@ -438,6 +450,10 @@ class Loop:
             T.add_detail("focal_plane", t7 - t_focal)
             if couplings is not None:                               # 5. PIAAN couplings
                 couplings.add(frame)
+            if floor is not None:                                   #    the LWE fitting floor
+                t_fl = pc()
+                floor.add(frame)
+                T.add_detail("lwe_floor", pc() - t_fl)
             t8 = pc(); T.add("piaan", t8 - t7)
             for ob in self.observers:                               # diagnostics (not timed)
                 ob(frame)
@@ -448,7 +464,7 @@ class Loop:
             if progress is not None:
                 progress(k + 1, self.n_frames)
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
-        out = self._result((stats, psf, couplings, focal, spsd, tpsd), pc() - t_wall0)
+        out = self._result((stats, psf, couplings, floor, focal, spsd, tpsd), pc() - t_wall0)
         if "temporal_psd" in out:                      # the law's rejection beside the measured PSDs
             g = np.where(np.isfinite(out["gain_bwfs"]), out["gain_bwfs"], out["gain_rwfs"])
             out["rejection2"] = tpsd.rejection2(g, ctrl.delay_frames, s.leak)
@@ -477,8 +493,10 @@ class Loop:
                 out.update(acc.result())
         out["gain_rwfs"] = np.array(ctrl.gains, dtype=float)
         gb = np.full(inst.n_modes, np.nan)
-        if inst.bwfs is not None and len(ctrl.gains_b) == inst.bwfs.n_modes:
+        if inst.bwfs is not None and len(ctrl.gains_b) == inst.bwfs.modes.stop - inst.bwfs.modes.start:
             gb[inst.bwfs.modes] = ctrl.gains_b
+            if inst.bwfs.extra_modes:                 # the petal modes it measures keep the loop gain
+                gb[list(inst.bwfs.extra_modes)] = ctrl.gains[list(inst.bwfs.extra_modes)]
         out["gain_bwfs"] = gb
         out.update({"n_relocks": seq.n_relocks, "t_bwfs_switch_s": seq.t_bwfs_switch_s,
                     "rwfs_modulated_fraction": seq.modulated_fraction, "t_end_s": self.n_frames * self.dt,

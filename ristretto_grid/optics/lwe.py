@@ -47,7 +47,7 @@ width 0.2 m is a placeholder, not a measured value.
 Time evolution
 --------------
 Each selected coefficient (quadrant x term in that order, quadrant-major; or spider) is an independent
-first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` and
+first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` (``lwe.amplitude_m``, when set, for every mode) and
 corner frequency ``f_c = correlation_hz``: autocorrelation ``R(tau) = sigma^2 exp(-|tau| / T)``,
 ``T = 1 / (2 pi f_c)``, one-sided PSD ``S(f) = (2 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)`` [m^2/Hz]
 (:func:`gauss_markov_psd`). Sampled exactly at the frame step ``dt``:
@@ -66,6 +66,7 @@ import numpy as np
 import scipy.signal
 
 from ..config import LWE_MAX_MODES, LweConfig, LweModeConfig
+from .fitting import fit_residual_m
 from .modal_series import ModalSeries, n_samples
 from .pupil import Pupil
 
@@ -261,13 +262,20 @@ class LowWindEffect(ModalSeries):
         for i, m in enumerate(modes):
             B = mode_basis(m, pupil, hodm, float(lwe.cooling_width_m))
             k = B.shape[0]
+            amp = float(m.amplitude_m if lwe.amplitude_m is None else lwe.amplitude_m)   # lwe.amplitude_m: all modes
             if m.static:
                 w = np.ones(k) if m.weights is None else np.asarray(m.weights, dtype=np.float64)
                 if w.shape != (k,):
                     raise ValueError(f"lwe.modes[{i}]: {k} weights needed, got {w.size}")
-                coefs.append(float(m.amplitude_m) * w)
+                coefs.append(amp * w)
             else:
-                coefs.append(gauss_markov(n, k, dt_s, float(m.amplitude_m), float(m.correlation_hz),
+                coefs.append(gauss_markov(n, k, dt_s, amp, float(m.correlation_hz),
                                           np.random.default_rng(seeds[i])))
             bases.append(B)
         return cls(bases, coefs, dt_s, [m.kind for m in modes])
+
+    def fit_residual(self, hodm: Any) -> ModalSeries:
+        """What the HODM cannot fit of this LWE, as a series on the same time grid: the fit is linear,
+        so the residual of ``sum_i a_i(t) B_i`` is ``sum_i a_i(t) (B_i - fit(B_i))`` (optics/fitting.py)."""
+        series = ModalSeries(fit_residual_m(hodm, self.basis), self.coefficients_m, self.dt_s, name="lwe_fit_residual")
+        return series
