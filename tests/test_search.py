@@ -81,10 +81,19 @@ def test_the_shipped_search_spaces_validate():
     from ristretto_grid.search.space import available, load
 
     names = available()
-    assert {"xao", "fake"} <= set(names)
+    assert {"xao", "fake", "fusion"} <= set(names)
     for n in names:
         spec = load([f"search={n}"])
         assert spec.params
+
+
+def test_an_optional_numeric_key_takes_an_interval():
+    """xao.flux_split is Optional[float] (null by default): a numeric range, not a refusal."""
+    from ristretto_grid.search.space import load
+
+    spec = load(["search=fusion"])
+    p = {q.key: q for q in spec.params}["xao.flux_split"]
+    assert p.kind == "float" and (p.low, p.high) == (0.2, 0.9)
 
 
 def test_search_finds_the_known_optimum(client, tmp_path):

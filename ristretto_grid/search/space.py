@@ -20,7 +20,9 @@ wrong type (or one the run schema refuses) raise :class:`ConfigError` naming the
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Sequence, Tuple
@@ -143,14 +145,35 @@ def _is_range(ov: Any) -> bool:
 
 
 def _schema_type(key: str) -> Any:
-    """The Python type of a schema leaf's default (None: a config group or no such leaf)."""
+    """The Python type a schema leaf holds, from the dataclass annotations (Optional[float] ->
+    float; dict: a section; None: a config group or no such leaf)."""
 
-    node: Any = OmegaConf.to_container(OmegaConf.structured(rconfig.RunConfig))
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
+    cls: Any = rconfig.RunConfig
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        if not dataclasses.is_dataclass(cls):
             return None
-        node = node[part]
-    return type(node)
+        hints = typing.get_type_hints(cls)
+        if part not in hints:
+            return None
+        t = hints[part]
+        if typing.get_origin(t) is typing.Union:
+            args = [a for a in typing.get_args(t) if a is not type(None)]
+            t = args[0] if len(args) == 1 else object
+        if dataclasses.is_dataclass(t):
+            if i == len(parts) - 1:
+                return dict
+            cls = t
+            continue
+        if i < len(parts) - 1:
+            return None
+        origin = typing.get_origin(t)
+        if origin in (list, tuple, typing.List, typing.Tuple):
+            return list
+        if origin in (dict, typing.Dict):
+            return dict
+        return t if isinstance(t, type) else object
+    return None
 
 
 def _group_options(group: str) -> List[str]:
