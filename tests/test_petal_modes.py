@@ -95,3 +95,12 @@ def test_closed_loop_on_a_frozen_petal_lwe_reaches_the_fitting_floor():
     assert floor > 3 * 1.03e-5                        # the LWE's leak, not the PIAAN's own flat leak
     assert float(ds.rho_star_mean) <= 1.5 * floor, (float(ds.rho_star_mean), floor)
     assert float(ds.wfe_nm) <= 1.5 * float(ds.lwe_fit_residual_nm)
+
+
+def test_weighted_fusion_keeps_the_petal_modes_on_the_bwfs_and_the_floor():
+    """With xao.fusion=weighted the KL modes of the B-WFS range are fused and the petal modes are
+    read by the B-WFS alone (the pyramid's cross-talk across the spiders): the same frozen petal
+    LWE reaches rho_star <= 1.5 x its floor (measured 1.20; split: 1.10)."""
+    ds = simulate(compose(CALM + PETAL + FROZEN_PETAL + ["xao.fusion=weighted"]))
+    assert str(ds.status.values) == "ok", str(ds.reason.values)
+    assert float(ds.rho_star_mean) <= 1.5 * float(ds.rho_star_lwe_fit_mean)

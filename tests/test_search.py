@@ -96,6 +96,19 @@ def test_an_optional_numeric_key_takes_an_interval():
     assert p.kind == "float" and (p.low, p.high) == (0.2, 0.9)
 
 
+def test_a_list_valued_choice_is_held_as_override_text():
+    """Optuna stores only scalar choices: a list (the R-WFS band) is held as its override text
+    and turned back into the same override."""
+    from ristretto_grid.grid.expand import parse_overrides
+    from ristretto_grid.search.space import load
+
+    spec = load(["search=fusion"])
+    p = {q.key: q for q in spec.params}["xao.rwfs_band_m"]
+    assert all(isinstance(c, str) for c in p.choices)
+    ov = parse_overrides([p.override(p.choices[0])])[0]
+    assert list(ov.value()) == [1.2e-6, 2.0e-7]
+
+
 def test_search_finds_the_known_optimum(client, tmp_path):
     """TPE (sampler seed 0, trials one at a time: reproducible), 40 stage-1 trials: the best design
     is within 0.07 of the optimum gain, 0.15 rad of its phase shift, at delay 1, and its rho_star

@@ -77,6 +77,7 @@ class Param:
     log: bool = False
     choices: Tuple[Any, ...] = ()
     text: str = ""               # as written
+    encoded: bool = False        # choices held as override text (lists: Optuna stores only scalars)
 
     def distribution(self) -> Any:
 
@@ -89,7 +90,7 @@ class Param:
 
     def override(self, value: Any) -> str:
 
-        return f"{self.key}={_value_str(value)}"
+        return f"{self.key}={value if self.encoded else _value_str(value)}"
 
 
 @dataclass
@@ -237,6 +238,8 @@ def _choice(key: str, vals: List[Any], t: Any, is_group: bool, text: str) -> Par
         out.append(float(x) if t is float else x)
     if len(set(map(repr, out))) != len(out):
         raise ConfigError(f"search param {key}: choice() lists a value twice")
+    if any(isinstance(x, (list, tuple, dict)) for x in out):
+        return Param(key, "choice", choices=tuple(_value_str(x) for x in out), text=text, encoded=True)
     return Param(key, "choice", choices=tuple(out), text=text)
 
 
