@@ -47,7 +47,8 @@ def test_a_missing_group_option_lists_every_option_and_suggests_one():
     assert "_schema" not in msg and "did you mean p90?" in msg
     with pytest.raises(ConfigError) as e:
         compose(["grid=smok"])
-    assert "nightly, paper60, smoke" in str(e.value) and "did you mean smoke?" in str(e.value)
+    grids = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "conf" / "grid").glob("*.yaml"))
+    assert ", ".join(grids) in str(e.value) and "did you mean smoke?" in str(e.value)
 
 
 def test_a_bad_value_keeps_its_cause_and_a_misspelled_key_gets_the_closest_one():

@@ -354,36 +354,18 @@ def test_acceptance_checks_on_the_modal_bench():
     acc.check_gain_falls_with_snr(r)
 
 
-def test_predictor_cost():
-    # Per-frame cost at 1200 modes, 4 kHz, order 6, fits every 0.1 s included, against a float32
-    # matvec of 1200 x 5400 (the size of the R-WFS reconstruction at paper) timed in the same run
-    # (this machine's speed varies ~3x): median frame (no fit) < 0.1 x, mean (fits amortised)
-    # < 0.6 x the matvec (measured ~0.02 x and ~0.3 x on the loaded 2-core machine).
+def test_predictor_refits_on_schedule_and_stays_finite():
+    """1200 modes at 4 kHz, order 6, re-fit every 0.1 s: >= 4 fits in 0.5 s and a finite command.
+    Its cost per frame against the paper R-WFS matvec is a benchmark: pipelines/bench_predictor.py."""
     m, rate, n = 1200, 4000.0, 2000
     rng = np.random.default_rng(0)
-    R = rng.standard_normal((m, 5400)).astype(np.float32)
-    v = rng.standard_normal(5400).astype(np.float32)
     meas = rng.standard_normal((n, m)) * 1e-9
     ones = np.ones(m)
-    with threadpool_limits(1):
-        ref = []
-        for _ in range(100):
-            t0 = time.perf_counter()
-            R @ v
-            ref.append(time.perf_counter() - t0)
-        ctl = pr.PredictiveController(m, 1, 1.0, np.full(100, 0.5), (0, 100), rate_hz=rate)
-        dt = np.empty(n)
-        for k in range(n):
-            t0 = time.perf_counter()
-            ctl.step(meas[k], ones, True)
-            dt[k] = time.perf_counter() - t0
-        for _ in range(100):
-            t0 = time.perf_counter()
-            R @ v
-            ref.append(time.perf_counter() - t0)
-    t_ref = float(np.median(ref))
+    ctl = pr.PredictiveController(m, 1, 1.0, np.full(100, 0.5), (0, 100), rate_hz=rate)
+    for k in range(n):
+        ctl.step(meas[k], ones, True)
     assert ctl.n_fits >= 4
-    assert np.median(dt) < 0.1 * t_ref and np.mean(dt[400:]) < 0.6 * t_ref, (np.median(dt), np.mean(dt[400:]), t_ref)
+    assert np.all(np.isfinite(ctl.state_m()))
 
 
 # --------------------------------------------------------------------------- config
