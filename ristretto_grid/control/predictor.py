@@ -50,14 +50,10 @@ controlled modes) or :meth:`reset` (loss of lock) hands every mode back to the i
 the next fit and restarts the telemetry. At the B-WFS hand-over the predictor keeps running
 (guarded) and the telemetry restarts, so the next fit uses the new sensor's noise.
 
-Cost (measured on the shared 2-core machine under load ~20, one BLAS thread, 1200 modes,
-p = 6, 4 kHz; ``tests/test_control_laws.py::test_predictor_cost`` checks it as a ratio to a
-1200 x 5400 float32 matvec timed in the same run): a frame without fit 0.035-0.05 ms (a few
-(p, n_modes) and (n_modes,) vector operations); a fit (every ``update_s``, 400 frames) 70-100
-ms, i.e. 0.2-0.25 ms per frame amortised at the default 0.1 s; in total 0.35-0.8 ms per frame
-amortised against 0.015-0.02 ms for the plain integrator in the same runs (so also 0.3-0.46x
-the reference matvec). On an idle core expect several times less (not measured: the machine
-was never idle).
+Cost: a frame without fit is a few (p, n_modes) and (n_modes,) vector operations; a fit (every
+``update_s``) is amortised over its frames. ``pipelines/bench_predictor.py`` measures both as
+ratios to the paper R-WFS matvec (1200 x 5400 float32) timed in the same process; the figures
+are in docs/performance.md.
 
 Public API
 ----------
