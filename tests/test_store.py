@@ -412,9 +412,13 @@ with open(sys.argv[2], "rb") as f:
     recs = pickle.load(f)
 st = Store.open(sys.argv[1])
 print("ready", flush=True)
+first = True
 while True:          # rewrite the same runs over and over, batch after batch, until killed
     for lo in range(0, len(recs), 5):
         st.write_runs([(i, recs[i], {"attempts": 1, "host": "h"}) for i in range(lo, min(len(recs), lo + 5))])
+        if first:    # the test kills only once runs are stored, so the check has runs to check
+            print("wrote", flush=True)
+            first = False
 """
 
 
@@ -443,7 +447,8 @@ def test_sigkill_while_rewriting_shards_loses_no_stored_run(tmp_path):
                                 stdout=subprocess.PIPE, text=True)
         try:
             assert proc.stdout.readline().strip() == "ready"
-            time.sleep(float(rng.uniform(0.3, 1.5)))
+            assert proc.stdout.readline().strip() == "wrote"
+            time.sleep(float(rng.uniform(0.0, 1.0)))        # then at a random moment of the rewrites
             proc.send_signal(signal.SIGKILL)
             proc.wait(30)
         finally:
