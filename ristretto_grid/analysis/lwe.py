@@ -40,10 +40,10 @@ from matplotlib.transforms import blended_transform_factory
 
 from .. import record as rrec
 from ..grid.expand import coord_name
-from ..grid.store import load_config_yaml, open_store
+from ..grid.store import open_store
 from .figures import _colors
-from .lwe_scan import is_scan, scan_report
-from .tables import mean_se, run_coord_names, runs_frame, statuses, str_values
+from .lwe_scan import config_values, is_scan, scan_report
+from .tables import mean_se, run_coord_names, runs_frame, statuses
 
 #: LWE modes in display order (conf/lwe/*.yaml); others follow alphabetically.
 LWE_ORDER = ("disabled", "petal", "smooth", "cooling")
@@ -109,34 +109,7 @@ def gate_label(gate: float) -> str:
 
 def run_values(ds: Any) -> Dict[str, List[Any]]:
     """Per run, the values of :data:`_KEYS` (coordinate, else stored config, else default)."""
-    n = ds.sizes["run"]
-    texts = str_values(ds["config_yaml"].values) if "config_yaml" in ds else [""] * n
-    parsed: Dict[str, Any] = {}
-
-    def from_config(i: int, path: str) -> Any:
-        t = texts[i]
-        if not t:
-            return None
-        if t not in parsed:
-            try:
-                parsed[t] = load_config_yaml(t)
-            except Exception:   # noqa: BLE001 - an unreadable config: the default stands
-                parsed[t] = None
-        node = parsed[t]
-        for part in path.split("."):
-            if not isinstance(node, dict) or part not in node:
-                return None
-            node = node[part]
-        return node
-
-    out: Dict[str, List[Any]] = {}
-    for name, (path, default) in _KEYS.items():
-        c = "lwe" if name == "lwe" and "lwe" in ds.coords else coord_name(path)   # a group axis: its name
-        if c in ds.coords:
-            vals = np.asarray(ds[c].values).tolist()
-        else:
-            vals = [from_config(i, path) for i in range(n)]
-        out[name] = [default if v is None or (isinstance(v, str) and v == "") else v for v in vals]
+    out = config_values(ds, _KEYS, coords={"lwe": "lwe"})   # a group axis: its name
     out["lwe"] = [str(v) for v in out["lwe"]]
     out["atmosphere_enabled"] = [_truth(v) for v in out["atmosphere_enabled"]]
     out["bwfs_enabled"] = [_truth(v) for v in out["bwfs_enabled"]]

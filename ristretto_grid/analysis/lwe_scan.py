@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -42,21 +42,25 @@ def is_scan(ds: Any) -> bool:
     return coord_name(AMPLITUDE_KEY) in ds.coords
 
 
-def _values(ds: Any) -> Dict[str, List[Any]]:
+def config_values(ds: Any, keys: Mapping[str, Tuple[str, Any]], missing: Tuple[str, ...] = ("",),
+                  coords: Optional[Mapping[str, str]] = None) -> Dict[str, List[Any]]:
+    """Per run, each ``name: (config path, default)`` of ``keys``: the run coordinate (or the one
+    ``coords`` names), else the value in the run's stored config, else the default (also for
+    None and the strings of ``missing``)."""
     n = ds.sizes["run"]
     texts = str_values(ds["config_yaml"].values) if "config_yaml" in ds else [""] * n
-    cache: Dict[str, Any] = {}
+    parsed: Dict[str, Any] = {}
 
     def from_config(i: int, path: str) -> Any:
         t = texts[i]
         if not t:
             return None
-        if t not in cache:
+        if t not in parsed:
             try:
-                cache[t] = load_config_yaml(t)
+                parsed[t] = load_config_yaml(t)
             except Exception:   # noqa: BLE001 - an unreadable config: the default stands
-                cache[t] = None
-        node = cache[t]
+                parsed[t] = None
+        node = parsed[t]
         for part in path.split("."):
             if not isinstance(node, dict) or part not in node:
                 return None
@@ -64,10 +68,16 @@ def _values(ds: Any) -> Dict[str, List[Any]]:
         return node
 
     out: Dict[str, List[Any]] = {}
-    for name, (path, default) in _KEYS.items():
-        c = coord_name(path)
+    for name, (path, default) in keys.items():
+        c = (coords or {}).get(name, coord_name(path))
+        c = c if c in ds.coords else coord_name(path)
         vals = np.asarray(ds[c].values).tolist() if c in ds.coords else [from_config(i, path) for i in range(n)]
-        out[name] = [default if v is None or (isinstance(v, str) and v in ("", "null")) else v for v in vals]
+        out[name] = [default if v is None or (isinstance(v, str) and v in missing) else v for v in vals]
+    return out
+
+
+def _values(ds: Any) -> Dict[str, List[Any]]:
+    out = config_values(ds, _KEYS, missing=("", "null"))
     out["amplitude"] = [float(v) if v is not None else math.nan for v in out["amplitude"]]
     out["width"] = [float(v) for v in out["width"]]
     out["petal"] = [int(v) for v in out["petal"]]
