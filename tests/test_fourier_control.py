@@ -94,3 +94,20 @@ def test_fixed_integrator_unchanged():
     assert not fctl.is_adaptive(m.c.xao)
     groups = [(np.ones((2, 2), bool), None, m.ctrl_r)]
     assert fctl.expand_groups(m, groups, np.zeros((2, 2))) is groups
+
+
+def test_integrator_servo_real_form_equals_the_complex_rejection():
+    """The optimiser's real-arithmetic servo sum equals sum_l w_l |E(f_l)|^2 of the complex form
+    to 1e-12, for delays 1-3 and a leak; any other set of laws falls back (None)."""
+    rng = np.random.default_rng(3)
+    f_l = [rng.uniform(-900.0, 900.0, 50) for _ in range(3)]
+    w = [0.5, 0.3, 0.2]
+    for d, leak in ((1, 0.0), (2, 0.0), (3, 0.02)):
+        laws = [servo.Integrator(3000.0, d, g, leak) for g in (0.05, 0.4, 0.9)]
+        f = fctl._integrator_servo(laws, w, f_l)
+        for law in laws:
+            ref = sum(wl * np.abs(law.rejection(x)) ** 2 for wl, x in zip(w, f_l))
+            np.testing.assert_allclose(f(law.gain), ref, rtol=1e-12, atol=0)
+    assert fctl._integrator_servo([servo.DelayCompensated(3000.0, 0.5)], w, f_l) is None
+    mixed = [servo.Integrator(3000.0, 1, 0.5), servo.Integrator(3000.0, 2, 0.5)]
+    assert fctl._integrator_servo(mixed, w, f_l) is None

@@ -81,7 +81,7 @@ def test_the_shipped_search_spaces_validate():
     from ristretto_grid.search.space import available, load
 
     names = available()
-    assert {"xao", "fake", "fusion"} <= set(names)
+    assert {"xao", "fake", "fusion", "design"} <= set(names)
     for n in names:
         spec = load([f"search={n}"])
         assert spec.params

@@ -98,16 +98,44 @@ def optimal_law_index(model: Any, domain: np.ndarray, wfs: Any, laws: List[Any],
     f_l = [kx * ux + ky * uy for ux, uy in zip(lay.vx_mps, lay.vy_mps)]
     best = np.full(kx.shape, np.inf)
     idx = np.zeros(kx.shape, dtype=int)
+    servo_of = _integrator_servo(laws, lay.weights, f_l) if model.turbulence else None
     for i, law in enumerate(laws):
-        servo = np.zeros(kx.shape)
-        if model.turbulence:
-            for wl, f in zip(lay.weights, f_l):
-                servo += wl * np.abs(law.rejection(f)) ** 2
+        if servo_of is not None:
+            servo = servo_of(law.gain)
+        else:
+            servo = np.zeros(kx.shape)
+            if model.turbulence:
+                for wl, f in zip(lay.weights, f_l):
+                    servo += wl * np.abs(law.rejection(f)) ** 2
         cost = servo * w + noise * law.noise_gain
         better = cost < best
         best[better] = cost[better]
         idx[better] = i
     return idx
+
+
+def _integrator_servo(laws: List[Any], weights: Any, f_l: List[np.ndarray]) -> Any:
+    """For candidate integrators that differ only in gain: ``g -> sum_l w_l |E_g(f_l)|^2`` in real
+    arithmetic (``|E|^2 = |N|^2 / (|N|^2 + 2 g Re(N conj z^-d) + g^2)``), with the gain-free
+    factors computed once per layer; None for any other set of laws."""
+    if not laws or not all(type(law) is Integrator for law in laws):
+        return None
+    rate, d, leak = laws[0].rate_hz, int(laws[0].delay_frames), float(laws[0].leak)
+    if any((law.rate_hz, int(law.delay_frames), float(law.leak)) != (rate, d, leak) for law in laws):
+        return None
+    c = 1.0 - leak
+    parts = []
+    for wl, f in zip(weights, f_l):
+        om = (2 * np.pi / rate) * np.asarray(f, dtype=float)
+        n2 = 1.0 + c * c - 2.0 * c * np.cos(om)
+        parts.append((float(wl), n2, np.cos(d * om) - c * np.cos((d - 1) * om)))
+
+    def servo(g: float) -> np.ndarray:
+        out = np.zeros(parts[0][1].shape)
+        for wl, n2, cross in parts:
+            out += wl * (n2 / (n2 + (2.0 * g) * cross + g * g))
+        return out
+    return servo
 
 
 def expand_groups(model: Any, groups: List[Tuple[np.ndarray, Any, Any]], w_open: np.ndarray
