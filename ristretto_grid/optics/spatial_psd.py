@@ -27,7 +27,7 @@ two compare pixel by pixel.
 """
 from __future__ import annotations
 
-from typing import Any, Optional, Tuple
+from typing import Any, Callable, Optional, Tuple
 
 import numpy as np
 
@@ -87,6 +87,38 @@ class SpatialPsd:
     def mean_psd(self) -> np.ndarray:
         """(n, n) mean PSD over the maps added, centred."""
         return self._acc / max(self.count, 1)
+
+    def expected(self, structure_function_m2: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+        """(n, n) exact mean of :meth:`periodogram` over a Gaussian field of stationary increments
+        with OPD structure function ``D(ry, rx)`` [m^2] (separations in m), centred.
+
+        The first differences ``d`` along an axis of unit step ``e`` have the covariance
+        ``C(l) = (D(l + e) + D(l - e)) / 2 - D(l)``; the windowed, mean-removed ``y = w (d - mu)``,
+        ``mu = sum(w_mean d)``, has ``E|Y(k)|^2 = FT[R_w C](k) - 2 Re(conj(W(k)) FT[w (C * w_mean)](k))
+        + |W(k)|^2 sum(w_mean (C * w_mean))``, ``R_w`` the window's autocorrelation: so the
+        estimator's window, pre-whitening and mean removal are all in it (the expected
+        periodogram), and a measured estimate compares with it free of the estimator's bias.
+        """
+        n, npx, dx = self.n, self.n_px, self.dx
+        lag = np.arange(n)
+        lag = np.where(lag < n // 2, lag, lag - n) * dx            # circular lags [m] (n >= 2 n_px - 1)
+        ly, lx = np.meshgrid(lag, lag, indexing="ij")
+        out = np.zeros((n, n))
+        for (ey, ex), w, wm, norm in zip(((dx, 0.0), (0.0, dx)), self.w, self.w_mean, self.norm):
+            c = 0.5 * (structure_function_m2(ly + ey, lx + ex) + structure_function_m2(ly - ey, lx - ex)) \
+                - structure_function_m2(ly, lx)
+            fc = np.fft.fft2(c)
+            u = np.zeros((n, n))
+            u[: w.shape[0], : w.shape[1]] = w
+            v = np.zeros((n, n))
+            v[: wm.shape[0], : wm.shape[1]] = wm
+            fu = np.fft.fft2(u)
+            cw = np.real(np.fft.ifft2(fc * np.fft.fft2(v)))          # (C * w_mean)(x)
+            a2 = np.real(np.fft.fft2(np.real(np.fft.ifft2(np.abs(fu) ** 2)) * c))
+            cross = np.real(np.conj(fu) * np.fft.fft2(u * cw))
+            mu2 = float(np.sum(v * cw))
+            out += (a2 - 2.0 * cross + np.abs(fu) ** 2 * mu2) * norm
+        return np.fft.fftshift(out) * self.inv_h
 
     def k_cycles_per_pupil(self) -> np.ndarray:
         """(n, n) |k| of the centred grid [cycles per pupil]."""
