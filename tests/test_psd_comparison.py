@@ -70,7 +70,8 @@ def point():
 
 def test_e2e_psd_is_the_fourier_servo_lag_plus_the_modal_fitting_in_every_octave(point):
     # within +-30 % in each octave of 1-20 cycles per pupil and in the fitting region
-    # (measured seed 1: 0.91, 1.04, 1.00, 1.05, 1.0; 8 seeds in docs/findings/psf-psd.md)
+    # (measured seed 1: 0.92, 1.06, 1.02, 1.04, 0.97, 1.05; seeds 1-8 all within 0.92-1.11:
+    # docs/findings/psf-psd.md)
     p = point
     pred = p["servo"] + p["modal"]
     for band in OCTAVES + (FITTING,):

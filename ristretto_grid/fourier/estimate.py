@@ -18,7 +18,10 @@ measured in docs/findings/psf-psd.md, so that a comparison has to put both on on
   independent von Karman FFT screens projected on the run's modes, through the same estimator.
 
 An ideal-sensor, noise-free loop then leaves ``servo_lag`` (expected estimate) plus the modal
-fitting estimate; the Fourier fitting term is replaced by the latter, not added to it.
+fitting estimate; the Fourier fitting term is replaced by the latter, not added to it. A single
+short run holds few independent samples of the slow low-order residual (1-4 cycles per
+pupil), so for one run :func:`servo_lag_on_realization` applies the same law to that run's own
+turbulence instead of taking the ensemble mean.
 """
 from __future__ import annotations
 

@@ -21,6 +21,10 @@ known PSD: open loop within 7 % from 2 to 40 cycles per pupil (0.73 in 1-2, the 
 spectral resolution), a fitting-only "closed-loop" spectrum within 12-20 % from 2 to 16
 cycles (2.4x in 1-2; docs/findings/psf-psd.md).
 
+:meth:`SpatialPsd.expected` is the exact mean of the estimate for a field of given structure
+function (its window included): 0.787 of von Karman at 1-2 cycles per pupil, within 4 % of it
+from 2 to 20.
+
 With ``pad = 2`` the frequency grid is the Fourier model's (:class:`ristretto_grid.fourier.
 psd.FrequencyGrid`: ``n = 2 n_px``, ``dk = 1 / (2 D)``, zero frequency at ``n // 2``), so the
 two compare pixel by pixel.
