@@ -1,6 +1,6 @@
 """The end-to-end residual PSD against the Fourier model at an ideal-sensor, noise-free point.
 
-The point: p50, airmass 1, 2 kHz, delay 2, gain 0.4, the R-WFS alone (``ablation.ideal_sensor``:
+The point: p50, airmass 1, the default loop (4 kHz, delay 1, gain 1.0), the R-WFS alone (``ablation.ideal_sensor``:
 the modal projection of the residual on the 1000 KL modes, no noise), 0.5 s, the 1600 nm row.
 Like with like (ristretto_grid/fourier/estimate.py, docs/findings/psf-psd.md): the Fourier
 servo-lag law on the run's own turbulence (a 0.5 s run holds too little of it at 1-4 cycles per
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from ristretto_grid.config import compose, resolve
-from ristretto_grid.control.loop import science_stride
+from ristretto_grid.control.loop import FOCAL_SAMPLE_S, science_stride
 from ristretto_grid.fourier import estimate
 from ristretto_grid.fourier.model import FourierModel
 from ristretto_grid.instrument import Instrument
@@ -55,7 +55,7 @@ def point():
     atm = Atmosphere.from_config(cfg.atmosphere, cfg.condition, inst.pupil, inst.wavelengths_m, spec.duration_s,
                                  airmass=cfg.airmass, seed=cfg.seed, reference_wavelength_m=cfg.xao.rwfs.wavelength_m)
     opd = np.stack([atm.opd_m(i / rate, n_rows=row + 1)[row] for i in range(n_frames)])
-    every = science_stride(0.005, rate, 0)
+    every = science_stride(FOCAL_SAMPLE_S, rate, 0)                # the record's PSD frames (no LODM)
     start = int(np.ceil(float(rec.t_converged_s) * rate))
     frames = [i for i in range(start, n_frames) if i % every == 0]
     servo = estimate.servo_lag_on_realization(est, opd, rate, model.ctrl_r, frames)
@@ -93,7 +93,8 @@ def test_the_sharp_domain_fitting_term_misses_the_modal_fitting_near_the_control
 def test_servo_lag_on_the_realization_is_the_fourier_servo_lag_term_at_4_to_8_cycles(point):
     # the time-domain law on the run's turbulence against the model's ensemble term: within 15 %
     # at 4-8 cycles per pupil, where a 0.5 s run holds many independent samples and the term
-    # dominates what the filter sees (measured 1.0; at 8-16 it is 1.17: docs/findings/psf-psd.md)
+    # dominates what the filter sees (measured 1.0; at 8-16 it is 1.17, the screens' sub-pixel
+    # turbulence aliased onto the pupil pixels: docs/findings/psf-psd.md)
     p = point
     assert _band(p["k"], p["servo"], p["fourier_servo"], (4, 8)) == pytest.approx(1.0, abs=0.15)
 
