@@ -88,6 +88,8 @@ def modal_fitting_estimate(modes: np.ndarray, weights: np.ndarray, estimator: Sp
     ``weights`` (N,) summing to 1, as the ideal sensor's), and ``open_loop`` of ``phi``, over
     ``2 n_pairs`` von Karman OPD screens (r0 at 500 nm, ``outer_scale_m``) drawn by FFT on a
     ``pad`` x larger periodic grid from ``rng``."""
+    if int(n_pairs) < 1:
+        raise ValueError(f"n_pairs={n_pairs}: at least 1 pair of screens")
     n, dx = estimator.n_px, estimator.dx
     m = pad * n
     f = np.fft.fftfreq(m, dx)
@@ -116,9 +118,13 @@ def servo_lag_on_realization(estimator: SpatialPsd, opd_frames_m: np.ndarray, ra
     :class:`~ristretto_grid.servo.Integrator`, the Fourier model's ``ctrl_r``).
 
     For a linear loop this is the Fourier servo-lag term on one realization of the turbulence
-    (frozen flow: ``E(k . v)`` on every Fourier component) instead of its ensemble mean; the
-    filter is causal and periodic in the sequence, so ``frames`` should start after its
+    (frozen flow: ``E(k . v)`` on every Fourier component) instead of its ensemble mean. It acts
+    on every frequency the maps hold, the uncontrolled ones and the screens' sub-pixel content
+    aliased onto the pixels included (add the modal fitting, not the Fourier fitting, beside it).
+    The filter is causal and periodic in the sequence, so ``frames`` should start after its
     impulse response has decayed (tens of frames)."""
+    if not len(frames):
+        raise ValueError("frames: at least one frame")
     x = np.asarray(opd_frames_m, dtype=np.float64)
     n_t = x.shape[0]
     e = np.asarray(law.rejection(np.fft.rfftfreq(n_t, 1.0 / float(rate_hz))))
@@ -126,4 +132,4 @@ def servo_lag_on_realization(estimator: SpatialPsd, opd_frames_m: np.ndarray, ra
     acc = np.zeros((estimator.n, estimator.n))
     for i in frames:
         acc += estimator.periodogram(r[int(i)])
-    return acc / max(len(frames), 1)
+    return acc / len(frames)
