@@ -352,9 +352,10 @@ class LweModeConfig(_Schema):
     ``kind``: petal (piston / tip / tilt of the selected quadrants), smooth (the HODM's
     least-squares fit of that petal pattern) or cooling (a step across each selected spider
     decaying over ``lwe.cooling_width_m``). Each selected coefficient (quadrant x term, or
-    spider) is an independent first-order Gauss-Markov process of stationary RMS
-    ``amplitude_m`` [m OPD] and corner frequency ``correlation_hz`` [Hz] (autocorrelation
-    exp(-2 pi f_c |tau|)), drawn from its stationary distribution at t = 0; ``static``: the
+    spider) is an independent stationary random process of RMS ``amplitude_m`` [m OPD] and
+    corner frequency ``correlation_hz`` [Hz] (``lwe.temporal_order`` 1: first-order Gauss-Markov,
+    autocorrelation exp(-2 pi f_c |tau|); 2: critically damped second order,
+    (1 + 2 pi f_c |tau|) exp(-2 pi f_c |tau|)), drawn from its stationary distribution at t = 0; ``static``: the
     coefficients are fixed at ``amplitude_m`` x ``weights`` (default weight 1 each).
     """
     kind: str = "petal"                  # petal | smooth | cooling
@@ -375,6 +376,7 @@ class LweConfig(_Schema):
     modes: List[LweModeConfig] = field(default_factory=list)   # the LWE modes (LweModeConfig each)
     cooling_width_m: float = 0.2         # e-folding width of the local-cooling decay [m] (inf: petal piston; YAML .inf)
     amplitude_m: Optional[float] = None  # RMS (static: value) [m OPD] of every mode, in place of modes[].amplitude_m (null: each mode's own)
+    temporal_order: int = 1              # time model of the random coefficients: 1 Gauss-Markov (PSD f^-2 above correlation_hz), 2 critically damped (f^-4; smooth, optics/lwe.py)
 
 
 @dataclass
@@ -1461,7 +1463,8 @@ IDENTITY_DEFAULT_KEYS = (("fidelity", "science_sample_s"), ("xao", "flux_split")
                          ("xao", "iir_bins"), ("xao", "iir_gain"), ("xao", "iir_poles"), ("xao", "iir_zeros"),
                          ("xao", "fusion"), ("xao", "fusion_exclude_rwfs"), ("xao", "fusion_exclude_bwfs"),
                          ("xao", "petal_modes"), ("xao", "petal_sensor"),
-                         ("condition", "ground_wind_mps"), ("lwe", "amplitude_m"))
+                         ("condition", "ground_wind_mps"), ("lwe", "amplitude_m"),
+                         ("lwe", "temporal_order"))
 
 
 @functools.lru_cache(maxsize=1)
@@ -1489,6 +1492,7 @@ LWE_KINDS = ("petal", "smooth", "cooling")
 LWE_TERMS = ("piston", "tip", "tilt")
 LWE_MAX_MODES = 3
 LWE_MAX_AMPLITUDE_M = 1e-6
+LWE_TEMPORAL_ORDERS = (1, 2)
 
 
 def _n_lwe_coefficients(m: dict) -> int:
@@ -1512,6 +1516,8 @@ def _check_lwe(lw: dict, check: Check) -> None:
     check("lwe.cooling_width_m", lw["cooling_width_m"] > 0, "the cooling-zone width must be > 0 m (inf: petal piston)")
     check("lwe.amplitude_m", lw["amplitude_m"] is None or 0 <= lw["amplitude_m"] <= LWE_MAX_AMPLITUDE_M,
           "OPD in metres, 0 to 1e-6 (SPEC: up to 1 um), or null (each mode's own)")
+    check("lwe.temporal_order", lw["temporal_order"] in LWE_TEMPORAL_ORDERS,
+          "1 (first-order Gauss-Markov) or 2 (critically damped second order)")
     for i, m in enumerate(modes):
         where = f"modes[{i}]"
         check("lwe.modes", m["kind"] in LWE_KINDS, f"{where}.kind={m['kind']!r}: one of {', '.join(LWE_KINDS)}")

@@ -198,6 +198,60 @@ def test_gauss_markov_rms_correlation_and_stationary_start():
     np.testing.assert_array_equal(a, L.gauss_markov(50_000, 32, dt, sig, fc, np.random.default_rng(3)))
 
 
+def _welch_slope(a, dt, lo_hz, hi_hz):
+    """Log-log slope of the mean Welch PSD of the series ``a`` (n, k) between lo_hz and hi_hz, and
+    the PSD itself on those bins."""
+    f, p = scipy.signal.welch(a, fs=1.0 / dt, nperseg=8192, axis=0)
+    p = p.mean(axis=1)
+    m = (f >= lo_hz) & (f <= hi_hz)
+    return float(np.polyfit(np.log(f[m]), np.log(p[m]), 1)[0]), f[m], p[m]
+
+
+def test_second_order_lwe_rms_correlation_and_psd_slope():
+    """lwe.temporal_order=2, sigma = 100 nm, f_c = 2 Hz, dt = 1 ms, 32 x 50 s. Theory: RMS sigma,
+    R(tau) = sigma^2 (1 + w0 tau) exp(-w0 tau), PSD 4 sigma^2 / (pi f_c) / (1 + (f/f_c)^2)^2, i.e. slope
+    -4 at 10-50 f_c (the first-order model: -2). Statistical 1-sigma: 0.8 % on the RMS (correlation
+    time 2 / w0), ~0.02 on the autocorrelation, ~0.03 on a slope over 20-100 Hz (~650 Welch bins);
+    tolerances 3 %, 0.05, 0.15, and 5 % on the median PSD / theory there (measured 0.987, within 0.005,
+    -4.00 and -1.97, 1.000)."""
+    sig, fc, dt = 100e-9, 2.0, 1e-3
+    a = L.coefficient_series(2, 50_000, 32, dt, sig, fc, np.random.default_rng(3))
+    assert a.std() == pytest.approx(sig, rel=0.03)
+    w0 = 2 * math.pi * fc
+    z = a / a.std()
+    for lag in (20, 80, 160, 300):
+        r = float(np.mean(z[lag:] * z[:-lag]))
+        assert r == pytest.approx((1 + w0 * lag * dt) * math.exp(-w0 * lag * dt), abs=0.05)
+    slope, f, p = _welch_slope(a, dt, 20.0, 100.0)
+    assert slope == pytest.approx(-4.0, abs=0.15)
+    assert float(np.median(p / L.coefficient_psd(2, f, sig, fc))) == pytest.approx(1.0, rel=0.05)
+    slope1, _, _ = _welch_slope(L.coefficient_series(1, 50_000, 32, dt, sig, fc, np.random.default_rng(3)),
+                                dt, 20.0, 100.0)
+    assert slope1 == pytest.approx(-2.0, abs=0.15)
+    # stationary from t = 0 (4000 series: 1.1 %), the analytic PSD integrates to sigma^2, seeded
+    a0 = L.coefficient_series(2, 2, 4000, dt, sig, fc, np.random.default_rng(4))
+    assert a0[0].std() == pytest.approx(sig, rel=0.05) and a0[1].std() == pytest.approx(sig, rel=0.05)
+    assert scipy.integrate.quad(lambda f: L.second_order_psd(f, sig, fc), 0, np.inf)[0] == pytest.approx(sig ** 2, rel=1e-6)
+    np.testing.assert_array_equal(a, L.coefficient_series(2, 50_000, 32, dt, sig, fc, np.random.default_rng(3)))
+    # order 1 is today's process, draw for draw
+    np.testing.assert_array_equal(L.coefficient_series(1, 100, 4, dt, sig, fc, np.random.default_rng(5)),
+                                  L.gauss_markov(100, 4, dt, sig, fc, np.random.default_rng(5)))
+
+
+def test_second_order_lwe_is_smooth_and_exact_at_a_small_step():
+    """A differentiable path: over one frame (f_c = 0.01 Hz at 4 kHz, u = w0 dt = 1.6e-5, a frozen
+    pattern) the order-2 coefficient changes by 2 sigma^2 (1 - (1 + u) e^-u) ~ sigma^2 u^2 in variance
+    (the exact R(dt); a rate of change of RMS w0 sigma), the order-1 one by 2 sigma^2 (1 - e^-u) ~ 2 sigma^2 u.
+    20000 independent stationary starts: 1-sigma 1 % on each variance; tolerance 5 %."""
+    sig, fc, dt = 1.0, 0.01, 1 / 4000.0
+    u = 2 * math.pi * fc * dt
+    for order, var_d in ((2, 2 * sig ** 2 * (-math.expm1(-u) - u * math.exp(-u))),
+                         (1, 2 * sig ** 2 * -math.expm1(-u))):
+        a = L.coefficient_series(order, 2, 20_000, dt, sig, fc, np.random.default_rng(6))
+        assert float(np.mean((a[1] - a[0]) ** 2)) == pytest.approx(var_d, rel=0.05), order
+        assert a[0].std() == pytest.approx(sig, rel=0.05)
+
+
 def test_random_lwe_modes_reproducible_and_interpolated(pupil64):
     cfg = _cfg("lwe.modes=[{kind:petal,amplitude_m:2e-7,correlation_hz:5,terms:[piston,tip]},"
                "{kind:cooling,amplitude_m:1e-7,correlation_hz:1}]")
@@ -334,6 +388,8 @@ def test_disabled_blocks_do_not_change_the_run_identity():
     assert run_id(same) == rid
     assert run_id(_cfg(PETAL_100NM_Q0)) != rid
     assert run_id(_cfg(PETAL_100NM_Q0)) != run_id(_cfg(PETAL_100NM_Q0, "lwe.cooling_width_m=0.5"))
+    assert run_id(_cfg(PETAL_100NM_Q0, "lwe.temporal_order=1")) == run_id(_cfg(PETAL_100NM_Q0))   # the default
+    assert run_id(_cfg(PETAL_100NM_Q0, "lwe.temporal_order=2")) != run_id(_cfg(PETAL_100NM_Q0))
     assert run_id(compose(["vibration.enabled=true", "vibration.peaks=[{}]"])) != rid
     assert run_id(compose(["dm.n_dead_random=2"])) != rid
     assert run_id(compose(["dm.dead_value_m=1e-7", "dm.dead_actuators=[300]"])) != \
@@ -350,6 +406,7 @@ def test_disabled_blocks_do_not_change_the_run_identity():
     (["lwe.modes=[{correlation_hz:0}]"], "correlation_hz"),
     (["lwe.modes=[{static:true,quadrants:[0,1],weights:[1]}]"], "weights"),
     (["lwe.cooling_width_m=0"], "lwe.cooling_width_m"),
+    (["lwe.temporal_order=3"], "lwe.temporal_order"),
     (["vibration.enabled=true"], "peaks or a psd_file"),
     (["vibration.peaks=[{damping:1.5}]"], "damping"),
     (["vibration.peaks=[{modes:[1]}]"], "Noll"),

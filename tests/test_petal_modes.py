@@ -97,6 +97,25 @@ def test_closed_loop_on_a_frozen_petal_lwe_reaches_the_fitting_floor():
     assert float(ds.wfe_nm) <= 1.5 * float(ds.lwe_fit_residual_nm)
 
 
+SMOOTH_PETAL = ["lwe.enabled=true", "duration_s=0.2", "lwe.temporal_order=2",
+                "lwe.modes=[{kind:petal,amplitude_m:1.5e-7,correlation_hz:2.0,terms:[piston]}]"]
+
+
+def test_closed_loop_on_a_smoothly_evolving_petal_lwe_reaches_the_fitting_floor():
+    """LWE alone, quadrant pistons of 150 nm RMS (conf/lwe/petal.yaml's) evolving at 2 Hz with the
+    second-order time model (PSD f^-4: the integrator's lag residual is 0.3 % of each coefficient's
+    RMS, against 7 % for the first-order model), 4 kHz, delay 1, seed 1. With the petal modes rho_star
+    <= 1.5 x its floor (the target, no margin; measured 1.09) and WFE <= 1.5 x the fit residual
+    (measured 1.04). The first-order model at 2 Hz leaves the same run at 4.5 x its floor
+    (docs/findings/lwe.md)."""
+    ds = simulate(compose(CALM + PETAL + SMOOTH_PETAL))
+    assert str(ds.status.values) == "ok" and int(ds.n_relocks) == 0, str(ds.reason.values)
+    floor = float(ds.rho_star_lwe_fit_mean)
+    assert floor > 1.5 * 1.03e-5                      # the LWE's leak, not the PIAAN's own flat leak
+    assert float(ds.rho_star_mean) <= 1.5 * floor, (float(ds.rho_star_mean), floor)
+    assert float(ds.wfe_nm) <= 1.5 * float(ds.lwe_fit_residual_nm)
+
+
 def test_weighted_fusion_keeps_the_petal_modes_on_the_bwfs_and_the_floor():
     """With xao.fusion=weighted the KL modes of the B-WFS range are fused and the petal modes are
     read by the B-WFS alone (the pyramid's cross-talk across the spiders): the same frozen petal

@@ -47,14 +47,32 @@ width 0.2 m is a placeholder, not a measured value.
 Time evolution
 --------------
 Each selected coefficient (quadrant x term in that order, quadrant-major; or spider) is an independent
-first-order Gauss-Markov (Ornstein-Uhlenbeck) process of stationary RMS ``sigma = amplitude_m`` (``lwe.amplitude_m``, when set, for every mode) and
-corner frequency ``f_c = correlation_hz``: autocorrelation ``R(tau) = sigma^2 exp(-|tau| / T)``,
-``T = 1 / (2 pi f_c)``, one-sided PSD ``S(f) = (2 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)`` [m^2/Hz]
-(:func:`gauss_markov_psd`). Sampled exactly at the frame step ``dt``:
-``a_{k+1} = rho a_k + sigma sqrt(1 - rho^2) n_k``, ``rho = exp(-dt / T)``, ``n_k ~ N(0, 1)``, and
-``a_0 ~ N(0, sigma^2)`` (stationary from t = 0: the LWE is at full amplitude from the first frame).
-``static: true``: the coefficients are fixed at ``amplitude_m x weights`` (weights default 1),
-deterministic (for tests: e.g. 100 nm of piston on one quadrant).
+stationary Gaussian process of RMS ``sigma = amplitude_m`` (``lwe.amplitude_m``, when set, for every
+mode) and corner frequency ``f_c = correlation_hz``, ``w0 = 2 pi f_c``, of order
+``lwe.temporal_order``:
+
+* 1 (the default): first-order Gauss-Markov (Ornstein-Uhlenbeck), ``a' = -w0 a + noise``:
+  autocorrelation ``R(tau) = sigma^2 exp(-w0 |tau|)``, one-sided PSD
+  ``S(f) = (2 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)`` [m^2/Hz] (:func:`gauss_markov_psd`), falling as
+  f^-2: a continuous but nowhere differentiable path. Sampled exactly at the frame step ``dt``:
+  ``a_{k+1} = rho a_k + sigma sqrt(1 - rho^2) n_k``, ``rho = exp(-w0 dt)``, ``n_k ~ N(0, 1)``.
+* 2: critically damped second order, ``a'' + 2 w0 a' + w0^2 a = noise`` (a double pole at f_c):
+  ``R(tau) = sigma^2 (1 + w0 |tau|) exp(-w0 |tau|)``, ``S(f) = (4 sigma^2 / (pi f_c)) / (1 + (f / f_c)^2)^2``
+  (:func:`second_order_psd`), falling as f^-4: a differentiable path (finite rate of change,
+  RMS ``w0 sigma``). Sampled exactly at ``dt`` as the state ``(a, a' / w0)`` (stationary covariance
+  ``sigma^2 I``): ``s_{k+1} = Phi s_k + L n_k``, ``Phi = exp(A dt)``, ``L L^T = sigma^2 I - Phi Phi^T sigma^2``
+  (:func:`second_order_markov`).
+
+Which is preferred: order 2. The LWE is the radiative cooling of the spiders and of the air next to
+them, a thermal process: the temperature, hence the OPD, is an integral of heat flows and has a finite
+rate of change, while the f^-2 tail of order 1 gives it power at all frequencies the loop cannot
+follow (a random-walk-like path). The default stays 1 for the reproducibility of existing runs;
+order 2 changes the LWE's time series only (not its maps, RMS or corner).
+
+Both start stationary (``a_0 ~ N(0, sigma^2)``, and ``a'_0`` at its stationary spread): the LWE is at
+full amplitude from the first frame. ``static: true``: the coefficients are fixed at
+``amplitude_m x weights`` (weights default 1), deterministic (for tests: e.g. 100 nm of piston on one
+quadrant).
 """
 from __future__ import annotations
 
@@ -64,6 +82,7 @@ from typing import Any, List, Optional, Sequence, Tuple
 
 import numpy as np
 import scipy.signal
+import scipy.special
 
 from ..config import LWE_MAX_MODES, LweConfig, LweModeConfig
 from .fitting import fit_residual_m
@@ -209,6 +228,57 @@ def gauss_markov_psd(f_hz: np.ndarray, rms_m: float, correlation_hz: float) -> n
     return 2.0 * rms_m ** 2 / (math.pi * correlation_hz) / (1.0 + (f / correlation_hz) ** 2)
 
 
+def second_order_markov(n: int, k: int, dt_s: float, rms_m: float, correlation_hz: float,
+                        rng: np.random.Generator) -> np.ndarray:
+    """``k`` independent stationary critically damped second-order series of ``n`` samples at step
+    ``dt_s`` (n, k) [m]: exact sampling of ``a'' + 2 w0 a' + w0^2 a = noise``, ``w0 = 2 pi f_c``."""
+    if not correlation_hz > 0 or not dt_s > 0:
+        raise ValueError(f"correlation_hz={correlation_hz}, dt_s={dt_s}: both must be > 0")
+    u = 2.0 * math.pi * correlation_hz * dt_s
+    e = math.exp(-u)
+    # transition of the state (a, a'/w0) over dt, and the covariance of the noise it picks up:
+    # 4 int_0^u exp(-2t) [t^2, t(1-t); t(1-t), (1-t)^2] dt, via incomplete gammas (no cancellation at small u)
+    phi = e * np.array([[1.0 + u, u], [-u, 1.0 - u]])
+    i0, i1, i2 = 0.5 * scipy.special.gammainc(1, 2 * u), 0.25 * scipy.special.gammainc(2, 2 * u), \
+        0.25 * scipy.special.gammainc(3, 2 * u)
+    q = 4.0 * np.array([[i2, i1 - i2], [i1 - i2, i0 - 2 * i1 + i2]])
+    chol = np.linalg.cholesky(q)
+    state = rng.standard_normal((2, k))
+    out = np.empty((n, k))
+    out[0] = state[0]
+    if n > 1:
+        noise = chol @ rng.standard_normal((n - 1, 2, k))           # (n-1, 2, k)
+        for i in range(1, n):
+            state = phi @ state + noise[i - 1]
+            out[i] = state[0]
+    return rms_m * out
+
+
+def second_order_psd(f_hz: np.ndarray, rms_m: float, correlation_hz: float) -> np.ndarray:
+    """One-sided PSD [m^2/Hz] of the second-order coefficient (integral over f >= 0: rms_m^2)."""
+    f = np.asarray(f_hz, dtype=np.float64)
+    return 4.0 * rms_m ** 2 / (math.pi * correlation_hz) / (1.0 + (f / correlation_hz) ** 2) ** 2
+
+
+def coefficient_series(order: int, n: int, k: int, dt_s: float, rms_m: float, correlation_hz: float,
+                       rng: np.random.Generator) -> np.ndarray:
+    """The random LWE coefficients (n, k) [m] of time model ``order`` (1 or 2, ``lwe.temporal_order``)."""
+    if order == 1:
+        return gauss_markov(n, k, dt_s, rms_m, correlation_hz, rng)
+    if order == 2:
+        return second_order_markov(n, k, dt_s, rms_m, correlation_hz, rng)
+    raise ValueError(f"lwe.temporal_order={order!r}: 1 or 2")
+
+
+def coefficient_psd(order: int, f_hz: np.ndarray, rms_m: float, correlation_hz: float) -> np.ndarray:
+    """One-sided PSD [m^2/Hz] of a coefficient of time model ``order`` (1 or 2)."""
+    if order == 1:
+        return gauss_markov_psd(f_hz, rms_m, correlation_hz)
+    if order == 2:
+        return second_order_psd(f_hz, rms_m, correlation_hz)
+    raise ValueError(f"lwe.temporal_order={order!r}: 1 or 2")
+
+
 # --------------------------------------------------------------------------- the disturbance
 def mode_basis(mode: LweModeConfig, pupil: Pupil, hodm: Any, cooling_width_m: float) -> np.ndarray:
     """Basis maps (k, n_px**2) of one ``lwe.modes`` entry."""
@@ -269,8 +339,8 @@ class LowWindEffect(ModalSeries):
                     raise ValueError(f"lwe.modes[{i}]: {k} weights needed, got {w.size}")
                 coefs.append(amp * w)
             else:
-                coefs.append(gauss_markov(n, k, dt_s, amp, float(m.correlation_hz),
-                                          np.random.default_rng(seeds[i])))
+                coefs.append(coefficient_series(int(lwe.temporal_order), n, k, dt_s, amp, float(m.correlation_hz),
+                                                np.random.default_rng(seeds[i])))
             bases.append(B)
         return cls(bases, coefs, dt_s, [m.kind for m in modes])
 

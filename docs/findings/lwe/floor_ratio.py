@@ -1,5 +1,6 @@
 """Floor ratio: closed loop on the LWE alone (no turbulence, no noise) vs the HODM fitting floor.
-Usage: [FC=corner_hz] [ONLY=petal,cool0.2,...] python3 floor_ratio.py AMPLITUDE_M DURATION_S OUT.jsonl"""
+Usage: [FC=corner_hz] [ONLY=petal,cool0.2,...] [SEEDS=1,2,3] python3 floor_ratio.py AMPLITUDE_M DURATION_S OUT.jsonl
+[OVERRIDE ...] (e.g. lwe.temporal_order=2)"""
 import json, sys, time, numpy as np
 from ristretto_grid.config import compose
 from ristretto_grid.simulate import simulate
@@ -17,7 +18,7 @@ PAT = {
 }
 out = open(sys.argv[3] if len(sys.argv) > 3 else "/work/tmp-i24/ratio.jsonl", "a")
 extra = sys.argv[4:] 
-for seed in (1, 2, 3):
+for seed in [int(x) for x in os.environ.get("SEEDS", "1,2,3").split(",")]:
     for name, ov in [(k, v) for k, v in PAT.items() if k in os.environ.get("ONLY", k)]:
         for pm in (["xao.petal_modes=0"], ["xao.petal_modes=3"]):
             t = time.time()
