@@ -19,7 +19,7 @@ PAT = {
 out = open(sys.argv[3] if len(sys.argv) > 3 else "/work/tmp-i24/ratio.jsonl", "a")
 extra = sys.argv[4:] 
 for seed in [int(x) for x in os.environ.get("SEEDS", "1,2,3").split(",")]:
-    for name, ov in [(k, v) for k, v in PAT.items() if k in os.environ.get("ONLY", k)]:
+    for name, ov in [(k, v) for k, v in PAT.items() if k in os.environ.get("ONLY", ",".join(PAT)).split(",")]:
         for pm in (["xao.petal_modes=0"], ["xao.petal_modes=3"]):
             t = time.time()
             ds = simulate(compose(CALM + ["lwe.enabled=true", f"seed={seed}"] + ov + pm + extra))
