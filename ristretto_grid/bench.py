@@ -214,8 +214,10 @@ def run_simulate_bench(overrides: Optional[List[str]] = None) -> Dict[str, Any]:
              "optical_gain_probes": d.get("optical_gain_probes", 0.0), "statistics": d.get("statistics", 0.0),
              "psf": d.get("psf", 0.0), "focal_plane": d.get("focal_plane", 0.0), "record": record_s,
              "fourier_psd": fourier_s}
+    if "telemetry" in d:                          # record.telemetry on
+        split["telemetry"] = d["telemetry"]
     split["other_frames"] = (loop_s - mod_s - split["optical_gain_probes"] - split["statistics"] - split["psf"]
-                             - split["focal_plane"])
+                             - split["focal_plane"] - split.get("telemetry", 0.0))
     ms = 1e3 * loop_s / n
     return {
         "mode": "run", "duration_s": dur, "frames": n, "ms_per_frame": round(ms, 4),

@@ -346,6 +346,23 @@ class AblationConfig(_Schema):
 
 
 @dataclass
+class RecordConfig(_Schema):
+    """What a run's record holds beyond its standard variables.
+
+    ``telemetry``: the loop's subsampled telemetry (control/accumulators.py
+    :class:`TelemetryRecorder`): every ``telemetry_every_frames`` frames of the whole run, the
+    modal residual at the R-WFS wavelength, the HODM command applied in that frame, the LODM's
+    shape, the R-WFS and B-WFS modal measurements, in the modes of ``telemetry_modes``
+    (``record.telemetry_*`` variables along ``telemetry_time`` [s] and ``telemetry_mode``).
+    """
+    telemetry: bool = False   # store the loop's subsampled telemetry (off: no telemetry variables)
+    telemetry_every_frames: int = 10   # frames between telemetry samples (>= 1)
+    # modes of the telemetry: "a-b" (1-based KL range, inclusive), "a" (one mode) or "petal" (the
+    # petal modes when xao.petal_modes > 0; ignored without them), in any combination
+    telemetry_modes: List[str] = field(default_factory=lambda: ["1-100", "petal"])
+
+
+@dataclass
 class LweModeConfig(_Schema):
     """One low-wind-effect mode (SPEC section 5; model and units in optics/lwe.py).
 
@@ -475,6 +492,7 @@ class RunConfig(_Schema):
     ablation: AblationConfig = field(default_factory=AblationConfig)
     lwe: LweConfig = field(default_factory=LweConfig)
     vibration: VibrationConfig = field(default_factory=VibrationConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)   # optional record contents (telemetry)
     airmass: float = 1.0   # airmass of the observation (>= 1)
     duration_s: Optional[float] = None   # null: the fidelity's default
     seed: int = 1   # seed of every random stream of the run (turbulence, noise, LWE)
@@ -964,6 +982,7 @@ def _validate_plain(plain: dict) -> None:
     _check_model(c, check)
     _check_ablation(c["ablation"], check)
     validate_disturbances(c, check)
+    _check_record(c, check)
     check("seed", isinstance(c["seed"], int) and c["seed"] >= 0, "must be an integer >= 0 (numpy SeedSequence entropy)")
     if errs:
         raise ConfigError("bad configuration: " + "; ".join(errs))
@@ -1176,6 +1195,64 @@ def _check_ablation(ab: dict, check: Check) -> None:
           "needs ablation.ideal_sensor=true (the noise of the ideal sensor)")
 
 
+#: Most bytes of a run's telemetry (it is held in memory during the loop and stored per run).
+TELEMETRY_MAX_BYTES = 256 * 2 ** 20
+
+
+def telemetry_mode_indices(spec: Sequence[Any], n_kl: int, n_petal: int) -> List[int]:
+    """0-based basis indices of ``record.telemetry_modes`` (sorted, distinct): ``"a-b"`` KL modes
+    a..b (1-based, inclusive), ``"a"`` one KL mode, ``"petal"`` the ``n_petal`` petal modes
+    after the ``n_kl`` KL modes. ValueError (one line) for an entry outside the KL modes."""
+    out = set()
+    for item in spec:
+        text = str(item).strip()
+        if text == "petal":
+            out.update(range(n_kl, n_kl + int(n_petal)))
+            continue
+        m = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", text)
+        if not m:
+            raise ValueError(f"{text!r}: a mode 'a', a range 'a-b' (1-based KL modes) or 'petal'")
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) else lo
+        if not 1 <= lo <= hi <= n_kl:
+            raise ValueError(f"{text!r}: KL modes must lie within 1..{n_kl} (fidelity.n_modes), low to high")
+        out.update(range(lo - 1, hi))
+    return sorted(out)
+
+
+def telemetry_layout(c: dict) -> Dict[str, int]:
+    """Size of a run's telemetry from a completed plain config: ``samples``, ``modes``,
+    ``variables`` (float32 arrays of samples x modes) and ``bytes`` (0 when it is off)."""
+    r, f, x = c["record"], c["fidelity"], c["xao"]
+    if not r["telemetry"]:
+        return {"samples": 0, "modes": 0, "variables": 0, "bytes": 0}
+    n_modes = len(telemetry_mode_indices(r["telemetry_modes"], int(f["n_modes"]), int(x["petal_modes"])))
+    run_s = float(c["duration_s"] if c["duration_s"] is not None else f["duration_s"])
+    n_frames = max(1, int(round(run_s * float(x["rate_hz"]))))
+    samples = (n_frames - 1) // max(1, int(r["telemetry_every_frames"])) + 1
+    variables = 3 + int(bool(c["dm"]["lodm_enabled"])) + int(bool(x["bwfs"]["enabled"]))
+    return {"samples": samples, "modes": n_modes, "variables": variables,
+            "bytes": 4 * samples * n_modes * variables}
+
+
+def _check_record(c: dict, check: Check) -> None:
+    r = c["record"]
+    check("record.telemetry_every_frames", isinstance(r["telemetry_every_frames"], int) and r["telemetry_every_frames"] >= 1,
+          "an integer >= 1 (frames between telemetry samples)")
+    try:
+        telemetry_mode_indices(r["telemetry_modes"], int(c["fidelity"]["n_modes"]), int(c["xao"]["petal_modes"]))
+    except ValueError as exc:
+        check("record.telemetry_modes", False, str(exc))
+        return
+    if not r["telemetry"] or not (isinstance(r["telemetry_every_frames"], int) and r["telemetry_every_frames"] >= 1):
+        return
+    t = telemetry_layout(c)
+    check("record.telemetry_every_frames", t["bytes"] <= TELEMETRY_MAX_BYTES,
+          f"the telemetry would hold {_fmt_bytes(t['bytes'])} ({t['samples']} samples x {t['modes']} modes x "
+          f"{t['variables']} variables, float32), more than the {_fmt_bytes(TELEMETRY_MAX_BYTES)} a run may keep: "
+          "raise record.telemetry_every_frames or choose fewer record.telemetry_modes")
+
+
 # --------------------------------------------------------------------------- memory
 #: The runner whose arrays :func:`memory_estimate` counts (another runner is not checked).
 SIMULATE_RUNNER = "ristretto_grid.simulate:simulate"
@@ -1270,6 +1347,9 @@ def _memory_terms(c: dict, model: Optional[str] = None) -> Dict[str, float]:
         guard = k * n * float(a["outer_scale_m"]) / _PUPIL_DIAMETER_M
         box = (k * n * stretch + guard) * (k * n + guard)
         out["phase screens"] = 4.0 * len(a["heights_m"]) * (k * n) ** 2 * stretch + 16.0 * box
+    tel = telemetry_layout(c)["bytes"]
+    if tel:
+        out["telemetry"] = 2.0 * tel       # the loop's buffers and the record's copy
     return out
 
 
@@ -1282,6 +1362,7 @@ _MEMORY_KEYS = {
     "pyramid focal planes": ("fidelity.pyramid_padding", "fidelity.pupil_px"),
     "phase screens": ("duration_s", "fidelity.pupil_px"),
     "fourier grid": ("fidelity.pupil_px",),
+    "telemetry": ("record.telemetry_every_frames", "record.telemetry_modes"),
 }
 
 
@@ -1454,6 +1535,8 @@ def duration_s(cfg: ConfigLike) -> float:
 
 #: Blocks that enter the run identity only when enabled (a disabled one changes no run id).
 OPTIONAL_BLOCKS = ("lwe", "vibration")
+#: Blocks that enter the run identity only when their switch (the value) is on.
+OPTIONAL_BLOCK_SWITCHES = {"record": "telemetry"}
 
 #: Keys added after stores existed: at their schema default they are left out of the hash, so
 #: the runs that do not use them keep their run ids (and the nightly baseline its matches).
@@ -1476,6 +1559,9 @@ def _identity_compat(c: dict) -> dict:
     ``c``), so a disturbance that is off, or a later key left at its default, changes no run id."""
     for k in OPTIONAL_BLOCKS:
         if k in c and isinstance(c[k], dict) and not ("enabled" in c[k] and c[k]["enabled"]):
+            del c[k]
+    for k, switch in OPTIONAL_BLOCK_SWITCHES.items():
+        if k in c and isinstance(c[k], dict) and not (switch in c[k] and c[k][switch]):
             del c[k]
     for (group, key), default in _identity_defaults().items():
         block = c[group] if group in c else None

@@ -17,6 +17,10 @@ Dimensions
 ``psd_term``    the Fourier model's error terms and their total
 ``separation``  separation of the contrast curves' annuli [lambda0/D]; at wavelength lambda it
                 is separation * lambda0 / lambda in lambda/D
+``telemetry_time``  times of the telemetry samples [s] (``record.telemetry``: every
+                ``record.telemetry_every_frames`` frames of the whole run)
+``telemetry_mode``  basis modes of the telemetry (1-based: KL modes, then the petal modes
+                after them when ``xao.petal_modes > 0``)
 
 Status values: ``ok``, ``diverged``, ``failed`` (raised an error). A run that is not ``ok``
 carries NaN in every number; its ``reason`` says why.
@@ -38,7 +42,8 @@ STATUSES = (STATUS_OK, STATUS_DIVERGED, STATUS_FAILED)
 RHO_STAR_REQUIREMENT = 1e-4
 RHO_PLANET_REQUIREMENT = 0.5
 
-#: KL mode ranges (1-based, inclusive) of the temporal PSDs' ``mode_bin`` (clipped to the basis).
+#: KL mode ranges (1-based, inclusive) of the temporal PSDs' ``mode_bin`` (clipped to the KL
+#: modes); a run with petal modes (``xao.petal_modes > 0``) has a last bin ``petal`` of them.
 TEMPORAL_MODE_BINS = ((1, 10), (11, 100), (101, 1000))
 
 #: Along ``psd_term`` of ``fourier_psd``: the Fourier model's error terms and their sum.
@@ -70,6 +75,11 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "fourier_psd": (("psd_term", "psd_wavelength", "spatial_freq"), "m4", "azimuthal average of the Fourier model's OPD PSD per error term of the same configuration (psd_term: fitting, aliasing, servo_lag, noise, dar, chromatism, servo_dar, total), in m^2 per (cycles/m)^2, on the axis of residual_psd"),
     "temporal_psd": (("mode_bin", "temporal_freq"), "m2 Hz-1", "temporal PSD of the loop's modal measurements (the sensors' estimate of the residual, unit-RMS KL modes) after convergence, mean over the modes of the bin (Welch, 128-frame Hann segments)"),
     "rejection2": (("mode_bin", "temporal_freq"), "1", "closed-loop rejection |E(f)|^2 of the integrator with the modes' final gains, mean over the bin's modes"),
+    "telemetry_residual": (("telemetry_time", "telemetry_mode"), "m", "modal residual at the R-WFS wavelength: pupil-weighted projection of the residual OPD on the unit-RMS modes (telemetry, float32)"),
+    "telemetry_hodm": (("telemetry_time", "telemetry_mode"), "m", "HODM modal command acting during the frame (the law's output delay_frames earlier, before the stroke clipping; telemetry, float32)"),
+    "telemetry_lodm": (("telemetry_time", "telemetry_mode"), "m", "LODM shape projected on the modes during the frame (telemetry, float32; pseudo-open loop = residual + hodm + lodm)"),
+    "telemetry_rwfs": (("telemetry_time", "telemetry_mode"), "m", "R-WFS modal measurement of the frame (the modulated bootstrap sensor during an acquisition; NaN: mode not measured; telemetry, float32)"),
+    "telemetry_bwfs": (("telemetry_time", "telemetry_mode"), "m", "B-WFS modal measurement of the frame (NaN: mode not measured, before the hand-over; telemetry, float32)"),
     "hodm_clipped": ((), "1", "mean number of HODM actuators clipped at the stroke per frame"),
     "t_bwfs_switch_s": ((), "s", "time the B-WFS took its modes (NaN: never, its optical gain stayed below the gate)"),
     "gain_rwfs": (("mode",), "1", "loop gain of each KL mode on the R-WFS at the end of the run (xao.gain_mode=optimized: the optimized ones)"),
@@ -109,7 +119,9 @@ COORDS: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "psd_ky": (("psd_ky",), "1", "spatial frequency along y of residual_psd_2d, in cycles per pupil"),
     "psd_term": (("psd_term",), "", "error term of the Fourier model (total: their sum)"),
     "temporal_freq": (("temporal_freq",), "Hz", "temporal frequency of the temporal PSDs"),
-    "mode_bin": (("mode_bin",), "", "range of KL modes (1-based) of a temporal-PSD bin"),
+    "mode_bin": (("mode_bin",), "", "range of KL modes (1-based) of a temporal-PSD bin, or petal (the petal modes)"),
+    "telemetry_time": (("telemetry_time",), "s", "simulated time of a telemetry sample"),
+    "telemetry_mode": (("telemetry_mode",), "1", "basis mode of the telemetry (1-based; KL modes, then the petal modes)"),
     "separation": (("separation",), "1", "separation from the star of the contrast curves, in units of lambda0/D (730 nm / 8 m)"),
     "separation_mas": (("separation",), "mas", "separation from the star of the contrast curves in milliarcseconds"),
 }

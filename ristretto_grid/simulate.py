@@ -116,6 +116,8 @@ def _simulate_e2e(spec: RunSpec, wl_sci: list, attrs: Dict[str, Any], t_start: f
         coords.update(temporal_freq=out.pop("_temporal_freq_hz"), mode_bin=out.pop("_mode_bins"))
     if "_psd_k_cycles" in out:
         _add_psd_axes(spec, out, coords)
+    if "_telemetry_time_s" in out:
+        coords.update(telemetry_time=out.pop("_telemetry_time_s"), telemetry_mode=out.pop("_telemetry_mode"))
     attrs.update({"start_time": t_start, "end_time": time.time(),
                   "breakdown_ms": str(timer.breakdown_ms())})
     return record.make_record(out, wl_sci, coords=coords, attrs=attrs)

@@ -16,6 +16,8 @@ returns record variables (:mod:`ristretto_grid.record`) from ``result()``:
   and at 730 nm, on the focal-plane stride;
 - :class:`TemporalPsdAccumulator`: temporal PSDs of the loop's modal measurements in mode
   bins, beside the integrator's |E(f)|^2;
+- :class:`TelemetryRecorder`: the subsampled telemetry of ``record.telemetry`` (modal residual,
+  DM commands, WFS measurements);
 - :class:`CouplingAccumulator`: the PIAAN star and planet couplings per fiber and science
   wavelength every ``LoopSettings.coupling_every`` frames (``piaan.decimation`` or the science
   stride; the mean of the instantaneous couplings).
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
@@ -291,14 +293,22 @@ class TemporalPsdAccumulator:
     closed-loop rejection |E(f)|^2 of each bin (:meth:`rejection2`).
 
     Welch estimate: segments of ``segment`` frames, Hann window, one-sided, averaged over the
-    bin's modes: PSD [m^2 / Hz] of a mode's coefficient (unit-RMS modes: m of OPD RMS)."""
+    bin's modes: PSD [m^2 / Hz] of a mode's coefficient (unit-RMS modes: m of OPD RMS).
+
+    The bins are KL ranges clipped to the ``n_modes - n_petal`` KL modes, then, with ``n_petal``
+    petal modes (appended after the KL modes), one bin of them (label ``petal``)."""
 
     BINS = TEMPORAL_MODE_BINS
 
-    def __init__(self, n_modes: int, rate_hz: float, segment: int = 128):
+    def __init__(self, n_modes: int, rate_hz: float, segment: int = 128, n_petal: int = 0):
         self.rate_hz = float(rate_hz)
         self.segment = int(segment)
-        self.bins = [(lo - 1, min(hi, n_modes)) for lo, hi in self.BINS if lo <= n_modes]
+        n_kl = n_modes - int(n_petal)
+        self.bins = [(lo - 1, min(hi, n_kl)) for lo, hi in self.BINS if lo <= n_kl]
+        self.labels = [f"{lo + 1}-{hi}" for lo, hi in self.bins]
+        if n_petal:
+            self.bins.append((n_kl, n_modes))
+            self.labels.append("petal")
         self.buf = np.zeros((self.segment, n_modes))
         self.fill = 0
         win = np.hanning(self.segment)
@@ -340,4 +350,93 @@ class TemporalPsdAccumulator:
         if not self.n_segments:
             return {}
         return {"temporal_psd": self.acc / self.n_segments, "_temporal_freq_hz": self.frequencies_hz(),
-                "_mode_bins": np.array([f"{lo + 1}-{hi}" for lo, hi in self.bins])}
+                "_mode_bins": np.array(self.labels)}
+
+
+class TelemetryRecorder:
+    """Subsampled loop telemetry (``record.telemetry``): every ``every`` frames of the whole run
+    (frames 0, every, 2 every, ...), in the basis modes ``modes`` (0-based; KL then petal):
+
+    - ``telemetry_residual``: the modal residual, the pupil-weighted projection of the residual
+      OPD at the R-WFS wavelength row on the modes (:class:`~ristretto_grid.instrument.ModalProjection`,
+      float32) [m OPD RMS];
+    - ``telemetry_hodm``: the HODM modal command acting during the frame (the law's output
+      ``delay_frames`` earlier; before the stroke clipping) [m OPD RMS];
+    - ``telemetry_lodm``: the LODM's shape in the modes during the frame (runs with an LODM) [m];
+    - ``telemetry_rwfs``, ``telemetry_bwfs``: the frame's modal measurements of the R-WFS (the
+      modulated bootstrap sensor during an acquisition) and of the B-WFS (runs with one), NaN in
+      the modes a sensor did not measure in that frame [m OPD RMS].
+
+    The pseudo-open-loop turbulence of a mode is ``residual + hodm + lodm``. The buffers are
+    allocated for the whole run at the start (config.telemetry_layout bounds them)."""
+
+    def __init__(self, inst: Any, modes: Any, every: int, n_frames: int, frame_s: float):
+        self.every = max(1, int(every))
+        self.modes = np.asarray(modes, dtype=np.intp)
+        self.frame_s = float(frame_s)
+        n = (int(n_frames) - 1) // self.every + 1
+        nm = len(self.modes)
+        self.weighted = np.ascontiguousarray(inst.projection.weighted[self.modes])   # (n_sel, N) float32
+        self.lodm = inst.lodm
+        self.lodm_matrix = None
+        if inst.lodm is not None:
+            # LODM OPD (2 x its surface) per unit actuator position, projected on the modes
+            self.lodm_matrix = np.ascontiguousarray((2.0 * (inst.lodm.influence.T @ self.weighted.T.astype(np.float64))).T)
+        self.row = inst.rows.rwfs
+        self.t_s = np.zeros(n)
+        self.residual = np.full((n, nm), np.nan, dtype=np.float32)
+        self.hodm = np.full((n, nm), np.nan, dtype=np.float32)
+        self.lodm_shape = np.full((n, nm), np.nan, dtype=np.float32) if inst.lodm is not None else None
+        self.rwfs = np.full((n, nm), np.nan, dtype=np.float32)
+        self.bwfs = np.full((n, nm), np.nan, dtype=np.float32) if inst.bwfs is not None else None
+        self.n = 0
+
+    def wants(self, k: int) -> bool:
+        return k % self.every == 0
+
+    def take_command(self, k: int, applied_m: np.ndarray) -> None:
+        """The HODM modal command acting during frame ``k`` (call before the law's step)."""
+        if k % self.every == 0:
+            self.hodm[k // self.every] = applied_m[self.modes]
+
+    def add(self, f: Frame, rwfs_m: Optional[np.ndarray], rwfs_modes: Any,
+            bwfs_m: Optional[np.ndarray], bwfs_modes: Any) -> None:
+        """Frame ``f``'s residual and LODM shape, and the sensors' measurements: ``rwfs_m`` of
+        the basis modes ``rwfs_modes`` (an index array or slice into the measurement vector's
+        modes), ``bwfs_m`` (None: the B-WFS did not measure) of ``bwfs_modes``."""
+        if f.k % self.every:
+            return
+        j = f.k // self.every
+        self.t_s[j] = f.t_s
+        self.residual[j] = self.weighted @ f.residual_m[self.row]
+        if self.lodm_shape is not None:
+            self.lodm_shape[j] = self.lodm_matrix @ self.lodm.position_m
+        if rwfs_m is not None:
+            self.rwfs[j] = _on_modes(rwfs_m, rwfs_modes, self.modes)
+        if bwfs_m is not None and self.bwfs is not None:
+            self.bwfs[j] = _on_modes(bwfs_m, bwfs_modes, self.modes)
+        self.n = j + 1
+
+    def result(self) -> Dict[str, Any]:
+        n = self.n
+        out: Dict[str, Any] = {"telemetry_residual": self.residual[:n], "telemetry_hodm": self.hodm[:n],
+                               "telemetry_rwfs": self.rwfs[:n], "_telemetry_time_s": self.t_s[:n].copy(),
+                               "_telemetry_mode": self.modes + 1}
+        if self.lodm_shape is not None:
+            out["telemetry_lodm"] = self.lodm_shape[:n]
+        if self.bwfs is not None:
+            out["telemetry_bwfs"] = self.bwfs[:n]
+        return out
+
+
+def _on_modes(values: np.ndarray, modes: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """``values`` (one per basis mode in ``modes``) on the ``wanted`` basis modes, NaN elsewhere."""
+    out = np.full(len(wanted), np.nan, dtype=np.float32)
+    modes = np.asarray(modes, dtype=np.intp)
+    if not len(modes):
+        return out
+    order = np.argsort(modes, kind="stable")
+    pos = np.minimum(np.searchsorted(modes[order], wanted), len(modes) - 1)
+    hit = modes[order][pos] == wanted
+    out[hit] = np.asarray(values)[order[pos[hit]]]
+    return out

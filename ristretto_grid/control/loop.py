@@ -24,7 +24,8 @@ frame k:
 4. the residual RMS at 1600 nm goes to the sequencer (loss of lock -> re-acquisition from a flat
    HODM; divergence -> :class:`Divergence`);
 5. the accumulators take the frame: residual statistics and Marechal Strehl, the 730 nm
-   long-exposure PSF, the PIAAN couplings (averaged from ``averaging_start_s`` on).
+   long-exposure PSF, the PIAAN couplings (averaged from ``averaging_start_s`` on), and with
+   ``record.telemetry`` every ``record.telemetry_every_frames`` frames the telemetry.
 
 Why the acquisition, the gates and the re-acquisition are as they are (measurements):
 docs/findings/loop-config.md.
@@ -39,13 +40,13 @@ from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 
-from ..config import ConfigLike, RunConfig, resolve
+from ..config import ConfigLike, RunConfig, resolve, telemetry_mode_indices
 from ..optics.atmosphere import Atmosphere
 from ..optics.disturbances import build_disturbances
 from ..threads import one_blas_thread
 from ..wfs.detector import Detector
 from .accumulators import (CouplingAccumulator, FocalPlaneAccumulator, Frame, PsfAccumulator, ResidualPsdAccumulator,
-                           ResidualStatistics, TemporalPsdAccumulator)
+                           ResidualStatistics, TelemetryRecorder, TemporalPsdAccumulator)
 from .calibration import push_pull_amplitude_m
 from .controllers import Controller
 from .fitting_floor import LweFloorAccumulator
@@ -69,7 +70,7 @@ class FrameTimer:
     control, piaan) and sums to the frame; ``details`` splits some of them further (they overlap
     the parts): ``optical_gain_probes`` (the gates' and the periodic optical-gain probes, in
     control), ``statistics``, ``psf`` and ``focal_plane`` (the accumulators, in control; ``focal_plane``
-    includes the residual's spatial PSD), and
+    includes the residual's spatial PSD), ``telemetry`` (record.telemetry, in control), and
     ``modulated_frames`` (the whole frames run on the modulated bootstrap sensor, with their
     count in ``n_modulated``), ``lwe_floor`` (the LWE fitting floor, in piaan).
     """
@@ -167,6 +168,8 @@ class LoopSettings:
     lag_free: bool = False         # ablation: a frame's command acts on that same frame
     science_every: int = 1         # science outputs every ... frames (fidelity.science_sample_s)
     leak: float = 0.0              # the integrator's leak (xao.leak; the rejection beside the temporal PSDs)
+    telemetry_every: int = 0       # frames between telemetry samples (record.telemetry; 0: none)
+    telemetry_modes: tuple = ()    # basis indices (0-based) of the telemetry
 
     @property
     def coupling_every(self) -> int:
@@ -178,10 +181,14 @@ class LoopSettings:
         x = cfg.xao
         rate = float(x.rate_hz)
         offload = max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0
+        r = cfg.record
+        n_petal = len(range(*inst.kl.petal_slice.indices(inst.n_modes)))
+        tel_modes = tuple(telemetry_mode_indices(r.telemetry_modes, inst.n_modes - n_petal, n_petal)) if r.telemetry else ()
         return cls(rate_hz=rate, offload_every=offload,
                    offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
                    lag_free=bool(cfg.ablation.lag_free), leak=float(x.leak),
-                   science_every=science_stride(float(cfg.fidelity.science_sample_s), rate, offload))
+                   science_every=science_stride(float(cfg.fidelity.science_sample_s), rate, offload),
+                   telemetry_every=int(r.telemetry_every_frames) if r.telemetry else 0, telemetry_modes=tel_modes)
 
 
 def science_stride(sample_s: float, rate_hz: float, offload_every: int) -> int:
@@ -317,6 +324,8 @@ class Loop:
         T.add("reconstruction", pc() - t1)
         return m
 
+    _tel_frame = False           # telemetry sample frame (record.telemetry): _sense keeps the measurements
+
     def _sense(self, plan: Any, res: np.ndarray) -> None:
         """Fill the controller's inputs of this frame: measurement, gain scale, compensation."""
         inst, m, g = self.inst, self._meas, self._scale
@@ -325,6 +334,8 @@ class Loop:
             ch = inst.bootstrap
             m[:] = 0.0
             m[ch.modes] = self._read(ch, self.det.bootstrap, res, "rwfs")
+            if self._tel_frame:
+                self._tel_r = (m[ch.modes].copy(), self._all_modes[ch.modes])
             g[:] = 0.0
             g[ch.modes] = plan.ramp
             comp[:] = 1.0
@@ -335,6 +346,8 @@ class Loop:
             fuse = self.fusion is not None and plan.b_active     # weighted fusion reads the R-WFS on every mode
             skip = b.stop if (plan.skip_bwfs_rows and b is not None and b.start == 0 and not fuse) else 0
             m[:] = self._read(ch, self.det.rwfs, res, "rwfs", skip, out=self._m_r)
+            if self._tel_frame:                # the skipped rows are not measured
+                self._tel_r = (m[skip:].copy(), self._all_modes[skip:])
             g[:] = plan.ramp
             if plan.n_ramp_modes is not None:
                 g[plan.n_ramp_modes:] = 0.0
@@ -342,6 +355,8 @@ class Loop:
         if plan.b_active:
             b = inst.bwfs.index                 # its KL modes and the petal modes it measures
             m_b = self._read(inst.bwfs, self.det.bwfs, res, "bwfs")
+            if self._tel_frame:
+                self._tel_b = (np.array(m_b, copy=True), self._all_modes[b])
             g[b] = 1.0
             comp_b = self.og.bwfs.compensation if self.og.bwfs is not None else 1.0
             if self.fusion is None or plan.modulated:
@@ -386,7 +401,11 @@ class Loop:
         focal_every = science_stride(FOCAL_SAMPLE_S, s.rate_hz, s.offload_every)
         focal = FocalPlaneAccumulator(inst, focal_every)
         spsd = ResidualPsdAccumulator(inst, focal_every)
-        tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz)
+        tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz, n_petal=len(range(*inst.kl.petal_slice.indices(inst.n_modes))))
+        telem = (TelemetryRecorder(inst, s.telemetry_modes, s.telemetry_every, self.n_frames, self.dt)
+                 if s.telemetry_every else None)
+        self._all_modes = np.arange(inst.n_modes)
+        self._tel_frame, self._tel_r, self._tel_b = False, None, None
         science_users = [a for a in (stats, psf, couplings, focal, spsd) if a is not None]
         floor = LweFloorAccumulator.for_disturbances(inst, self.disturbances, s.coupling_every)   # None: no LWE
         n_sensor = rows.science.start                           # rows before the science rows
@@ -406,6 +425,9 @@ class Loop:
             nr = rows.n if science else n_sensor
             atm_opd = self._disturbed_opd(t, turb, None if science else nr)   # 1. turbulence + disturbances [m]
             t1 = pc(); T.add("atmosphere", t1 - t0)
+            if telem is not None:                                   #    telemetry: the command of this frame
+                self._tel_frame, self._tel_r, self._tel_b = telem.wants(k), None, None
+                telem.take_command(k, ctrl.applied_m())
             if s.lag_free:                                          # 2. DMs: the command of frame k - d
                 dm_opd, n_clip = last_dm, 0                         #    (lag-free: sense on the last shape)
             else:
@@ -446,8 +468,13 @@ class Loop:
             focal.add(frame)
             spsd.add(frame)
             tpsd.add(frame, self._meas)
+            t_tel = pc()
+            if telem is not None and self._tel_frame:
+                telem.add(frame, *(self._tel_r or (None, None)), *(self._tel_b or (None, None)))
             t7 = pc(); T.add("control", t7 - t6); T.add_detail("psf", t_focal - t_psf)   # statistics count as control
-            T.add_detail("focal_plane", t7 - t_focal)
+            T.add_detail("focal_plane", t_tel - t_focal)
+            if telem is not None:
+                T.add_detail("telemetry", t7 - t_tel)
             if couplings is not None:                               # 5. PIAAN couplings
                 couplings.add(frame)
             if floor is not None:                                   #    the LWE fitting floor
@@ -464,7 +491,7 @@ class Loop:
             if progress is not None:
                 progress(k + 1, self.n_frames)
         self.last_residual_m = res          # residual OPD of the last frame (n_rows, N), for diagnostics
-        out = self._result((stats, psf, couplings, floor, focal, spsd, tpsd), pc() - t_wall0)
+        out = self._result((stats, psf, couplings, floor, focal, spsd, tpsd, telem), pc() - t_wall0)
         if "temporal_psd" in out:                      # the law's rejection beside the measured PSDs
             g = np.where(np.isfinite(out["gain_bwfs"]), out["gain_bwfs"], out["gain_rwfs"])
             out["rejection2"] = tpsd.rejection2(g, ctrl.delay_frames, s.leak)

@@ -103,13 +103,20 @@ def fake_record(config: Dict[str, Any], rho_star_outer: Optional[float] = None) 
         "rejection2": np.tile(np.minimum((f_t / 200.0) ** 2, 2.0), (3, 1)),
     })
     n_frames = max(1, int(round(dur * xao["rate_hz"])))
+    tel = {}
+    if "record" in config and config["record"]["telemetry"]:     # record.telemetry: the loop's variables
+        every = int(config["record"]["telemetry_every_frames"])
+        n_s, n_m = (n_frames - 1) // every + 1, min(n_modes, 20)
+        for name in ("telemetry_residual", "telemetry_hodm", "telemetry_lodm", "telemetry_rwfs", "telemetry_bwfs"):
+            values[name] = (1e-9 * rng.standard_normal((n_s, n_m))).astype(np.float32)
+        tel = {"telemetry_time": np.arange(n_s) * every / xao["rate_hz"], "telemetry_mode": np.arange(1, n_m + 1)}
     wall = time.perf_counter() - t0
     values["wall_s"] = wall
     values["ms_per_frame"] = 1e3 * wall / n_frames
     coords = {"time": np.arange(n_t) * 10 / xao["rate_hz"], "mode": np.arange(1, n_modes + 1),
               "psf_y": y, "psf_x": y, "focal_y": y, "focal_x": y, "separation": sep, "spatial_freq": kf,
               "psd_wavelength": np.array([1.6e-6, 7.3e-7]), "psd_kx": np.arange(3.0), "psd_ky": np.arange(3.0),
-              "temporal_freq": f_t}
+              "temporal_freq": f_t, **tel}
     return rrec.make_record(values, wl, coords=coords, attrs={"runner": "ristretto_grid.grid.testing"})
 
 

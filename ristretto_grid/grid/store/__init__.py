@@ -47,7 +47,9 @@ Files: sharding, and why a crash loses no stored run
 ----------------------------------------------------
 Every array along ``run`` is chunked ``run_chunk`` runs (default 100) along ``run`` (a record
 variable whose chunk would exceed 4 MiB, such as the focal-plane images, the largest divisor
-of ``run_chunk`` that fits: :func:`.layout.run_chunk_for`) and whole along its other dimensions, and the chunks are grouped into Zarr v3 *shards* of
+of ``run_chunk`` that fits: :func:`.layout.run_chunk_for`) and whole along its other dimensions
+(except ``telemetry_time``, chunked by 1024 samples, one shard file per chunk of it:
+:data:`.layout.TIME_CHUNKED_DIMS`), and the chunks are grouped into Zarr v3 *shards* of
 ``run_shard`` runs (the number of planned runs rounded up to a chunk, at most 10,000): a
 store has one file per variable up to 10,000 runs (+1 per 10,000 runs more), whatever the
 number of runs.  Chunks are zstd-compressed and end with a CRC-32C (``crc32c`` codec; the

@@ -134,6 +134,20 @@ def run_chunk_for(run_chunk: int, bytes_per_run: int) -> int:
     return max(d for d in range(1, run_chunk + 1) if run_chunk % d == 0 and d <= fit)
 
 
+#: Record dimensions chunked along themselves (samples per chunk): the telemetry's time axis,
+#: which may be long (``record.telemetry``; one run can hold ~10^4 samples).
+TIME_CHUNKED_DIMS: Dict[str, int] = {"telemetry_time": 1024}
+
+
+def record_chunks(run_chunk: int, dims: Sequence[str], shape: Sequence[int], itemsize: int) -> Tuple[int, ...]:
+    """Chunk shape of a record variable of ``dims`` (without ``run``) and one run's ``shape``:
+    whole along each dimension except those of :data:`TIME_CHUNKED_DIMS` (their fixed chunk,
+    so that a longer run added later keeps the same chunking), and along ``run``
+    :func:`run_chunk_for` of one chunk's bytes; the chunk shape along ``run`` first."""
+    inner = tuple(TIME_CHUNKED_DIMS[d] if d in TIME_CHUNKED_DIMS else max(1, int(s)) for d, s in zip(dims, shape))
+    return (run_chunk_for(run_chunk, int(np.prod(inner, dtype=np.int64)) * int(itemsize)),) + inner
+
+
 def _run_shard(n_runs: int, chunk: int) -> int:
     """Runs per shard: ``n_runs`` rounded up to a chunk, at most :data:`RUN_SHARD_MAX`."""
     return min(max(chunk, -(-n_runs // chunk) * chunk), max(chunk, RUN_SHARD_MAX // chunk * chunk))

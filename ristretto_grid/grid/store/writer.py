@@ -16,7 +16,7 @@ import xarray as xr
 
 from ... import record as rrec
 from .checksum import _finish, _sum_digests
-from .layout import (CHECKSUM, run_chunk_for, DONE_STATUSES, META, RUN, SHARED_DIMS, _encode, _fill_value, _jsonable,
+from .layout import (CHECKSUM, record_chunks, DONE_STATUSES, META, RUN, SHARED_DIMS, _encode, _fill_value, _jsonable,
                      _kind_of, _str_list, _width_of)
 
 
@@ -101,8 +101,10 @@ class _RunWriting:
             shape = (n,) + tuple(max(sizes.get(d, 0), s) for d, s in zip(dims, values.shape))
             for d, s in zip(dims, shape[1:]):
                 sizes[d] = s
-            along = run_chunk_for(self.run_chunk, values.size * values.dtype.itemsize) if self.format >= 2 else 1
-            chunks = (along,) + tuple(max(1, s) for s in values.shape)
+            if self.format >= 2:
+                chunks = record_chunks(self.run_chunk, dims, values.shape, values.dtype.itemsize)
+            else:
+                chunks = (1,) + tuple(max(1, s) for s in values.shape)
             clean = {k: v for k, v in attrs.items() if isinstance(v, (str, int, float, bool, list))}
             self._create(name, (RUN,) + dims, shape, kind, clean, chunks=chunks, dtype=dtype)
             changed = True
