@@ -1201,8 +1201,9 @@ TELEMETRY_MAX_BYTES = 256 * 2 ** 20
 
 def telemetry_mode_indices(spec: Sequence[Any], n_kl: int, n_petal: int) -> List[int]:
     """0-based basis indices of ``record.telemetry_modes`` (sorted, distinct): ``"a-b"`` KL modes
-    a..b (1-based, inclusive), ``"a"`` one KL mode, ``"petal"`` the ``n_petal`` petal modes
-    after the ``n_kl`` KL modes. ValueError (one line) for an entry outside the KL modes."""
+    a..b (1-based, inclusive; clipped to the ``n_kl`` KL modes), ``"a"`` one KL mode, ``"petal"``
+    the ``n_petal`` petal modes after the KL modes. ValueError (one line) for an entry that is
+    malformed or starts beyond the KL modes."""
     out = set()
     for item in spec:
         text = str(item).strip()
@@ -1214,9 +1215,9 @@ def telemetry_mode_indices(spec: Sequence[Any], n_kl: int, n_petal: int) -> List
             raise ValueError(f"{text!r}: a mode 'a', a range 'a-b' (1-based KL modes) or 'petal'")
         lo = int(m.group(1))
         hi = int(m.group(2)) if m.group(2) else lo
-        if not 1 <= lo <= hi <= n_kl:
-            raise ValueError(f"{text!r}: KL modes must lie within 1..{n_kl} (fidelity.n_modes), low to high")
-        out.update(range(lo - 1, hi))
+        if not 1 <= lo <= hi or lo > n_kl:
+            raise ValueError(f"{text!r}: KL modes must start within 1..{n_kl} (fidelity.n_modes), low to high")
+        out.update(range(lo - 1, min(hi, n_kl)))
     return sorted(out)
 
 
@@ -1239,8 +1240,10 @@ def _check_record(c: dict, check: Check) -> None:
     r = c["record"]
     check("record.telemetry_every_frames", isinstance(r["telemetry_every_frames"], int) and r["telemetry_every_frames"] >= 1,
           "an integer >= 1 (frames between telemetry samples)")
+    # the syntax always; the modes against the basis only when the telemetry is on
+    n_kl = int(c["fidelity"]["n_modes"]) if r["telemetry"] else 2 ** 62
     try:
-        telemetry_mode_indices(r["telemetry_modes"], int(c["fidelity"]["n_modes"]), int(c["xao"]["petal_modes"]))
+        telemetry_mode_indices(r["telemetry_modes"], n_kl, int(c["xao"]["petal_modes"]))
     except ValueError as exc:
         check("record.telemetry_modes", False, str(exc))
         return

@@ -10,6 +10,7 @@ import pytest
 
 from ristretto_grid import record as rrec
 from ristretto_grid.analysis import study as S
+from ristretto_grid.analysis.tables import str_values
 from ristretto_grid.analysis.testing import write_store
 from ristretto_grid.grid.store import open_store
 from ristretto_grid.grid.testing import fake_record
@@ -174,3 +175,33 @@ def test_a_study_with_an_lwe_axis_gains_the_lwe_comparison(tmp_path):
     md = (out / "report.md").read_text()
     assert "## Low-wind effect (full runs)" in md and (out / "figures" / "lwe.png").stat().st_size > 5000
     assert "| no atmosphere |" in md and "rho_star, petal" in md
+
+
+def test_study_report_draws_the_focal_plane_and_psd_figures_per_loop_setting(tmp_path):
+    # fake records (grid/testing.py) carry the focal-plane and PSD variables: one figure set per
+    # loop setting (rate x (delay, gain)) at p50 / airmass 1.25, the representative point
+    path = write_store(tmp_path / "f.zarr", ["grid=study", "condition=p50", "airmass=1.0,1.25", "seed=1"])
+    ds = open_store(path)
+    reps = S.representative_runs(ds.isel(run=[i for i, v in enumerate(S.study_variants(ds)) if v == "full"]))
+    assert len(reps) == 4
+    for _, title, run in reps:
+        i = str_values(ds["run"].values).index(run)
+        assert str(ds["condition"].values[i]) == "p50" and float(ds["airmass"].values[i]) == 1.25, title
+    out = S.study_report(ds, tmp_path / "rep", fourier=False, store_path=str(path))
+    md = (out / "report.md").read_text()
+    assert "## Focal plane, contrast and PSDs per loop setting (full runs)" in md
+    for tag, title, _ in reps:
+        assert f"### {title}" in md
+        for name, _ in S.POINT_FIGURES:
+            png = out / "figures" / f"{name}_{tag}.png"
+            assert png.stat().st_size > 5000, png
+            assert f"(figures/{name}_{tag}.png)" in md
+
+
+def test_study_report_of_an_old_store_skips_the_focal_plane_figures_with_a_line(study_store, tmp_path):
+    # the module's store has no focal-plane or PSD variables (an older store): skipped, not a crash
+    out = S.study_report(open_store(study_store), tmp_path / "rep", fourier=False, store_path=str(study_store))
+    md = (out / "report.md").read_text()
+    assert "- coronagraph_psf: skipped: the store has no psf_coronagraph" in md
+    assert "- temporal_psd: skipped: the store has no temporal_psd" in md
+    assert not list((out / "figures").glob("coronagraph_psf_*.png"))

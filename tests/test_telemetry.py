@@ -166,8 +166,12 @@ def test_validate_bounds_the_telemetry_and_parses_the_modes():
     with pytest.raises(C.ConfigError, match=r"record.telemetry_every_frames=1: the telemetry would hold .* MB"):
         C.compose(["record.telemetry=true", "record.telemetry_every_frames=1", "record.telemetry_modes=[1-1000]",
                    "duration_s=5.0"])
-    with pytest.raises(C.ConfigError, match=r"record.telemetry_modes=.*within 1..1000"):
-        C.compose(["record.telemetry_modes=[1-1001]"])
+    with pytest.raises(C.ConfigError, match=r"record.telemetry_modes=.*start within 1..1000"):
+        C.compose(["record.telemetry=true", "record.telemetry_modes=[1001-1100]"])
+    with pytest.raises(C.ConfigError, match=r"record.telemetry_modes=.*'a-b'"):
+        C.compose(["record.telemetry_modes=[tip]"])
+    C.compose(["fidelity.n_modes=50", "xao.bwfs.last_mode=50"])      # off: the default modes need no check
+    assert C.telemetry_mode_indices(["1-100"], 50, 0) == list(range(50))   # a range is clipped to the basis
     with pytest.raises(C.ConfigError, match=r"record.telemetry_every_frames=0"):
         C.compose(["record.telemetry_every_frames=0"])
     assert C.telemetry_mode_indices(["5", "1-3", "petal", "2"], 100, 3) == [0, 1, 2, 4, 100, 101, 102]

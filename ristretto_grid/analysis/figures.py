@@ -923,7 +923,10 @@ def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
         warnings.simplefilter("ignore", RuntimeWarning)
         e2 = np.nanmean(_point_stack(ds, members, "rejection2"), axis=0) if "rejection2" in ds else None
     n = m.shape[0]
-    labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS][:n]
+    if "mode_bin" in one.coords:           # the run's own bins (a run with petal modes has a petal bin)
+        labels = str_values(one["mode_bin"].values)
+    else:
+        labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS][:n]
     fig, axes = _figure(n, width=4.2, height=3.6)
     fig.suptitle(_run_title("temporal PSD of the modal measurements", ds, run, seeds), fontsize=9)
     good = f > 0
@@ -939,7 +942,7 @@ def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
         ax.set_yscale("log")
         ax.set_xlabel("frequency [Hz]")
         ax.set_ylabel("PSD [m^2 / Hz]")
-        ax.set_title(f"modes {labels[j]}", fontsize=9)
+        ax.set_title("petal modes" if labels[j] == "petal" else f"modes {labels[j]}", fontsize=9)
         if e2 is not None:
             a2 = ax.twinx()
             a2.plot(f[good], e2[j][good], color="tab:blue", ls="--", lw=1.0)

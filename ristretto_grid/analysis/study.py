@@ -57,6 +57,19 @@ TERMS = (("noise", "no_noise", "photon + excess + read noise of both sensors"),
 FOURIER_REST = ("fitting", "aliasing", "servo_lag", "chromatism", "servo_dar")
 FIGURES = ("rho_star_vs_seeing", "budget_per_point", "e2e_vs_fourier_terms", "integration_time_map",
            "e2e_vs_fourier", "lwe")
+#: The per-point figures of ``ristretto-grid plot`` drawn for each loop setting at its
+#: representative point (:func:`representative_runs`), with what each shows.
+POINT_FIGURES = (("coronagraph_psf", "perfect-coronagraph PSF per wavelength (log scale, lambda/D of each "
+                  "wavelength; dotted: the HODM's control region, dashed: the fibers' ring)"),
+                 ("contrast_curves", "raw contrast per wavelength, mean ± standard error over the seeds "
+                  "(dotted: azimuthal maximum; red: the 1e-4 requirement)"),
+                 ("residual_psd", "spatial PSD of the residual OPD against the Fourier model's terms "
+                  "(shaded: rho_star's band, 1.5-2.5 cycles per pupil)"),
+                 ("temporal_psd", "temporal PSDs of the modal measurements per mode bin with the "
+                  "integrator's |E(f)|^2 (dashed, right axis)"))
+#: The run coordinates that make a loop setting, and the representative point of each.
+LOOP_COORDS = ("rate_hz", "delay_frames", "gain")
+REPRESENTATIVE = {"condition": "p50", "airmass": 1.25}
 _METRICS = ("rho_star_mean", "wfe_nm", "wfe_low_order_nm")
 
 
@@ -244,6 +257,33 @@ def failures_table(ds: Any) -> str:
 
 
 # --------------------------------------------------------------------------- figures
+def representative_runs(ds: Any) -> List[Tuple[str, str, str]]:
+    """(tag, title, run id) per loop setting (the values of :data:`LOOP_COORDS` in ``ds``) at
+    its representative point: condition p50 (else the setting's first condition) and the
+    airmass closest to 1.25; an ok run first. Empty for a store without runs."""
+    if not ds.sizes.get("run", 0):
+        return []
+    ids = str_values(ds["run"].values)
+    status = str_values(ds["status"].values)
+    loop = [c for c in LOOP_COORDS if c in ds.coords]
+    keys = [tuple(np.asarray(ds[c].values).tolist()[i] for c in loop) for i in range(len(ids))]
+    cond = str_values(ds["condition"].values) if "condition" in ds.coords else [""] * len(ids)
+    am = np.asarray(ds["airmass"].values, float) if "airmass" in ds.coords else np.ones(len(ids))
+    out = []
+    for key in sorted(set(keys), key=lambda k: tuple(float(v) for v in k)):
+        idx = [i for i in range(len(ids)) if keys[i] == key]
+        want = REPRESENTATIVE["condition"]
+        at_c = [i for i in idx if cond[i] == want] or [i for i in idx if cond[i] == cond[idx[0]]]
+        best = min(abs(am[i] - REPRESENTATIVE["airmass"]) for i in at_c)
+        cand = [i for i in at_c if abs(am[i] - REPRESENTATIVE["airmass"]) == best]
+        pick = next((i for i in cand if status[i] == rrec.STATUS_OK), cand[0])
+        parts = [f"{c} {v:g}" if isinstance(v, float) else f"{c} {v}" for c, v in zip(loop, key)]
+        where = ", ".join(x for x in (cond[pick], f"airmass {am[pick]:g}") if x)
+        tag = "_".join(f"{c}{v:g}" if isinstance(v, float) else f"{c}{v}" for c, v in zip(loop, key)) or "all"
+        out.append((tag.replace(".", "p"), f"{', '.join(parts) or 'every run'} ({where})", ids[pick]))
+    return out
+
+
 def budget_figure(points: Sequence[PointBudget]):
     """Rows: rho_star of the full model, then the noise and the dar terms (by removal, error bars:
     SE over seeds); columns: airmass; x: seeing; one colour per loop setting."""
@@ -382,6 +422,19 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
 
         save("lwe", lambda: L.lwe_figure(sub_full))
         lwe_text = L.lwe_table(sub_full)
+    point_made = []                   # the focal-plane and PSD figures of each loop setting
+    frame = F.runs_frame(sub_full) if sub_full.sizes.get("run", 0) else None
+    for tag, title, run in representative_runs(sub_full):
+        row = []
+        for fig_name, _ in POINT_FIGURES:
+            name = f"{fig_name}_{tag}"
+            maker = getattr(F, fig_name)
+            try:
+                save(name, lambda: maker(sub_full, run, frame))
+            except (KeyError, ValueError, IndexError) as exc:      # an old store's partial variables
+                made[name] = f"skipped: cannot be drawn from this store ({type(exc).__name__}: {exc})"
+            row.append((fig_name, name))
+        point_made.append((title, run, row))
     seeds = sorted({int(s) for s in np.asarray(ds["seed"].values).tolist()}) if "seed" in ds.coords else []
     fid = sorted(set(str_values(ds["fidelity"].values))) if "fidelity" in ds.coords else ["?"]
     counts: Dict[str, int] = {}
@@ -427,6 +480,20 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
             text += [budget_table(points), ""]
         if name == "lwe" and lwe_text:
             text += [lwe_text, ""]
+    if point_made:
+        text += ["## Focal plane, contrast and PSDs per loop setting (full runs)", "",
+                 f"At each loop setting's representative point ({REPRESENTATIVE['condition']}, airmass closest to "
+                 f"{REPRESENTATIVE['airmass']:g}), mean over its ok seeds; `ristretto-grid plot STORE --run RUN` draws "
+                 "them for any run.", ""]
+        for title, run, row in point_made:
+            text += [f"### {title}", "", f"Run `{run}`.", ""]
+            for fig_name, name in row:
+                caption = dict(POINT_FIGURES)[fig_name]
+                if made[name].startswith("skipped"):
+                    text += [f"- {fig_name}: {made[name]}"]
+                else:
+                    text += [f"![{fig_name}]({made[name]})", "", f"{fig_name}: {caption}.", ""]
+            text += [""]
     text += ["## Failures", "", failures_table(ds), ""]
     (out / "report.md").write_text("\n".join(text))
     summary = [{"coords": {k: (v if isinstance(v, (int, float, str, bool)) else str(v)) for k, v in p.coords.items()},
