@@ -927,7 +927,7 @@ def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
         labels = str_values(one["mode_bin"].values)
     else:
         labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS][:n]
-    fig, axes = _figure(n, width=4.2, height=3.6)
+    fig, axes = _figure(n, width=4.9, height=3.6)
     fig.suptitle(_run_title("temporal PSD of the modal measurements", ds, run, seeds), fontsize=9)
     good = f > 0
     for j, ax in enumerate(axes[:n]):
@@ -945,7 +945,11 @@ def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
         ax.set_title("petal modes" if labels[j] == "petal" else f"modes {labels[j]}", fontsize=9)
         if e2 is not None:
             a2 = ax.twinx()
-            a2.plot(f[good], e2[j][good], color="tab:blue", ls="--", lw=1.0)
+            a2.plot(f[good], e2[j][good], color="tab:blue", ls="--", lw=1.0, label="|E(f)|^2 (right axis)")
+            if j == 0:
+                h1, l1 = ax.get_legend_handles_labels()
+                h2, l2 = a2.get_legend_handles_labels()
+                ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="lower right")
             a2.set_yscale("log")
             a2.set_ylabel("|E(f)|^2 (dashed)", color="tab:blue")
     return fig
