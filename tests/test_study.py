@@ -179,11 +179,12 @@ def test_a_study_with_an_lwe_axis_gains_the_lwe_comparison(tmp_path):
 
 def test_study_report_draws_the_focal_plane_and_psd_figures_per_loop_setting(tmp_path):
     # fake records (grid/testing.py) carry the focal-plane and PSD variables: one figure set per
-    # loop setting (rate x (delay, gain)) at p50 / airmass 1.25, the representative point
-    path = write_store(tmp_path / "f.zarr", ["grid=study", "condition=p50", "airmass=1.0,1.25", "seed=1"])
+    # loop setting (rate x (delay, gain): two at one rate) at p50 / airmass 1.25, the representative point
+    path = write_store(tmp_path / "f.zarr", ["grid=study", "condition=p50,p90", "airmass=1.0,1.25",
+                                             "xao.rate_hz=2000.0", "seed=1"])
     ds = open_store(path)
     reps = S.representative_runs(ds.isel(run=[i for i, v in enumerate(S.study_variants(ds)) if v == "full"]))
-    assert len(reps) == 4
+    assert len(reps) == 2
     for _, title, run in reps:
         i = str_values(ds["run"].values).index(run)
         assert str(ds["condition"].values[i]) == "p50" and float(ds["airmass"].values[i]) == 1.25, title
