@@ -923,10 +923,12 @@ def temporal_psd(ds: xr.Dataset, run: Optional[str] = None, frame: Any = None) -
         warnings.simplefilter("ignore", RuntimeWarning)
         e2 = np.nanmean(_point_stack(ds, members, "rejection2"), axis=0) if "rejection2" in ds else None
     n = m.shape[0]
-    if "mode_bin" in one.coords:           # the run's own bins (a run with petal modes has a petal bin)
-        labels = str_values(one["mode_bin"].values)
-    else:
-        labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS][:n]
+    labels = [f"{lo}-{hi}" for lo, hi in rrec.TEMPORAL_MODE_BINS]
+    for name in ("mode_bin", "run_mode_bin"):  # the run's own bins (a run with petal modes has a petal bin)
+        if name in one.variables and one[name].dims == ("mode_bin",):
+            labels = str_values(one[name].values)
+            break
+    labels = (list(labels) + [f"bin {j + 1}" for j in range(len(labels), n)])[:n]
     fig, axes = _figure(n, width=4.9, height=3.6)
     fig.suptitle(_run_title("temporal PSD of the modal measurements", ds, run, seeds), fontsize=9)
     good = f > 0
