@@ -76,7 +76,7 @@ VARIABLES: Dict[str, Tuple[Tuple[str, ...], str, str]] = {
     "temporal_psd": (("mode_bin", "temporal_freq"), "m2 Hz-1", "temporal PSD of the loop's modal measurements (the sensors' estimate of the residual, unit-RMS KL modes) after convergence, mean over the modes of the bin (Welch, 128-frame Hann segments)"),
     "rejection2": (("mode_bin", "temporal_freq"), "1", "closed-loop rejection |E(f)|^2 of the integrator with the modes' final gains, mean over the bin's modes"),
     "telemetry_residual": (("telemetry_time", "telemetry_mode"), "m", "modal residual at the R-WFS wavelength: pupil-weighted projection of the residual OPD on the unit-RMS modes (telemetry, float32)"),
-    "telemetry_hodm": (("telemetry_time", "telemetry_mode"), "m", "HODM modal command acting during the frame (the law's output delay_frames earlier, before the stroke clipping; telemetry, float32)"),
+    "telemetry_hodm": (("telemetry_time", "telemetry_mode"), "m", "HODM modal command acting during the frame (the law's output delay_frames earlier, this frame's with ablation.lag_free; before the stroke clipping; telemetry, float32)"),
     "telemetry_lodm": (("telemetry_time", "telemetry_mode"), "m", "LODM shape projected on the modes during the frame (telemetry, float32; pseudo-open loop = residual + hodm + lodm)"),
     "telemetry_rwfs": (("telemetry_time", "telemetry_mode"), "m", "R-WFS modal measurement of the frame (the modulated bootstrap sensor during an acquisition; NaN: mode not measured; telemetry, float32)"),
     "telemetry_bwfs": (("telemetry_time", "telemetry_mode"), "m", "B-WFS modal measurement of the frame (NaN: mode not measured, before the hand-over; telemetry, float32)"),

@@ -361,7 +361,8 @@ class TelemetryRecorder:
       OPD at the R-WFS wavelength row on the modes (:class:`~ristretto_grid.instrument.ModalProjection`,
       float32) [m OPD RMS];
     - ``telemetry_hodm``: the HODM modal command acting during the frame (the law's output
-      ``delay_frames`` earlier; before the stroke clipping) [m OPD RMS];
+      ``delay_frames`` earlier, this frame's with ``ablation.lag_free``; before the stroke
+      clipping) [m OPD RMS];
     - ``telemetry_lodm``: the LODM's shape in the modes during the frame (runs with an LODM) [m];
     - ``telemetry_rwfs``, ``telemetry_bwfs``: the frame's modal measurements of the R-WFS (the
       modulated bootstrap sensor during an acquisition) and of the B-WFS (runs with one), NaN in

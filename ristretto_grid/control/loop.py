@@ -442,6 +442,8 @@ class Loop:
                 ctrl.set_external_m(lodm_shape.now_m(), lodm_shape.future_m(ctrl.delay_frames))
             ctrl.step(self._meas, self._scale, plan.b_active, self._comp)
             if s.lag_free:                                          # ablation: this command, this frame
+                if telem is not None:
+                    telem.take_command(k, ctrl.state_m())
                 dm_opd, n_clip = dms.opd_m(ctrl.state_m(), self.dt)
                 np.copyto(last_dm, dm_opd)
                 np.subtract(atm_opd[:nr], dm_opd[None, :], out=res[:nr])
