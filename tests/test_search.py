@@ -232,3 +232,38 @@ def test_several_objectives_use_nsga2_and_cmaes_refuses_choices(tmp_path, capsys
     assert isinstance(make_sampler(load([sp, "search.sampler=cmaes", "xao.delay_frames=1"])),
                       optuna.samplers.CmaEsSampler)
     assert "xao.delay_frames" in _cli_error(capsys, [sp, "search.sampler=cmaes"])
+
+
+def test_the_report_lists_an_infeasible_design_and_its_conditions(tmp_path):
+    """A stage-3 design that diverges at one condition is shown (not dropped): the stage table
+    marks it infeasible with the count of runs, the diverged condition says so, and the best
+    design per condition still takes its values where all its runs were ok."""
+    import optuna
+
+    from ristretto_grid.search import report
+    from ristretto_grid.search.space import load
+    from ristretto_grid.search.study import open_storage, open_study
+
+    spec = load([_space(tmp_path, BASE)])
+    storage = open_storage(tmp_path / "s.optuna.log")
+    st = open_study(spec, storage, 3)
+    ok = {"n": 3, "n_ok": 3, "seeds": [1, 2, 3], "rho_star_mean": 4.0e-5, "rho_star_mean_se": 2.0e-6}
+    bad = {"n": 3, "n_ok": 0, "seeds": [1, 2, 3], "rho_star_mean": None, "rho_star_mean_se": None}
+    params = {"xao.gain": 0.6, "xao.bwfs.phase_shift_rad": 1.1, "xao.delay_frames": 1}
+    st.add_trial(optuna.trial.create_trial(
+        params=params, distributions={k: spec.distributions()[k] for k in params}, values=None,
+        state=optuna.trial.TrialState.FAIL,
+        user_attrs={"stage1_trial": 7, "n_failed": 3, "n_runs": 9, "reasons": ["diverged: residual above 1 rad"],
+                    "per_condition": {"p10": ok, "p50": dict(ok, rho_star_mean=7.0e-5), "p90": bad}}))
+    st2 = open_study(spec, storage, 2)
+    for number, p90 in ((7, 2.0e-4), (8, 3.0e-4)):    # at quick, 7 looked fine at p90; paper says no
+        st2.add_trial(optuna.trial.create_trial(
+            params=params, distributions={k: spec.distributions()[k] for k in params}, values=[-4.0],
+            user_attrs={"stage1_trial": number, "n_failed": 0, "n_runs": 9,
+                        "per_condition": {"p10": ok, "p50": ok, "p90": dict(ok, rho_star_mean=p90)}}))
+    s = report.summary(spec, storage)
+    md = report._markdown(spec, s)
+    assert "infeasible (3 of 9 runs diverged or failed)" in md
+    assert "3/3 diverged or failed" in md and "Why: diverged: residual above 1 rad" in md
+    assert s["best_per_condition"]["p50"]["trial"] == 7 and s["best_per_condition"]["p50"]["stage"] == 3
+    assert s["best_per_condition"]["p90"]["trial"] == 8 and s["best_per_condition"]["p90"]["stage"] == 2

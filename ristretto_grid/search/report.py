@@ -42,6 +42,34 @@ def _design_text(params: Dict[str, Any]) -> str:
     return " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in params.items())
 
 
+def _scored(st: Any) -> List[Any]:
+    """The stage's completed trials that hold per-condition results (feasible or not)."""
+    states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL)
+    return [t for t in st.get_trials(deepcopy=False, states=states) if t.user_attrs.get("per_condition")]
+
+
+def _infeasible(st: Any) -> List[Any]:
+    """Completed trials with a diverged or failed run: listed after the feasible ones, never dropped."""
+    return [t for t in _scored(st) if int(t.user_attrs.get("n_failed", 0)) > 0
+            or t.state == optuna.trial.TrialState.FAIL]
+
+
+def _all_ok_at(t: Any, c: str) -> bool:
+    """Every run of the trial at condition ``c`` finished ok (a design diverging elsewhere still
+    counts at ``c``: the table says per condition what was measured there)."""
+    e = (t.user_attrs.get("per_condition", {}) or {}).get(c) or {}
+    return e.get("rho_star_mean") is not None and e.get("n_ok") == e.get("n") and bool(e.get("n"))
+
+
+def _cell(e: Dict[str, Any]) -> str:
+    """One condition's cell: mean ± SE, or how many of its runs did not finish ok."""
+    n, n_ok = e.get("n"), e.get("n_ok")
+    if n and n_ok is not None and n_ok < n:
+        bad = f"{n - n_ok}/{n} diverged or failed"
+        return bad if not n_ok else f"{_fmt_pm(e.get('rho_star_mean'), e.get('rho_star_mean_se'))} ({bad})"
+    return _fmt_pm(e.get("rho_star_mean"), e.get("rho_star_mean_se"))
+
+
 def summary(spec: SearchSpec, storage: Any) -> Dict[str, Any]:
     """The report's numbers (JSON-friendly)."""
     studies = _studies(spec, storage)
@@ -52,9 +80,12 @@ def summary(spec: SearchSpec, storage: Any) -> Dict[str, Any]:
         feas = ranked(feasible_trials(st))
         wall = st.user_attrs.get("stage1_wall_s" if stage == 1 else "wall_s")
         best = []
-        for t in feas[:10]:
+        for t in feas[:10] + _infeasible(st)[:10]:
             best.append({"trial": t.user_attrs.get("stage1_trial", t.number), "params": t.params,
-                         "values": list(t.values), "per_condition": t.user_attrs.get("per_condition", {})})
+                         "values": list(t.values) if t.values else [],
+                         "feasible": t in feas, "n_failed": int(t.user_attrs.get("n_failed", 0)),
+                         "n_runs": t.user_attrs.get("n_runs"), "reasons": t.user_attrs.get("reasons", []),
+                         "per_condition": t.user_attrs.get("per_condition", {})})
         out["stages"][stage] = {
             "trials": len(trials), "feasible": len(feasible_trials(st)),
             "failed_or_infeasible": len(trials) - len(feasible_trials(st)),
@@ -62,12 +93,14 @@ def summary(spec: SearchSpec, storage: Any) -> Dict[str, Any]:
             "fidelity": spec.settings[f"stage{stage}"]["fidelity"]}
     per_cond: Dict[str, Any] = {}
     for c in spec.conditions:
+        failed_higher: set = set()     # designs a higher stage saw fail at c: not taken from a lower one
         for stage in (3, 2, 1):
             st = studies.get(stage)
             if st is None:
                 continue
-            cands = [t for t in feasible_trials(st)
-                     if (t.user_attrs.get("per_condition", {}).get(c, {}) or {}).get("rho_star_mean") is not None]
+            cands = [t for t in _scored(st) if _all_ok_at(t, c)
+                     and t.user_attrs.get("stage1_trial", t.number) not in failed_higher]
+            failed_higher |= {t.user_attrs.get("stage1_trial", t.number) for t in _scored(st) if not _all_ok_at(t, c)}
             if not cands:
                 continue
             t = min(cands, key=lambda t: t.user_attrs["per_condition"][c]["rho_star_mean"])
@@ -92,21 +125,26 @@ def _markdown(spec: SearchSpec, s: Dict[str, Any]) -> str:
         sp_t = f"{sp['rho']:.2f} (n={sp['n']})" if sp else "-"
         wall = f"{st['wall_s']:.0f}" if st.get("wall_s") is not None else "-"
         lines.append(f"| {stage} | {st['fidelity']} | {st['trials']} | {st['feasible']} | {wall} | {sp_t} |")
-    lines += ["", "## Best design per condition (rho_star_mean, seed mean ± standard error)", "",
+    lines += ["", "## Best design per condition (rho_star_mean, seed mean ± standard error; every run at that "
+              "condition ok, from the highest stage that ran it)", "",
               "| condition | stage | trial | rho_star_mean | seeds | design |", "|---|---|---|---|---|---|"]
     for c, e in s["best_per_condition"].items():
         lines.append(f"| {c} | {e['stage']} | {e['trial']} | {_fmt_pm(e['rho_star_mean'], e.get('rho_star_mean_se'))} "
                      f"| {len(e.get('seeds') or [])} | {_design_text(e['params'])} |")
     for stage, st in s["stages"].items():
-        lines += ["", f"## Stage {stage}: best designs", "",
+        lines += ["", f"## Stage {stage}: best designs (then the infeasible ones)", "",
                   "| trial | objective | " + " | ".join(spec.conditions) + " | design |",
                   "|---|---|" + "---|" * len(spec.conditions) + "---|"]
-        for b in st["best"][:10]:
+        for b in st["best"]:
             pc = b["per_condition"]
-            cells = [_fmt_pm((pc.get(c) or {}).get("rho_star_mean"), (pc.get(c) or {}).get("rho_star_mean_se"))
-                     for c in spec.conditions]
-            lines.append(f"| {b['trial']} | {', '.join(f'{v:.3f}' for v in b['values'])} | " + " | ".join(cells) +
-                         f" | {_design_text(b['params'])} |")
+            cells = [_cell(pc.get(c) or {}) for c in spec.conditions]
+            obj = ", ".join(f"{v:.3f}" for v in b["values"]) or "-"
+            if not b.get("feasible", True):
+                obj = f"infeasible ({b['n_failed']} of {b.get('n_runs') or '?'} runs diverged or failed)"
+            lines.append(f"| {b['trial']} | {obj} | " + " | ".join(cells) + f" | {_design_text(b['params'])} |")
+        reasons = sorted({r for b in st["best"] if not b.get("feasible", True) for r in b.get("reasons") or []})
+        if reasons:
+            lines += ["", "Why: " + "; ".join(reasons[:3])]
     lines += ["", "Figures: `pareto.png`, `importances.png`, `convergence.png`.", ""]
     return "\n".join(lines)
 

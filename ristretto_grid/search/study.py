@@ -251,43 +251,45 @@ class Search:
                                    env, pure=False)
             inflight[fut] = (trial, params, configs[0])
 
-        while queue or inflight or finished() + len(inflight) < n_target:
-            while queue and len(inflight) < slots():
-                submit(*queue.pop(0))
-            while not queue and len(inflight) < slots() and finished() + len(inflight) < n_target:
-                trial = study.ask(fixed_distributions=dists)
-                submit(trial, dict(trial.params))
-            if not inflight:
-                continue
-            try:
-                done, _ = wait(list(inflight), timeout=0.5, return_when="FIRST_COMPLETED")
-            except TimeoutError:
-                done = set()
-            for f in done:
-                trial, params, cfg = inflight.pop(f)
-                try:
-                    results = f.result()
-                except Exception as exc:   # noqa: BLE001 - a lost task: the trial failed, said once
-                    log(f"stage 1: trial {trial.number}: task failed ({type(exc).__name__}: {exc})")
-                    study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        try:
+            while queue or inflight or finished() + len(inflight) < n_target:
+                while queue and len(inflight) < slots():
+                    submit(*queue.pop(0))
+                while not queue and len(inflight) < slots() and finished() + len(inflight) < n_target:
+                    trial = study.ask(fixed_distributions=dists)
+                    submit(trial, dict(trial.params))
+                if not inflight:
                     continue
-                sc = self._score(results, cfg)
-                for k, v in sc.attrs().items():
-                    trial.set_user_attr(k, v)
-                trial.set_user_attr("rate_hz", float(cfg["xao"]["rate_hz"]))
-                trial.set_constraint("failed_runs", float(sc.n_failed))
-                if all(math.isfinite(v) for v in sc.values) and (sc.feasible or spec.settings["sampler"] != "cmaes"):
-                    study.tell(trial, sc.values)
-                    done_scores.setdefault(_params_key(params), study.get_trials(deepcopy=False)[trial.number])
-                else:
-                    study.tell(trial, state=optuna.trial.TrialState.FAIL)
-                res.computed += 1
-            if time.monotonic() - last_line > 30:
-                last_line = time.monotonic()
-                log(self._progress_line(study, finished(), n_target, t0, finished() - n_start))
-        res.wall_s = time.monotonic() - t0
+                try:
+                    done, _ = wait(list(inflight), timeout=0.5, return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    done = set()
+                for f in done:
+                    trial, params, cfg = inflight.pop(f)
+                    try:
+                        results = f.result()
+                    except Exception as exc:   # noqa: BLE001 - a lost task: the trial failed, said once
+                        log(f"stage 1: trial {trial.number}: task failed ({type(exc).__name__}: {exc})")
+                        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+                        continue
+                    sc = self._score(results, cfg)
+                    for k, v in sc.attrs().items():
+                        trial.set_user_attr(k, v)
+                    trial.set_user_attr("rate_hz", float(cfg["xao"]["rate_hz"]))
+                    trial.set_constraint("failed_runs", float(sc.n_failed))
+                    if all(math.isfinite(v) for v in sc.values) and (sc.feasible or spec.settings["sampler"] != "cmaes"):
+                        study.tell(trial, sc.values)
+                        done_scores.setdefault(_params_key(params), study.get_trials(deepcopy=False)[trial.number])
+                    else:
+                        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+                    res.computed += 1
+                if time.monotonic() - last_line > 30:
+                    last_line = time.monotonic()
+                    log(self._progress_line(study, finished(), n_target, t0, finished() - n_start))
+        finally:   # a stopped search keeps the wall time it spent (a resume adds to it)
+            res.wall_s = time.monotonic() - t0
+            study.set_user_attr("stage1_wall_s", float(study.user_attrs.get("stage1_wall_s", 0.0)) + res.wall_s)
         res.trials = len(study.trials)
-        study.set_user_attr("stage1_wall_s", float(study.user_attrs.get("stage1_wall_s", 0.0)) + res.wall_s)
         log(self._progress_line(study, finished(), n_target, t0, finished() - n_start))
         return res
 
