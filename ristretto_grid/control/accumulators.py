@@ -374,6 +374,7 @@ class TelemetryRecorder:
     def __init__(self, inst: Any, modes: Any, every: int, n_frames: int, frame_s: float):
         self.every = max(1, int(every))
         self.modes = np.asarray(modes, dtype=np.intp)
+        self._full = np.empty(inst.n_modes, dtype=np.float32)    # one measurement on every basis mode
         self.frame_s = float(frame_s)
         n = (int(n_frames) - 1) // self.every + 1
         nm = len(self.modes)
@@ -397,7 +398,7 @@ class TelemetryRecorder:
 
     def take_command(self, k: int, applied_m: np.ndarray) -> None:
         """The HODM modal command acting during frame ``k`` (call before the law's step)."""
-        if k % self.every == 0:
+        if self.wants(k):
             self.hodm[k // self.every] = applied_m[self.modes]
 
     def add(self, f: Frame, rwfs_m: Optional[np.ndarray], rwfs_modes: Any,
@@ -405,7 +406,7 @@ class TelemetryRecorder:
         """Frame ``f``'s residual and LODM shape, and the sensors' measurements: ``rwfs_m`` of
         the basis modes ``rwfs_modes`` (an index array or slice into the measurement vector's
         modes), ``bwfs_m`` (None: the B-WFS did not measure) of ``bwfs_modes``."""
-        if f.k % self.every:
+        if not self.wants(f.k):
             return
         j = f.k // self.every
         self.t_s[j] = f.t_s
@@ -413,10 +414,16 @@ class TelemetryRecorder:
         if self.lodm_shape is not None:
             self.lodm_shape[j] = self.lodm_matrix @ self.lodm.position_m
         if rwfs_m is not None:
-            self.rwfs[j] = _on_modes(rwfs_m, rwfs_modes, self.modes)
+            self.rwfs[j] = self._on_modes(rwfs_m, rwfs_modes)
         if bwfs_m is not None and self.bwfs is not None:
-            self.bwfs[j] = _on_modes(bwfs_m, bwfs_modes, self.modes)
+            self.bwfs[j] = self._on_modes(bwfs_m, bwfs_modes)
         self.n = j + 1
+
+    def _on_modes(self, values: np.ndarray, modes: Any) -> np.ndarray:
+        """``values`` (one per basis mode of ``modes``) on the recorded modes, NaN elsewhere."""
+        self._full.fill(np.nan)
+        self._full[modes] = values
+        return self._full[self.modes]
 
     def result(self) -> Dict[str, Any]:
         n = self.n
@@ -428,16 +435,3 @@ class TelemetryRecorder:
         if self.bwfs is not None:
             out["telemetry_bwfs"] = self.bwfs[:n]
         return out
-
-
-def _on_modes(values: np.ndarray, modes: np.ndarray, wanted: np.ndarray) -> np.ndarray:
-    """``values`` (one per basis mode in ``modes``) on the ``wanted`` basis modes, NaN elsewhere."""
-    out = np.full(len(wanted), np.nan, dtype=np.float32)
-    modes = np.asarray(modes, dtype=np.intp)
-    if not len(modes):
-        return out
-    order = np.argsort(modes, kind="stable")
-    pos = np.minimum(np.searchsorted(modes[order], wanted), len(modes) - 1)
-    hit = modes[order][pos] == wanted
-    out[hit] = np.asarray(values)[order[pos[hit]]]
-    return out

@@ -182,7 +182,7 @@ class LoopSettings:
         rate = float(x.rate_hz)
         offload = max(1, int(round(rate / x.offload_rate_hz))) if inst.lodm else 0
         r = cfg.record
-        n_petal = len(range(*inst.kl.petal_slice.indices(inst.n_modes)))
+        n_petal = int(inst.kl.n_petal)
         tel_modes = tuple(telemetry_mode_indices(r.telemetry_modes, inst.n_modes - n_petal, n_petal)) if r.telemetry else ()
         return cls(rate_hz=rate, offload_every=offload,
                    offload_gain=float(x.offload_gain), piaan_decimation=int(cfg.piaan.decimation),
@@ -401,7 +401,7 @@ class Loop:
         focal_every = science_stride(FOCAL_SAMPLE_S, s.rate_hz, s.offload_every)
         focal = FocalPlaneAccumulator(inst, focal_every)
         spsd = ResidualPsdAccumulator(inst, focal_every)
-        tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz, n_petal=len(range(*inst.kl.petal_slice.indices(inst.n_modes))))
+        tpsd = TemporalPsdAccumulator(inst.n_modes, s.rate_hz, n_petal=int(inst.kl.n_petal))
         telem = (TelemetryRecorder(inst, s.telemetry_modes, s.telemetry_every, self.n_frames, self.dt)
                  if s.telemetry_every else None)
         self._all_modes = np.arange(inst.n_modes)
@@ -427,7 +427,8 @@ class Loop:
             t1 = pc(); T.add("atmosphere", t1 - t0)
             if telem is not None:                                   #    telemetry: the command of this frame
                 self._tel_frame, self._tel_r, self._tel_b = telem.wants(k), None, None
-                telem.take_command(k, ctrl.applied_m())
+                if not s.lag_free:
+                    telem.take_command(k, ctrl.applied_m())
             if s.lag_free:                                          # 2. DMs: the command of frame k - d
                 dm_opd, n_clip = last_dm, 0                         #    (lag-free: sense on the last shape)
             else:
