@@ -69,3 +69,11 @@ def test_scan_report_writes_figure_and_table(scan_store, tmp_path):
     assert (tmp_path / "out" / "lwe_scan.png").stat().st_size > 10_000
     assert "| no atmosphere, petal modes 3, fixed gains | petal piston (inf) | 1 |" in md
     assert md.count("\n| no atmosphere") == 32
+
+
+def test_the_study_report_draws_the_scan(scan_store, tmp_path):
+    from ristretto_grid.analysis import study as ST
+    out = ST.study_report(open_store(scan_store), tmp_path / "rep", fourier=False, store_path=str(scan_store))
+    md = (out / "report.md").read_text()
+    assert "## Low-wind-effect scan (full runs)" in md and (out / "figures" / "lwe_scan.png").stat().st_size > 10_000
+    assert "| no atmosphere, petal modes 3, fixed gains | petal piston (inf) | 1 |" in md

@@ -22,7 +22,8 @@ variant, mean ± SE; a red cross marks a point with diverged runs (at its mean, 
 top when no run is ok). ``lwe_table(ds)``: the same numbers as Markdown, and the diverged runs
 per B-WFS type and gate setting. ``lwe_report(ds, out)`` / ``pipelines/lwe_report STORE [OUT]``
 write ``lwe.png`` and ``lwe.md``; for a store of the amplitude scan (conf/grid/lwe_scan*.yaml) it
-writes ``lwe_scan.png`` and ``lwe_scan.md`` instead (:mod:`.lwe_scan`).
+writes ``lwe_scan.png`` and ``lwe_scan.md`` instead (:mod:`.lwe_scan`), for a store of the B-WFS types
+(conf/grid/lwe_sensors.yaml) ``lwe_sensors.png`` and ``lwe_sensors.md`` (:mod:`.lwe_sensors`).
 """
 from __future__ import annotations
 
@@ -348,6 +349,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"lwe_report: {exc}", file=sys.stderr)
         return 2
     out = Path(a.out) if a.out else store.with_name(store.name.removesuffix(".zarr") + "-lwe")
+    from .lwe_sensors import is_sensors, sensor_report   # local: it imports this module
+
+    if is_sensors(ds):                    # the B-WFS types (conf/grid/lwe_sensors.yaml)
+        sensor_report(ds, out, store_path=str(store))
+        print(f"lwe_report: wrote {out / 'lwe_sensors.png'} and {out / 'lwe_sensors.md'}")
+        return 0
     if is_scan(ds):                       # the amplitude scan (conf/grid/lwe_scan*.yaml)
         scan_report(ds, out, store_path=str(store))
         print(f"lwe_report: wrote {out / 'lwe_scan.png'} and {out / 'lwe_scan.md'}")

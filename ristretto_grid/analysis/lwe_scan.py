@@ -11,7 +11,8 @@ and their ratio (ratio of the means). A key that is not a run coordinate is read
 stored configs, else its schema default.
 
 ``scan_figure(ds)``: one panel per (condition, petal modes, gains), x = amplitude [um], y = rho_star
-(log), solid = the loop, dashed = the floor, colour = width, mean ± SE. ``scan_table(ds)``: the same
+(log), solid = the loop, dashed = the floor, colour = width, mean ± SE; in red at the bottom, the
+diverged runs of each amplitude (all widths together). ``scan_table(ds)``: the same
 numbers as Markdown. ``scan_report(ds, out)`` writes ``lwe_scan.png`` and ``lwe_scan.md``;
 ``pipelines/lwe_report`` calls it for a store with an ``lwe.amplitude_m`` axis.
 """
@@ -165,7 +166,14 @@ def scan_figure(ds: Any):
         ax.set_xscale("log")
         ax.set_yscale("log")
         amps = sorted({c.amplitude_m * 1e6 for c in cells if c.panel == panel})
+        for a in amps:                    # the diverged runs of each amplitude, all widths together
+            cs = [c for c in cells if c.panel == panel and c.amplitude_m * 1e6 == a]
+            nd = sum(c.n_diverged for c in cs)
+            if nd:
+                ax.text(a, 0.03, f"{nd}/{sum(c.n_runs for c in cs)}\ndiverged", color="C3", fontsize=7,
+                        ha="center", va="bottom", transform=ax.get_xaxis_transform())
         ax.set_xticks(amps, [f"{a:g}" for a in amps])
+        ax.set_xlim(min(amps) / 1.3, max(amps) * 1.3)
         ax.minorticks_off()
         ax.set_title(panel, fontsize=9)
         ax.set_xlabel("LWE step amplitude [um RMS]")

@@ -38,6 +38,8 @@ from .budget import (KEYS as BUDGET_KEYS, _FULL as BUDGET_FULL, _per_run, _pm, _
                      removal)
 from . import figures as F
 from . import lwe as L
+from . import lwe_scan as S
+from . import lwe_sensors as LS
 from ..grid.expand import coord_name
 from ..grid.store import load_config_yaml
 from .figures import _colors
@@ -408,7 +410,8 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
         made[name] = str(path.relative_to(out))
 
     sub_shift = ds.isel(run=shift_idx) if shift_idx else ds.isel(run=full_idx)
-    save("rho_star_vs_seeing", lambda: F.rho_star_vs_seeing(sub_shift, linestyle_by=_coord("atmosphere.chromatic_shift")))
+    shift_c = _coord("atmosphere.chromatic_shift")   # a store of another grid may not vary it
+    save("rho_star_vs_seeing", lambda: F.rho_star_vs_seeing(sub_shift, linestyle_by=shift_c if shift_c in ds.coords else None))
     save("budget_per_point", lambda: budget_figure(points))
     if fourier:
         save("e2e_vs_fourier_terms", lambda: fourier_terms_figure(points))
@@ -422,6 +425,13 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
 
         save("lwe", lambda: L.lwe_figure(sub_full))
         lwe_text = L.lwe_table(sub_full)
+    lwe_extra: Dict[str, str] = {}    # the LWE scan / B-WFS types of a study run on those grids
+    if sub_full.sizes.get("run", 0) and LS.is_sensors(sub_full):
+        save("lwe_sensors", lambda: LS.sensor_figure(sub_full))
+        lwe_extra["lwe_sensors"] = LS.sensor_tables(sub_full)
+    elif sub_full.sizes.get("run", 0) and S.is_scan(sub_full):
+        save("lwe_scan", lambda: S.scan_figure(sub_full))
+        lwe_extra["lwe_scan"] = S.scan_table(sub_full)
     point_made = []                   # the focal-plane and PSD figures of each loop setting
     frame = F.runs_frame(sub_full) if sub_full.sizes.get("run", 0) else None
     for tag, title, run in representative_runs(sub_full):
@@ -465,7 +475,13 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
                 ("Relative integration time (full runs)", "integration_time_map", None),
                 ("Low-wind effect (full runs)", "lwe",
                  "rho_star with and without the low-wind effect per grid point (colour: LWE mode; marker: "
-                 "B-WFS; `no atmosphere`: the LWE alone), mean ± SE over the seeds.")]
+                 "B-WFS; `no atmosphere`: the LWE alone), mean ± SE over the seeds."),
+                ("Low-wind-effect scan (full runs)", "lwe_scan",
+                 "rho_star against the LWE step amplitude per cooling width (solid), with the HODM's fitting "
+                 "floor of the same runs (dashed), mean ± SE over the seeds."),
+                ("B-WFS types under the low-wind effect (full runs)", "lwe_sensors",
+                 "rho_star of the ok runs and the diverged runs per B-WFS type and hand-over gate; a divergence "
+                 "before the hand-over is the R-WFS's alone.")]
     for title, name, caption in sections:
         if name not in made:
             continue
@@ -480,6 +496,8 @@ def study_report(ds: Any, out_dir: Any, command: str = "", fourier: bool = True,
             text += [budget_table(points), ""]
         if name == "lwe" and lwe_text:
             text += [lwe_text, ""]
+        if name in lwe_extra:
+            text += [lwe_extra[name], ""]
     if point_made:
         text += ["## Focal plane, contrast and PSDs per loop setting (full runs)", "",
                  f"At each loop setting's representative point ({REPRESENTATIVE['condition']}, airmass closest to "
