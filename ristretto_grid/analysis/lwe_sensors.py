@@ -172,9 +172,9 @@ def sensor_figure(ds: Any):
                     done = [i for i in idx if v["status"][i]]
                     nd.append(sum(1 for i in done if v["status"][i] == "diverged") if done else math.nan)
                 top.errorbar(x, m, yerr=se, fmt=style, color=colors[s], ms=3, capsize=2,
-                             label=f"{s}, gate {gate_label(g)}" if j == 0 else None, alpha=1.0 if g > 0 else 0.7)
+                             label=f"{s}, {gate_label(g)}" if j == 0 else None, alpha=1.0 if g > 0 else 0.7)
                 off = (k - (len(sensors) - 1) / 2) * 0.09 + (0.0 if g > 0 else 0.04)
-                bot.plot(x + off, nd, style[1:], color=colors[s], ms=4, mfc=colors[s] if g > 0 else "none")
+                bot.plot(x + off, nd, style, color=colors[s], ms=4, mfc=colors[s] if g > 0 else "none", alpha=1.0 if g > 0 else 0.7)
         top.set_yscale("log")
         top.set_title(f"step {float(a) * 1e6:g} um RMS, airmass {float(am):g}", fontsize=9)
         top.grid(True, which="both", alpha=0.3)
