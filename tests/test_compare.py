@@ -215,6 +215,9 @@ def test_bless_copies_with_provenance_and_keeps_history(base, smoke, tmp_path, c
     assert side["blessed_at"] == prov["blessed_at"] and side["history"] == []
     cmp = compare_stores(base, target, exact=True)   # the (compacted) copy reads back identically
     assert not cmp.regressed and len(cmp.identical) == 4
+    # without the images (compare never reads them), named in the provenance
+    images = {k for k, v in open_store(base).data_vars.items() if "focal_x" in v.dims or "psd_kx" in v.dims}
+    assert images and images <= set(prov["dropped_variables"]) and not set(prov["dropped_variables"]) & set(ds.variables)
     # no more files than the original (one chunk per variable; a format-2 store already has
     # one shard file per variable)
     n_files = lambda p: sum(1 for f in Path(p).rglob("*") if f.is_file())   # noqa: E731

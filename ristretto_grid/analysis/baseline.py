@@ -26,7 +26,7 @@ import os
 import shutil
 import subprocess
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 import xarray as xr
@@ -90,7 +90,9 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
 
     ``compact``: write the copy with one chunk per variable instead of one per run and
     variable (a tenth of the files to commit; read exactly like the original, which is
-    checked), else copy the store's files as they are.
+    checked), without the image variables (:data:`IMAGE_DIMS`: the PSFs and the 2-D PSD, about
+    95 % of a nightly's bytes, which ``compare`` never reads; their names go to the provenance's
+    ``dropped_variables``), else copy the store's files as they are.
     """
     src = Path(store).resolve()
     st = Store.open(src, mode="r")
@@ -140,7 +142,7 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
         if p.exists():
             shutil.rmtree(p)
     if compact:
-        _compact_copy(src, tmp)
+        prov["dropped_variables"] = _compact_copy(src, tmp)
     else:
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("*.lock", "__pycache__"))
     copy = Store.open(tmp, mode="r+")
@@ -151,7 +153,7 @@ def bless(store: Any, name: Optional[str] = None, directory: Any = BASELINES_DIR
     tmp.rename(target)
     if old.exists():
         shutil.rmtree(old)
-    _check_same(src, target)
+    _check_same(src, target, skip=prov.get("dropped_variables", ()))
     prov["history"] = history
     (directory / f"{name}.json").write_text(json.dumps(prov, indent=2, default=str) + "\n")
     out = dict(prov)
@@ -176,18 +178,28 @@ def _refuse_invalid(src: Path, statuses: Any) -> None:
                          f"{str(ds['run'].values[i])}): not a baseline; rerun them")
 
 
-def _compact_copy(src: Path, dst: Path) -> None:
+#: Dimensions of the image variables a compact baseline leaves out (focal-plane images, 2-D PSDs).
+IMAGE_DIMS = ("focal_x", "focal_y", "psd_kx", "psd_ky")
+
+
+def _compact_copy(src: Path, dst: Path) -> List[str]:
     """Rewrite the store ``src`` at ``dst`` with one chunk per variable (same arrays, same
-    attributes; the raw Zarr variables, before :func:`open_store` reshapes coordinates)."""
+    attributes; the raw Zarr variables, before :func:`open_store` reshapes coordinates), without
+    the image variables and their axes; returns their names."""
     with _quiet():
-        raw = xr.open_zarr(str(src), consolidated=False, chunks=None, decode_cf=False).load()
+        raw = xr.open_zarr(str(src), consolidated=False, chunks=None, decode_cf=False)
+        dropped = sorted(k for k, v in raw.variables.items() if any(d in v.dims for d in IMAGE_DIMS))
+        raw = raw.drop_vars(dropped).load()
         enc = {k: ({"chunks": v.shape} if v.ndim else {}) for k, v in raw.variables.items()}
         raw.to_zarr(str(dst), mode="w-", zarr_format=3, consolidated=True, encoding=enc)
+    return dropped
 
 
-def _check_same(a: Path, b: Path) -> None:
-    """Raise BlessError unless the two stores read back identically (variables, dims, values)."""
+def _check_same(a: Path, b: Path, skip: Any = ()) -> None:
+    """Raise BlessError unless the two stores read back identically (variables, dims, values),
+    but for the variables ``skip`` that ``b`` leaves out."""
     da, db = open_store(a), open_store(b)
+    da = da.drop_vars([k for k in skip if k in da.variables])
     if set(da.variables) != set(db.variables):
         raise BlessError(f"the baseline copy lost variables {sorted(set(da.variables) ^ set(db.variables))}")
     for k in da.variables:
