@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Dict, List
+from typing import Any, Callable, Dict, List
 
 import numpy as np
 
@@ -104,8 +104,9 @@ def divergence_summary(ds: Any) -> str:
     return "\n".join(rows)
 
 
-def divergence_points(ds: Any) -> str:
-    """Diverged after the hand-over / runs, per sensor, gate, step RMS and airmass (rows) and condition."""
+def _point_table(ds: Any, cell: Callable[[Dict[str, List[Any]], List[int]], str], skip_empty: bool) -> str:
+    """Markdown table, one row per sensor, gate, step RMS and airmass, one column per condition;
+    ``cell(v, run indices)`` writes a cell (rows of empty cells are left out when ``skip_empty``)."""
     v = _runs(ds)
     conds = _conditions(v)
     rows = ["| B-WFS | gate | step [um RMS] | airmass | " + " | ".join(conds) + " |",
@@ -114,38 +115,36 @@ def divergence_points(ds: Any) -> str:
         for g in _gates(v):
             for a in sorted(set(v["amplitude"])):
                 for am in sorted(set(v["airmass"])):
-                    cells = []
-                    for c in conds:
-                        idx = _idx(v, sensor=s, gate=g, amplitude=a, airmass=am, condition=c)
-                        if not idx:
-                            cells.append("")
-                            continue
-                        after = sum(1 for i in idx if v["status"][i] == "diverged" and not v["before"][i])
-                        before = sum(1 for i in idx if v["before"][i])
-                        cells.append(f"{after} / {len(idx)}" + (f" (+{before})" if before else ""))
-                    if any(cells):
-                        rows.append(f"| {s} | {gate_label(g)} | {float(a) * 1e6:g} | {float(am):g} | " + " | ".join(cells) + " |")
+                    cells = [cell(v, _idx(v, sensor=s, gate=g, amplitude=a, airmass=am, condition=c)) for c in conds]
+                    if any(cells) or not skip_empty:
+                        rows.append(f"| {s} | {gate_label(g)} | {float(a) * 1e6:g} | {float(am):g} | "
+                                    + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+def _divergence_cell(v: Dict[str, List[Any]], idx: List[int]) -> str:
+    if not idx:
+        return ""
+    after = sum(1 for i in idx if v["status"][i] == "diverged" and not v["before"][i])
+    before = sum(1 for i in idx if v["before"][i])
+    return f"{after} / {len(idx)}" + (f" (+{before})" if before else "")
+
+
+def _rho_cell(v: Dict[str, List[Any]], idx: List[int]) -> str:
+    m, se, k = mean_se([v["rho"][i] for i in idx if v["status"][i] == "ok"])
+    if not np.isfinite(m):
+        return "—"
+    return f"{m:.2e} ± {se:.1e} ({k})" if np.isfinite(se) else f"{m:.2e} ({k})"
+
+
+def divergence_points(ds: Any) -> str:
+    """Diverged after the hand-over / runs, per sensor, gate, step RMS and airmass (rows) and condition."""
+    return _point_table(ds, _divergence_cell, skip_empty=True)
 
 
 def rho_points(ds: Any) -> str:
     """rho_star of the ok runs (mean ± SE over the seeds, n ok), per sensor, gate, step, airmass, condition."""
-    v = _runs(ds)
-    conds = _conditions(v)
-    rows = ["| B-WFS | gate | step [um RMS] | airmass | " + " | ".join(conds) + " |",
-            "|---|---|---|---|" + "---|" * len(conds)]
-    for s in _sensors(v):
-        for g in _gates(v):
-            for a in sorted(set(v["amplitude"])):
-                for am in sorted(set(v["airmass"])):
-                    cells = []
-                    for c in conds:
-                        idx = _idx(v, sensor=s, gate=g, amplitude=a, airmass=am, condition=c)
-                        m, se, k = mean_se([v["rho"][i] for i in idx if v["status"][i] == "ok"])
-                        cells.append("—" if not np.isfinite(m) else
-                                     (f"{m:.2e} ± {se:.1e} ({k})" if np.isfinite(se) else f"{m:.2e} ({k})"))
-                    rows.append(f"| {s} | {gate_label(g)} | {float(a) * 1e6:g} | {float(am):g} | " + " | ".join(cells) + " |")
-    return "\n".join(rows)
+    return _point_table(ds, _rho_cell, skip_empty=False)
 
 
 def sensor_figure(ds: Any):
