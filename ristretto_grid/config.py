@@ -232,8 +232,8 @@ class XaoConfig(_Schema):
     # R-WFS hand-over gate: the loop leaves the modulated bootstrap sensor for the unmodulated one
     # only once the latter's mean optical gain on the residual is >= this (re-checked every
     # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s). 0.68 keeps
-    # p90 / airmass 2 (optical gain 0.63, where the unmodulated pyramid loses its lock) modulated and
-    # hands the other conditions over as without a gate (docs/findings/rwfs-lock.md)
+    # p90 / airmass 2 at quick fidelity (optical gain 0.63, where the unmodulated pyramid loses its lock)
+    # modulated and hands the other conditions over as without a gate (docs/findings/rwfs-lock.md)
     rwfs_min_optical_gain: float = 0.68
     relock_rad_1600: float = 0.8   # loss of lock: residual RMS phase at 1600 nm [rad] (see the re-acquisition comment above)
     relock_time_s: float = 0.002   # loss of lock: ... held for this long [s]

@@ -186,8 +186,10 @@ def scan_figure(ds: Any):
     return fig
 
 
-def scan_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> Path:
-    """Write ``lwe_scan.png`` and ``lwe_scan.md`` into ``out_dir``."""
+def write_report(ds: Any, out_dir: Any, name: str, figure: Any, title: str, alt: str, body: List[str],
+                 dpi: int = 110) -> Path:
+    """Write ``name.png`` (``figure(ds)``) and ``name.md`` into ``out_dir``: ``title``, the runs by
+    status and the seeds, the figure, then the lines ``body``."""
     import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
 
     matplotlib.use("Agg")
@@ -195,16 +197,23 @@ def scan_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> 
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    fig = scan_figure(ds)
-    fig.savefig(out / "lwe_scan.png", dpi=dpi)
+    fig = figure(ds)
+    fig.savefig(out / f"{name}.png", dpi=dpi)
     plt.close(fig)
     seeds = sorted({int(s) for s in np.asarray(ds["seed"].values).tolist()}) if "seed" in ds.coords else []
     st = [str(s) for s in statuses(ds)]
     counts = {k: st.count(k) for k in sorted(set(st))}
-    text = [f"# LWE scan: {Path(store_path).name or 'store'}", "",
+    text = [f"# {title}", "",
             f"{ds.sizes['run']} runs ({', '.join(f'{v} {k or _NOT_DONE}' for k, v in counts.items())}); seeds {seeds}.", "",
-            "![rho_star against the LWE amplitude](lwe_scan.png)", "",
-            "Solid: the closed loop; dashed: the floor (the leak of the HODM's least-squares fit residual of the "
-            "LWE alone). Ratio: rho_star / floor (ratio of the means).", "", scan_table(ds), ""]
-    (out / "lwe_scan.md").write_text("\n".join(text))
+            f"![{alt}]({name}.png)", "", *body]
+    (out / f"{name}.md").write_text("\n".join(text))
     return out
+
+
+def scan_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> Path:
+    """Write ``lwe_scan.png`` and ``lwe_scan.md`` into ``out_dir``."""
+    return write_report(ds, out_dir, "lwe_scan", scan_figure, f"LWE scan: {Path(store_path).name or 'store'}",
+                        "rho_star against the LWE amplitude",
+                        ["Solid: the closed loop; dashed: the floor (the leak of the HODM's least-squares fit residual "
+                         "of the LWE alone). Ratio: rho_star / floor (ratio of the means).", "", scan_table(ds), ""],
+                        dpi=dpi)

@@ -28,7 +28,7 @@ import numpy as np
 from ..grid.expand import coord_name
 from .figures import _colors
 from .lwe import bwfs_type_label, gate_label
-from .lwe_scan import AMPLITUDE_KEY, config_values
+from .lwe_scan import AMPLITUDE_KEY, config_values, write_report
 from .tables import mean_se, outer_mean, statuses
 
 TYPE_KEY = "xao.bwfs.type"
@@ -36,7 +36,6 @@ _KEYS = {"type": (TYPE_KEY, "zernike"), "shift": ("xao.bwfs.phase_shift_rad", ma
          "condition": ("condition.name", "p50"), "airmass": ("airmass", 1.0),
          "amplitude": (AMPLITUDE_KEY, math.nan), "gate": ("xao.bwfs.min_optical_gain", 0.3),
          "t_switch": ("xao.t_switch_s", 0.1)}
-_NOT_DONE = "not done"
 _CONDITION_ORDER = ("p10", "p25", "p50", "p75", "p90", "lowwind")
 
 
@@ -199,24 +198,8 @@ def sensor_tables(ds: Any) -> str:
 
 def sensor_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> Path:
     """Write ``lwe_sensors.png`` and ``lwe_sensors.md`` into ``out_dir``."""
-    import matplotlib  # local: selects the Agg backend, and only when a figure is drawn
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # local: as above
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    fig = sensor_figure(ds)
-    fig.savefig(out / "lwe_sensors.png", dpi=dpi)
-    plt.close(fig)
-    st = [str(s) for s in statuses(ds)]
-    counts = {k: st.count(k) for k in sorted(set(st))}
-    seeds = sorted({int(s) for s in np.asarray(ds["seed"].values).tolist()}) if "seed" in ds.coords else []
-    text = [f"# B-WFS types under the LWE: {Path(store_path).name or 'store'}", "",
-            f"{ds.sizes['run']} runs ({', '.join(f'{v} {k or _NOT_DONE}' for k, v in counts.items())}); "
-            f"seeds {seeds}.", "", "![B-WFS types](lwe_sensors.png)", "",
-            "A divergence before the hand-over (`t_end_s` < `xao.t_switch_s`) is the R-WFS's alone; after it, "
-            "the B-WFS's. `never handed over`: the gate kept the B-WFS out for the whole run.", "",
-            sensor_tables(ds)]
-    (out / "lwe_sensors.md").write_text("\n".join(text))
-    return out
+    return write_report(ds, out_dir, "lwe_sensors", sensor_figure,
+                        f"B-WFS types under the LWE: {Path(store_path).name or 'store'}", "B-WFS types",
+                        ["A divergence before the hand-over (`t_end_s` < `xao.t_switch_s`) is the R-WFS's alone; "
+                         "after it, the B-WFS's. `never handed over`: the gate kept the B-WFS out for the whole run.",
+                         "", sensor_tables(ds)], dpi=dpi)
