@@ -231,10 +231,11 @@ class XaoConfig(_Schema):
     # re-acquisition is final (modulated to the end of the run); 0: no re-acquisition.
     # R-WFS hand-over gate: the loop leaves the modulated bootstrap sensor for the unmodulated one
     # only once the latter's mean optical gain on the residual is >= this (re-checked every
-    # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s). 0.68 keeps
-    # p90 / airmass 2 at quick fidelity (optical gain 0.63, where the unmodulated pyramid loses its lock)
-    # modulated and hands the other conditions over as without a gate (docs/findings/rwfs-lock.md)
-    rwfs_min_optical_gain: float = 0.68
+    # optical_gain_update_s; dimensionless, 0 = off, hand over after bootstrap_s). 0.71 keeps
+    # p90 / airmass 2 modulated (optical gain 0.64-0.65 at quick, 0.66-0.69 at paper, where the
+    # unmodulated pyramid loses its lock) and hands the other paper60 conditions over at the first
+    # check (>= 0.73 at quick, >= 0.75 at paper; docs/findings/rwfs-lock.md)
+    rwfs_min_optical_gain: float = 0.71
     relock_rad_1600: float = 0.8   # loss of lock: residual RMS phase at 1600 nm [rad] (see the re-acquisition comment above)
     relock_time_s: float = 0.002   # loss of lock: ... held for this long [s]
     max_relocks: int = 10   # re-acquisitions of a run; the last one stays modulated (0: none)
@@ -289,7 +290,7 @@ class XaoConfig(_Schema):
 class DMConfig(_Schema):
     hodm_coupling: float = 0.15          # influence of an actuator at its neighbour
     hodm_stroke_m: float = 3.5e-6        # surface stroke (commands clipped to +-stroke/2)
-    hodm_min_illumination: float = 0.3   # actuators kept: >= this fraction of the IF volume on the pupil (0.1: up to about one pitch outside the edge, the rim fitted as well as the interior; docs/findings/rwfs-lock.md)
+    hodm_min_illumination: float = 0.1   # actuators kept: >= this fraction of the IF volume on the pupil; 0.1 keeps those up to about one pitch outside the edge, which fit the rim as well as the interior (0.3 fits it 3.7x worse, and the unmodulated pyramid loses its lock there at paper fidelity: docs/findings/rwfs-lock.md)
     hodm_dynamics: bool = False   # second-order actuator dynamics of the HODM (false: instantaneous)
     hodm_resonance_hz: float = 4000.0   # HODM actuator resonance with hodm_dynamics [Hz]
     hodm_damping: float = 0.99   # HODM damping ratio with hodm_dynamics

@@ -46,17 +46,18 @@ def pupil96():
 def test_actuators_outside_the_edge_fit_the_rim_as_well_as_the_interior(pupil96):
     """With the actuators up to about one pitch outside the pupil (dm.hodm_min_illumination=0.1),
     an in-band OPD is fitted as well on the rim as inside: measured 0.97 (tolerance: <= 1.3).
-    With only the actuators of >= 30 % illumination (the default) the rim residual is 3.7x the
-    interior's (tolerance: > 3.0), and the unmodulated pyramid loses lock there at p90 /
-    airmass 2 (docs/findings/rwfs-lock.md)."""
+    With only the actuators of >= 30 % illumination the rim residual is 3.7x the interior's
+    (tolerance: > 3.0), and the unmodulated pyramid loses its lock there (docs/findings/rwfs-lock.md)."""
     opd = _in_band_opd(pupil96)
     assert _rim_to_interior(HODM(pupil96, 41, min_illumination=0.1), opd) <= 1.3
     assert _rim_to_interior(HODM(pupil96, 41, min_illumination=0.3), opd) > 3.0
 
 
-def test_default_selection_is_the_30_percent_one(pupil96):
-    """The default stays 0.3 until the nightly has judged 0.1 (docs/findings/rwfs-lock.md)."""
+def test_default_selection_is_the_10_percent_one(pupil96):
+    """The default keeps the actuators up to about one pitch outside the edge: 1340 of 41 x 41 at
+    quick fidelity, against 1284 at 30 % (docs/findings/rwfs-lock.md)."""
     cfg = RunConfig()
     dm = HODM.from_config(cfg.dm, cfg.fidelity, pupil96, cfg.xao.rate_hz)
-    assert cfg.dm.hodm_min_illumination == 0.3
-    assert dm.n_act == HODM(pupil96, 41, min_illumination=0.3).n_act == 1284
+    assert cfg.dm.hodm_min_illumination == 0.1
+    assert dm.n_act == HODM(pupil96, 41, min_illumination=0.1).n_act == 1340
+    assert HODM(pupil96, 41, min_illumination=0.3).n_act == 1284

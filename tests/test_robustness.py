@@ -134,13 +134,18 @@ def test_budget_says_an_interpolation_error_in_one_line(capsys, monkeypatch):
 
 def test_the_run_ids_of_existing_configs_do_not_change():
     # pinned: the store and the nightly baseline are keyed by them
-    assert run_id(compose([])) == "60fd9c080ff4e7e5"
-    assert run_id(compose(["duration_s=0.05"])) == "eacf27dc79a50e9d"
+    assert run_id(compose([])) == "9854de0b344c3fa3"
+    assert run_id(compose(["duration_s=0.05"])) == "8605ec6d82fb33db"
     ids = [p.run_id for p in expand(["grid=smoke"]).points]
+    assert ids == ["0d8f35f046ce07a5", "500c500854afc219", "4d373365b173c024", "9d3d2ee6c6c2c7b9"]
+    # the ids of the earlier defaults come back with those defaults set: the HODM's rim actuators
+    # (dm.hodm_min_illumination 0.3) and the R-WFS gate (0.68, and 0 before it) are the only changes
+    prev = ["dm.hodm_min_illumination=0.3", "xao.rwfs_min_optical_gain=0.68"]
+    assert run_id(compose(prev)) == "60fd9c080ff4e7e5"
+    assert run_id(compose(["duration_s=0.05", *prev])) == "eacf27dc79a50e9d"
+    ids = [p.run_id for p in expand(["grid=smoke", *prev]).points]
     assert ids == ["f31abe243275c740", "4a5d808e9b9212ce", "1e1e5a2f19629877", "78b52e93b2814b58"]
-    # the ids before the R-WFS gate became the default (0.68) come back with the gate at its old 0:
-    # the default is the only change of those configs
-    old = ["xao.rwfs_min_optical_gain=0.0"]
+    old = ["dm.hodm_min_illumination=0.3", "xao.rwfs_min_optical_gain=0.0"]
     assert run_id(compose(old)) == "92fc2b03d70cd68f"
     assert run_id(compose(["duration_s=0.05", *old])) == "3c4004f3b593e3bd"
     ids = [p.run_id for p in expand(["grid=smoke", *old]).points]

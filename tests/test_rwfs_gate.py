@@ -1,7 +1,8 @@
-"""The default R-WFS hand-over gate (``xao.rwfs_min_optical_gain=0.68``) on real turbulence: at
-p90 / airmass 2 (unmodulated optical gain 0.63, where the unmodulated pyramid loses its lock) the
-loop stays on the modulated pyramid and does not re-acquire; at p90 / airmass 1 (optical gain
->= 0.736) it hands over at the first check, at the end of the bootstrap (docs/findings/rwfs-lock.md)."""
+"""The default R-WFS hand-over gate (``xao.rwfs_min_optical_gain=0.71``) on real turbulence: at
+p90 / airmass 2 (unmodulated optical gain 0.64-0.65 at quick, where the unmodulated pyramid loses
+its lock) the loop stays on the modulated pyramid and does not re-acquire; at p90 / airmass 1
+(optical gain 0.76-0.78) it hands over at the first check, at the end of the bootstrap
+(docs/findings/rwfs-lock.md)."""
 from __future__ import annotations
 
 import pytest
@@ -14,7 +15,7 @@ SHORT = ["fidelity=quick", f"duration_s={DURATION_S}", "piaan.enabled=false", "s
 
 
 def test_the_default_gate_is_the_measured_margin():
-    assert compose([]).xao.rwfs_min_optical_gain == 0.68
+    assert compose([]).xao.rwfs_min_optical_gain == 0.71
 
 
 @pytest.mark.parametrize("airmass, stays_modulated", [(2.0, True), (1.0, False)])

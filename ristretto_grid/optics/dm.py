@@ -22,11 +22,11 @@ Physical conventions
   command) for calibration and fitting. Both give the same mirror to float32 rounding; the
   separable form is the cheaper one (``bench_dm``; docs/findings/loop-config.md).
 * Active actuators (HODM): those whose IF puts at least ``min_illumination`` of its volume
-  on the pupil (weights = pupil transmission). The default 0.3 keeps 1284 of 41 x 41 at quick
-  fidelity; 0.1 keeps those centred up to about one pitch outside the pupil edge (and not
-  hidden behind the central obstruction), 1340, and fits the rim as well as the interior, where
-  0.3 fits it several times worse (tests/test_rim_fit.py): the unmodulated pyramid R-WFS works
-  out of its linear range there (docs/findings/rwfs-lock.md). LODM: the 97 actuators of
+  on the pupil (weights = pupil transmission). The default 0.1 keeps those centred up to about
+  one pitch outside the pupil edge (and not hidden behind the central obstruction), 1340 of
+  41 x 41 at quick fidelity, and fits the rim as well as the interior; 0.3 keeps 1284 and fits
+  the rim several times worse (tests/test_rim_fit.py), which pushes the unmodulated pyramid
+  R-WFS out of its linear range there (docs/findings/rwfs-lock.md). LODM: the 97 actuators of
   the ALPAO 97 inside the circle of radius ``(n_across - 1) / 2 + 0.4`` pitches (11 across -> 97).
 * Stroke: positions are limited to ``+-stroke_m / 2`` around the bias; every
   :meth:`HODM.step` / :meth:`LODM.step` clips the command and records the number of clipped
