@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from fractions import Fraction
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 import argparse
@@ -43,7 +42,8 @@ from .. import record as rrec
 from ..grid.expand import coord_name
 from ..grid.store import open_store
 from .figures import _colors
-from .lwe_scan import config_values, is_scan, scan_report
+from .lwe_scan import bwfs_type_label, config_values, gate_label, is_scan, scan_report
+from .lwe_sensors import is_sensors, sensor_report
 from .tables import mean_se, run_coord_names, runs_frame, statuses
 
 #: LWE modes in display order (conf/lwe/*.yaml); others follow alphabetically.
@@ -85,27 +85,6 @@ class LwePoint:
     gate: float
     variant: str
     cells: Dict[str, Cell]
-
-
-def _phase_label(rad: float) -> str:
-    fr = Fraction(float(rad) / math.pi).limit_denominator(64)
-    if abs(float(fr) * math.pi - float(rad)) < 1e-9 and fr > 0:
-        num = "" if fr.numerator == 1 else str(fr.numerator)
-        return f"{num}π" + ("" if fr.denominator == 1 else f"/{fr.denominator}")
-    return f"{float(rad):.3g} rad"
-
-
-def bwfs_type_label(kind: str, phase_rad: float, enabled: bool = True) -> str:
-    """``Zernike π/8``, ``Zernike π/2``, ``pyramid`` (``no B-WFS`` when disabled)."""
-    if not enabled:
-        return "no B-WFS"
-    if str(kind) == "zernike":
-        return f"Zernike {_phase_label(phase_rad)}"
-    return str(kind)
-
-
-def gate_label(gate: float) -> str:
-    return "gate off" if float(gate) == 0.0 else f"gate {float(gate):g}"
 
 
 def run_values(ds: Any) -> Dict[str, List[Any]]:
@@ -349,7 +328,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"lwe_report: {exc}", file=sys.stderr)
         return 2
     out = Path(a.out) if a.out else store.with_name(store.name.removesuffix(".zarr") + "-lwe")
-    from .lwe_sensors import is_sensors, sensor_report   # local: it imports this module
 
     if is_sensors(ds):                    # the B-WFS types (conf/grid/lwe_sensors.yaml)
         sensor_report(ds, out, store_path=str(store))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -29,6 +30,28 @@ from ..grid.expand import coord_name
 from ..grid.store import load_config_yaml
 from .figures import _colors
 from .tables import mean_se, outer_mean, statuses, str_values
+
+
+def _phase_label(rad: float) -> str:
+    fr = Fraction(float(rad) / math.pi).limit_denominator(64)
+    if abs(float(fr) * math.pi - float(rad)) < 1e-9 and fr > 0:
+        num = "" if fr.numerator == 1 else str(fr.numerator)
+        return f"{num}π" + ("" if fr.denominator == 1 else f"/{fr.denominator}")
+    return f"{float(rad):.3g} rad"
+
+
+def bwfs_type_label(kind: str, phase_rad: float, enabled: bool = True) -> str:
+    """``Zernike π/8``, ``Zernike π/2``, ``pyramid`` (``no B-WFS`` when disabled)."""
+    if not enabled:
+        return "no B-WFS"
+    if str(kind) == "zernike":
+        return f"Zernike {_phase_label(phase_rad)}"
+    return str(kind)
+
+
+def gate_label(gate: float) -> str:
+    return "gate off" if float(gate) == 0.0 else f"gate {float(gate):g}"
+
 
 NO_ATMOSPHERE = "no atmosphere"
 _NOT_DONE = "not done"

@@ -27,8 +27,7 @@ import numpy as np
 
 from ..grid.expand import coord_name
 from .figures import _colors
-from .lwe import bwfs_type_label, gate_label
-from .lwe_scan import AMPLITUDE_KEY, config_values, write_report
+from .lwe_scan import AMPLITUDE_KEY, bwfs_type_label, config_values, gate_label, write_report
 from .tables import mean_se, outer_mean, statuses
 
 TYPE_KEY = "xao.bwfs.type"
