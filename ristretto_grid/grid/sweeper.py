@@ -588,8 +588,8 @@ class _Scheduler:
 def expected_cost(p: Point) -> float:
     """Relative expected wall time of a run, for the submission order: its frames
     (``duration_s * xao.rate_hz``) times ``seeing * airmass**0.6`` (proportional to 1 / r0 on
-    the line of sight: the strong-turbulence runs lose lock and re-acquire on the modulated
-    pyramid, which costs several times a frame; measured: ``docs/findings/executor.md``).
+    the line of sight: the strong-turbulence runs stay on the modulated pyramid (the R-WFS gate)
+    or re-acquire on it, which costs several times a frame; measured: ``docs/findings/executor.md``).
     Missing keys count 1."""
     c = p.config
     try:

@@ -1,7 +1,9 @@
 """Where the KL modes of the paper instrument put their actuator commands: the fraction of each
 mode's command energy on the actuators with < 50 % of their IF volume on the pupil, by mode range.
 
-    PYTHONPATH=. python3 docs/findings/rwfs-lock/rimmodes.py [hodm_min_illumination, default 0.3]
+    PYTHONPATH=. python3 docs/findings/rwfs-lock/rimmodes.py [dm.hodm_min_illumination]
+
+The argument defaults to 0.3, the earlier setting (the config default is 0.1).
 """
 import sys
 import numpy as np
