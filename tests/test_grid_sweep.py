@@ -420,6 +420,18 @@ def test_a_run_over_the_memory_limit_is_stored_failed_and_the_worker_takes_the_n
     assert markers(fake_dir) == {p: 1 for p in ds["run"].values}     # each run started once
 
 
+def test_the_memory_message_shows_the_used_amount_above_the_limit():
+    """A process just over its limit reads as more than the limit (used rounded up, limit down),
+    whatever the limit's fraction of a MiB: never "used 286 MiB, over ... (286 MiB)"."""
+    from ristretto_grid.grid.isolation import _fmt_mb
+
+    mib = float(2**20)
+    for limit in (300e6, 286.6 * mib, 512 * mib):
+        used, shown = int(_fmt_mb(limit + 1, "up").split()[0]), int(_fmt_mb(limit, "down").split()[0])
+        assert used > shown, (limit, used, shown)
+    assert _fmt_mb(300e6) == "286 MiB" and _fmt_mb(286.6 * mib) == "287 MiB"
+
+
 def test_memory_limit_values_parse_or_fail_before_anything_runs():
     from ristretto_grid.config import ConfigError
 

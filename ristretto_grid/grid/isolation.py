@@ -55,6 +55,7 @@ import ctypes
 import dataclasses
 import importlib
 import logging
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -202,8 +203,11 @@ def _tree_rss(pid: int, children: Optional[List[Any]] = None) -> int:
     return total
 
 
-def _fmt_mb(n: float) -> str:
-    return f"{n / 2**20:.0f} MiB"
+def _fmt_mb(n: float, rounding: str = "nearest") -> str:
+    """``n`` bytes in whole MiB, rounded to the nearest, ``up`` or ``down``."""
+    mib = n / 2**20
+    value = {"nearest": round, "up": math.ceil, "down": math.floor}[rounding](mib)
+    return f"{value:.0f} MiB"
 
 
 def _die_with_parent() -> None:
@@ -356,8 +360,8 @@ def _wait(conn: Any, proc: Any, timeout: Optional[float],
             if rss > memory_limit:
                 proc.kill()
                 proc.join(10)
-                return TaskResult("memory", error=f"memory limit: the run process used {_fmt_mb(rss)}, over "
-                                                  f"cluster.memory_limit={memory_label} ({_fmt_mb(memory_limit)}), "
+                return TaskResult("memory", error=f"memory limit: the run process used {_fmt_mb(rss, 'up')}, over "
+                                                  f"cluster.memory_limit={memory_label} ({_fmt_mb(memory_limit, 'down')}), "
                                                   "and was killed")
         if conn.poll(poll_s):         # a C wait: the worker's event loop keeps running
             try:
