@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 
@@ -81,9 +81,10 @@ def _gates(v: Dict[str, List[Any]]) -> List[float]:
     return sorted(set(v["gate"]), reverse=True)
 
 
-def divergence_summary(ds: Any) -> str:
-    """Per sensor and gate: runs, ok, diverged (before / after the hand-over), no hand-over, relocks."""
-    v = _runs(ds)
+def divergence_summary(ds: Any, runs: Optional[Dict[str, List[Any]]] = None) -> str:
+    """Per sensor and gate: runs, ok, diverged (before / after the hand-over), no hand-over, relocks.
+    ``runs``: the per-run values of ``ds`` when already read (:func:`_runs`)."""
+    v = _runs(ds) if runs is None else runs
     rows = ["| B-WFS | gate | runs | ok | diverged | before the hand-over (R-WFS) | after the hand-over (B-WFS) | "
             "ok, never handed over | R-WFS re-acquisitions per ok run |",
             "|---|---|---|---|---|---|---|---|---|"]
@@ -102,10 +103,10 @@ def divergence_summary(ds: Any) -> str:
     return "\n".join(rows)
 
 
-def _point_table(ds: Any, cell: Callable[[Dict[str, List[Any]], List[int]], str], skip_empty: bool) -> str:
+def _point_table(v: Dict[str, List[Any]], cell: Callable[[Dict[str, List[Any]], List[int]], str],
+                 skip_empty: bool) -> str:
     """Markdown table, one row per sensor, gate, step RMS and airmass, one column per condition;
     ``cell(v, run indices)`` writes a cell (rows of empty cells are left out when ``skip_empty``)."""
-    v = _runs(ds)
     conds = _conditions(v)
     rows = ["| B-WFS | gate | step [um RMS] | airmass | " + " | ".join(conds) + " |",
             "|---|---|---|---|" + "---|" * len(conds)]
@@ -135,14 +136,14 @@ def _rho_cell(v: Dict[str, List[Any]], idx: List[int]) -> str:
     return f"{m:.2e} ± {se:.1e} ({k})" if np.isfinite(se) else f"{m:.2e} ({k})"
 
 
-def divergence_points(ds: Any) -> str:
+def divergence_points(ds: Any, runs: Optional[Dict[str, List[Any]]] = None) -> str:
     """Diverged after the hand-over / runs, per sensor, gate, step RMS and airmass (rows) and condition."""
-    return _point_table(ds, _divergence_cell, skip_empty=True)
+    return _point_table(_runs(ds) if runs is None else runs, _divergence_cell, skip_empty=True)
 
 
-def rho_points(ds: Any) -> str:
+def rho_points(ds: Any, runs: Optional[Dict[str, List[Any]]] = None) -> str:
     """rho_star of the ok runs (mean ± SE over the seeds, n ok), per sensor, gate, step, airmass, condition."""
-    return _point_table(ds, _rho_cell, skip_empty=False)
+    return _point_table(_runs(ds) if runs is None else runs, _rho_cell, skip_empty=False)
 
 
 def sensor_figure(ds: Any):
@@ -188,11 +189,12 @@ def sensor_figure(ds: Any):
 
 def sensor_tables(ds: Any) -> str:
     """The three Markdown tables of :func:`sensor_report`, with their headings."""
-    return "\n".join(["## Divergences per B-WFS type and hand-over gate", "", divergence_summary(ds), "",
+    v = _runs(ds)                         # the stored configs are parsed once for the three tables
+    return "\n".join(["## Divergences per B-WFS type and hand-over gate", "", divergence_summary(ds, v), "",
                       "## Diverged after the hand-over / runs, per point (+N: diverged before it)", "",
-                      divergence_points(ds), "",
+                      divergence_points(ds, v), "",
                       "## rho_star of the ok runs (mean ± SE over the seeds; in brackets: ok runs)", "",
-                      rho_points(ds), ""])
+                      rho_points(ds, v), ""])
 
 
 def sensor_report(ds: Any, out_dir: Any, store_path: str = "", dpi: int = 110) -> Path:
